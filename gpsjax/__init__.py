@@ -1,0 +1,14 @@
+"""gpsjax: guided policy search with delayed sensor measurements, in JAX.
+
+The whole package computes in float64. Grams (up to a few hundred), radians
+and their squares meet in the same covariance matrices and Riccati recursions,
+and the mass balance of the rig is checked to 1e-3 g over thousands of physics
+steps; float32 is not enough for either. Importing gpsjax therefore turns on
+``jax_enable_x64`` before any array is made.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+__version__ = "0.1.0"
