@@ -1,0 +1,31 @@
+"""The time-varying linear-Gaussian dynamics model shared by the fit and the optimizer."""
+
+from flax import struct
+import jax
+
+
+@struct.dataclass
+class LinearGaussianDynamics:
+    """x_{t+1} ~ N(F_t [x_t; u_t] + f_t, Sigma_t), x_0 ~ N(x0_mean, x0_cov).
+
+    F: [T, dx, dx+du]; f: [T, dx]; Sigma: [T, dx, dx]; x0_mean: [dx]; x0_cov: [dx, dx].
+    Leading batch axes (conditions, seeds) come from vmap.
+    """
+
+    F: jax.Array
+    f: jax.Array
+    Sigma: jax.Array
+    x0_mean: jax.Array
+    x0_cov: jax.Array
+
+    @property
+    def dx(self) -> int:
+        return self.F.shape[-2]
+
+    @property
+    def du(self) -> int:
+        return self.F.shape[-1] - self.F.shape[-2]
+
+    @property
+    def T(self) -> int:
+        return self.F.shape[-3]
