@@ -1,0 +1,295 @@
+"""Full-covariance Gaussian mixture fitted by EM, with a fixed iteration count compiled in.
+
+The GPS data buffer has a fixed size inside one jit, with rollouts not yet
+collected masked out; so every function here takes per-row ``weights`` and a
+row of weight 0 has no influence at all, whatever it holds (zeros, huge values,
+NaN: masked rows are replaced by zeros before any arithmetic).
+
+Choices (documented because the numbers mix grams, 0..400, with radians):
+
+- **Weights** are frequency weights: a row of weight 2 counts as the row twice;
+  0 masks a row out. The reported log-likelihood is the weighted *mean*
+  ``sum_i w_i log p(x_i) / sum_i w_i`` (scikit-learn's ``score``), in the data's
+  own units.
+- **Standardization.** EM runs on data shifted by the weighted mean and divided
+  by the weighted standard deviation of each dimension (a dimension with no
+  spread is divided by 1), and the mixture is mapped back. The covariance
+  ``ridge`` is therefore relative: ``ridge * I`` in standardized units, i.e.
+  ``ridge * s_d**2`` on dimension d in the data's units, meaningful for grams and
+  radians alike.
+- **Initialization** from a PRNG key: weighted k-means++ seeding, a few Lloyd
+  iterations, then hard responsibilities; the first EM iteration starts from
+  its M-step.
+- **Active components.** ``min_samples_per_component > 0`` switches off
+  components the data cannot support: only the first
+  ``clip(floor(sum(w) / min_samples_per_component), 1, K)`` components are used
+  (a traced number, so one compiled program serves a growing buffer); the rest
+  get weight 0 and finite placeholder parameters.
+- **Dead components** (an active component whose mass falls below 1/1000 of an
+  even share, ``N_k < 1e-3 sum(w) / K_active``) are re-seeded at a random valid
+  row with the global covariance and an even share of the weight, never NaN.
+  A re-seed may lower the log-likelihood at that iteration; without one the
+  trace never decreases beyond the O(ridge) effect of the ridge.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+
+from flax import struct
+import jax
+from jax import lax
+import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
+from jax.scipy.special import logsumexp
+
+_LOG_2PI = math.log(2.0 * math.pi)
+# A component is dead below this fraction of an even share of the total weight.
+_DEAD_FRACTION = 1e-3
+
+
+@struct.dataclass
+class GMM:
+    """Gaussian mixture: weights: [K]; means: [K, D]; covs: [K, D, D].
+
+    Components with weight 0 are switched off (see ``min_samples_per_component``).
+    """
+
+    weights: jax.Array
+    means: jax.Array
+    covs: jax.Array
+
+    def component_log_prob(self, x: jax.Array) -> jax.Array:
+        """log N(x | mean_k, cov_k) without the mixing weight. x: [D] -> [K]."""
+        return component_log_probs(x[None], self.means, self.covs)[0]
+
+    def log_prob(self, x: jax.Array) -> jax.Array:
+        """log sum_k weight_k N(x | mean_k, cov_k). x: [D] -> []."""
+        return logsumexp(self.component_log_prob(x) + _safe_log(self.weights))
+
+
+def _safe_log(w: jax.Array) -> jax.Array:
+    """log w with log 0 = -inf and no NaN in either branch."""
+    return jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
+
+
+def _tiny(x: jax.Array) -> jax.Array:
+    return jnp.finfo(x.dtype).tiny
+
+
+def gaussian_log_prob(data: jax.Array, mean: jax.Array, cov: jax.Array) -> jax.Array:
+    """log N(data_i | mean, cov) by Cholesky. data: [N, D], mean: [D], cov: [D, D] -> [N]."""
+    D = data.shape[-1]
+    L = jnp.linalg.cholesky(cov)
+    # A matmul by the small inverse factor is about twice as fast on CPU as a
+    # triangular solve with N right-hand sides, and as accurate at these sizes.
+    L_inv = solve_triangular(L, jnp.eye(D, dtype=cov.dtype), lower=True)
+    y = (data - mean) @ L_inv.T
+    return -0.5 * jnp.sum(y * y, axis=1) - jnp.sum(jnp.log(jnp.diagonal(L))) - 0.5 * D * _LOG_2PI
+
+
+def component_log_probs(data: jax.Array, means: jax.Array, covs: jax.Array) -> jax.Array:
+    """log N(data_i | means_k, covs_k). data: [N, D], means: [K, D], covs: [K, D, D] -> [N, K]."""
+    return jax.vmap(gaussian_log_prob, in_axes=(None, 0, 0), out_axes=1)(data, means, covs)
+
+
+def weighted_mean_cov(data: jax.Array, weights: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Weighted mean and maximum-likelihood (divide by sum w) covariance.
+
+    data: [N, D] (masked rows already finite), weights: [N] -> mean: [D], cov: [D, D].
+    """
+    W = jnp.maximum(jnp.sum(weights), _tiny(data))
+    mean = weights @ data / W
+    diff = data - mean
+    cov = (weights[:, None] * diff).T @ diff / W
+    return mean, 0.5 * (cov + cov.T)
+
+
+def weighted_standardizer(data: jax.Array, weights: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Per-dimension weighted mean and standard deviation (1 where a dimension has no spread).
+
+    data: [N, D] (masked rows already finite), weights: [N] -> center: [D], scale: [D].
+    """
+    W = jnp.maximum(jnp.sum(weights), _tiny(data))
+    center = weights @ data / W
+    var = weights @ (data - center) ** 2 / W
+    # Rounding leaves a constant column with var ~ (eps * |center|)^2, not 0.
+    flat = var <= (1e-10 * jnp.maximum(jnp.abs(center), 1.0)) ** 2
+    return center, jnp.where(flat, 1.0, jnp.sqrt(jnp.where(flat, 1.0, var)))
+
+
+def _check_positive(name: str, value, *, integer: bool = False, allow_zero: bool = False) -> None:
+    if not integer and isinstance(value, jax.Array):
+        if value.ndim != 0:
+            raise ValueError(f"{name} must be a scalar, got shape {value.shape}")
+        if isinstance(value, jax.core.Tracer):
+            return  # a traced hyperparameter is the caller's to keep valid
+        value = float(value)
+    kind = numbers.Integral if integer else numbers.Real
+    if isinstance(value, bool) or not isinstance(value, kind):
+        raise ValueError(f"{name} must be a{'n integer' if integer else ' real number'}, got {value!r}")
+    if not (value >= 0 if allow_zero else value > 0) or not math.isfinite(value):
+        raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'} and finite, got {value!r}")
+
+
+def _sq_dists(z: jax.Array, centers: jax.Array) -> jax.Array:
+    """Squared distances without an [N, K, D] temporary. z: [N, D], centers: [K, D] -> [N, K]."""
+    d2 = jnp.sum(z * z, 1)[:, None] - 2.0 * z @ centers.T + jnp.sum(centers * centers, 1)[None]
+    return jnp.maximum(d2, 0.0)
+
+
+def _sample_row(p: jax.Array, u: jax.Array) -> jax.Array:
+    """Index of a row drawn with probability proportional to p >= 0 (sum > 0), by inverse CDF.
+
+    p: [N], u: [] uniform in [0, 1) -> []. Rows with p = 0 are never drawn.
+    """
+    c = jnp.cumsum(p)
+    return jnp.minimum(jnp.searchsorted(c, u * c[-1], side="right"), p.shape[0] - 1)
+
+
+def _kmeans_init(u, z, w, active, num_components, kmeans_iters):
+    """Hard initial responsibilities [N, K] from weighted k-means++ and Lloyd iterations.
+
+    u: [K] uniforms in [0, 1), one per seeded center.
+    """
+    first = _sample_row(w, u[0])
+    centers0 = jnp.zeros((num_components, z.shape[1]), z.dtype).at[0].set(z[first])
+    d2_0 = jnp.sum((z - z[first]) ** 2, 1)
+
+    def seed(carry, inp):
+        centers, d2 = carry
+        j, uj = inp
+        p = w * d2
+        # All valid rows already chosen as centers: fall back on the weights alone.
+        c = z[_sample_row(jnp.where(jnp.sum(p) > 0, p, w), uj)]
+        return (centers.at[j].set(c), jnp.minimum(d2, jnp.sum((z - c) ** 2, 1))), None
+
+    (centers, _), _ = lax.scan(seed, (centers0, d2_0), (jnp.arange(1, num_components), u[1:]))
+
+    def assign(centers):
+        d2 = jnp.where(active[None], _sq_dists(z, centers), jnp.inf)
+        return jax.nn.one_hot(jnp.argmin(d2, 1), num_components, dtype=z.dtype)
+
+    def lloyd(centers, _):
+        a = assign(centers) * w[:, None]
+        count = jnp.sum(a, 0)
+        new = a.T @ z / jnp.maximum(count, _tiny(z))[:, None]
+        return jnp.where((count > 0)[:, None], new, centers), None
+
+    centers, _ = lax.scan(lloyd, centers, None, length=kmeans_iters)
+    return assign(centers)
+
+
+def _m_step(u, z, w, r, active, num_active, ridge, global_cov):
+    """Weighted M-step with re-seeding of dead components; standardized units.
+
+    u: [K] uniforms in [0, 1) that pick the rows a dead component is re-seeded at.
+    """
+    N, D = z.shape
+    W = jnp.maximum(jnp.sum(w), _tiny(z))
+    wr = w[:, None] * r
+    Nk = jnp.sum(wr, 0)
+    Nk_safe = jnp.maximum(Nk, _tiny(z))
+    means = wr.T @ z / Nk_safe[:, None]
+    diff = z[None] - means[:, None]
+    covs = jnp.einsum("nk,knd,kne->kde", wr, diff, diff) / Nk_safe[:, None, None]
+    covs = 0.5 * (covs + jnp.swapaxes(covs, 1, 2)) + ridge * jnp.eye(D, dtype=z.dtype)
+
+    dead = active & (Nk < _DEAD_FRACTION * W / num_active)
+    idx = jax.vmap(_sample_row, in_axes=(None, 0))(w, u)
+    means = jnp.where(dead[:, None], z[idx], means)
+    covs = jnp.where(dead[:, None, None], global_cov, covs)
+    pi = jnp.where(dead, 1.0 / num_active, Nk / W)
+    pi = jnp.where(active, pi, 0.0)
+    pi = pi / jnp.sum(pi)
+    # Switched-off components keep finite placeholders so every output is finite.
+    means = jnp.where(active[:, None], means, 0.0)
+    covs = jnp.where(active[:, None, None], covs, global_cov)
+    return pi, means, covs
+
+
+def _e_step(z, w, pi, means, covs):
+    """Responsibilities [N, K] and weighted mean log-likelihood (standardized units)."""
+    logp = component_log_probs(z, means, covs) + _safe_log(pi)[None]
+    ll = logsumexp(logp, axis=1)
+    r = jnp.exp(logp - ll[:, None])
+    W = jnp.maximum(jnp.sum(w), _tiny(z))
+    return r, jnp.sum(w * ll) / W
+
+
+def fit_gmm(
+    data: jax.Array,
+    key: jax.Array,
+    num_components: int,
+    num_iters: int,
+    ridge: float,
+    weights: jax.Array | None = None,
+    *,
+    min_samples_per_component: float = 0.0,
+    kmeans_iters: int = 10,
+) -> tuple[GMM, jax.Array]:
+    """EM for a full-covariance Gaussian mixture, ``num_iters`` iterations in one ``lax.scan``.
+
+    data: [N, D]; key: PRNG key; weights: [N] non-negative frequency weights (None = all 1,
+    0 = masked out; at least one must be positive). ridge is relative to each dimension's
+    spread (see the module docstring). min_samples_per_component > 0 caps the number of
+    active components at sum(weights) / min_samples_per_component.
+
+    Returns (gmm, loglik): gmm in the data's units (weights: [K], means: [K, D],
+    covs: [K, D, D]); loglik: [num_iters], the weighted mean log-likelihood after each
+    iteration (loglik[-1] is that of the returned mixture).
+    """
+    data = jnp.asarray(data)
+    if data.ndim != 2 or data.shape[0] < 1 or data.shape[1] < 1:
+        raise ValueError(f"data must have shape [N, D] with N, D >= 1, got shape {data.shape}")
+    _check_positive("num_components", num_components, integer=True)
+    _check_positive("num_iters", num_iters, integer=True)
+    _check_positive("ridge", ridge)
+    _check_positive("min_samples_per_component", min_samples_per_component, allow_zero=True)
+    _check_positive("kmeans_iters", kmeans_iters, integer=True, allow_zero=True)
+    N, D = data.shape
+    dtype = jnp.result_type(data.dtype, jnp.float64)
+    data = data.astype(dtype)
+    if weights is None:
+        w = jnp.ones((N,), dtype)
+    else:
+        w = jnp.asarray(weights)
+        if w.shape != (N,):
+            raise ValueError(f"weights must have shape ({N},) to match data {data.shape}, got {w.shape}")
+        w = w.astype(dtype)
+    valid = w > 0
+    w = jnp.where(valid, w, 0.0)
+    x = jnp.where(valid[:, None], data, 0.0)
+    W = jnp.sum(w)
+
+    K = num_components
+    msc = jnp.asarray(min_samples_per_component, dtype)
+    capped = jnp.clip(jnp.floor(W / jnp.where(msc > 0, msc, 1.0)), 1, K)
+    num_active = jnp.where(msc > 0, capped, K).astype(dtype)
+    active = jnp.arange(K) < num_active
+
+    center, scale = weighted_standardizer(x, w)
+    z = jnp.where(valid[:, None], (x - center) / scale, 0.0)
+    _, global_cov = weighted_mean_cov(z, w)
+    global_cov = global_cov + ridge * jnp.eye(D, dtype=dtype)
+
+    # All the randomness in one draw (each random-number call costs compile time).
+    u = jax.random.uniform(key, (num_iters + 1, K), dtype)
+    r0 = _kmeans_init(u[0], z, w, active, K, kmeans_iters)
+
+    def step(carry, uk):
+        r = carry[0]
+        pi, means, covs = _m_step(uk, z, w, r, active, num_active, ridge, global_cov)
+        r, ll = _e_step(z, w, pi, means, covs)
+        return (r, pi, means, covs), ll
+
+    init = (r0, jnp.zeros((K,), dtype), jnp.zeros((K, D), dtype), jnp.zeros((K, D, D), dtype))
+    (_, pi, means, covs), ll = lax.scan(step, init, u[1:])
+    gmm = GMM(
+        weights=pi,
+        means=center + means * scale,
+        covs=covs * scale[:, None] * scale[None, :],
+    )
+    # Density in the data's units: divide by the Jacobian of the standardization.
+    return gmm, ll - jnp.sum(jnp.log(scale))
