@@ -1,0 +1,165 @@
+"""Frozen, validated configuration of the rig and the task.
+
+Every physical parameter of the simulated rig lives in `RigConfig`; the
+experiment's task (horizon, rate, conditions, target, history) in
+`TaskConfig`. Both refuse impossible values with a `ValueError` that names
+the field and the value, so a typo on the command line fails before anything
+is compiled or written.
+
+Units: water in grams (density 1 g/cm^3, so grams == cm^3), lengths of the
+cup in cm, the wrist in SI (rad, rad/s, N m), time in seconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+
+def _check(cond: bool, name: str, value, why: str) -> None:
+    if not cond:
+        raise ValueError(f"{name}={value!r}: {why}")
+
+
+def _is_multiple(a: float, b: float) -> bool:
+    """True when a / b is (numerically) a positive integer."""
+    r = a / b
+    return r >= 1 - 1e-9 and abs(r - round(r)) < 1e-6
+
+
+@dataclasses.dataclass(frozen=True)
+class RigConfig:
+    """The simulated pouring rig (DESIGN.md section 2)."""
+
+    # Cup and water (cm, g, s).
+    cup_radius_cm: float = 4.0
+    cup_height_cm: float = 12.0
+    discharge_coeff: float = 0.6  # C_d of the weir over the lip
+    gravity_cm_s2: float = 981.0
+    head_threshold_cm: float = 0.0  # surface tension: head below this does not flow
+    drop_height_cm: float = 25.0  # lip to bowl; the stream's fall time is sqrt(2 d / g)
+    # Wrist (SI). The hinge is at the cup's mid-height on its axis.
+    cup_mass_kg: float = 0.2
+    armature: float = 0.25  # reflected motor and gripper inertia, kg m^2: a 50 ms lag at kv = 5
+    actuator_kv: float = 5.0  # velocity-actuator gain, N m s / rad
+    torque_limit: float = 2.0  # N m
+    max_velocity: float = 1.0  # commands are clipped to +-max_velocity, rad/s
+    joint_min: float = 0.0
+    joint_max: float = math.pi
+    physics_dt: float = 0.01  # s
+    # Scale.
+    scale_rate_hz: float = 20.0  # internal sampling of the bowl's mass
+    scale_window_min_s: float = 0.5  # moving-average window, drawn per rollout
+    scale_window_max_s: float = 1.0
+    scale_quantum_g: float = 0.1
+    scale_noise_g: float = 0.2
+
+    def __post_init__(self):
+        for name in (
+            "cup_radius_cm", "cup_height_cm", "discharge_coeff", "gravity_cm_s2",
+            "cup_mass_kg", "armature", "actuator_kv", "torque_limit", "max_velocity",
+            "physics_dt", "scale_rate_hz", "scale_window_min_s", "scale_window_max_s",
+            "scale_quantum_g",
+        ):
+            v = getattr(self, name)
+            _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, v,
+                   "must be a finite positive number")
+        for name in ("head_threshold_cm", "drop_height_cm", "scale_noise_g"):
+            v = getattr(self, name)
+            _check(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, v,
+                   "must be a finite non-negative number")
+        _check(self.discharge_coeff <= 1.0, "discharge_coeff", self.discharge_coeff,
+               "a discharge coefficient above 1 is unphysical")
+        _check(0.0 <= self.joint_min < self.joint_max <= math.pi + 1e-9, "joint_max",
+               (self.joint_min, self.joint_max), "joint limits must satisfy 0 <= min < max <= pi")
+        _check(self.scale_window_min_s <= self.scale_window_max_s, "scale_window_min_s",
+               self.scale_window_min_s, f"must not exceed scale_window_max_s={self.scale_window_max_s}")
+        _check(self.physics_dt <= 0.05, "physics_dt", self.physics_dt,
+               "physics steps above 50 ms are too coarse for the wrist and the outflow")
+        period = 1.0 / self.scale_rate_hz
+        _check(_is_multiple(period, self.physics_dt), "scale_rate_hz", self.scale_rate_hz,
+               f"the scale's sample period must be a whole number of physics steps "
+               f"(physics_dt={self.physics_dt})")
+        _check(self.scale_window_min_s >= period - 1e-12, "scale_window_min_s",
+               self.scale_window_min_s,
+               f"the delay window is shorter than one internal scale sample ({period} s)")
+
+    # Derived sizes (Python ints: they shape arrays).
+    @property
+    def capacity_g(self) -> float:
+        return math.pi * self.cup_radius_cm**2 * self.cup_height_cm
+
+    @property
+    def substeps_per_sample(self) -> int:
+        return int(round(1.0 / (self.scale_rate_hz * self.physics_dt)))
+
+    @property
+    def fall_steps(self) -> int:
+        """Length of the stream's delay line in physics steps (at least one)."""
+        t_fall = math.sqrt(2.0 * self.drop_height_cm / self.gravity_cm_s2)
+        return max(1, int(round(t_fall / self.physics_dt)))
+
+    @property
+    def window_min_samples(self) -> int:
+        return max(1, int(round(self.scale_window_min_s * self.scale_rate_hz)))
+
+    @property
+    def window_max_samples(self) -> int:
+        return max(1, int(round(self.scale_window_max_s * self.scale_rate_hz)))
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    """The paper's experiment: T steps at `rate_hz`, `num_conditions` fills, a target."""
+
+    horizon: int = 50  # T
+    rate_hz: float = 2.0
+    num_conditions: int = 10
+    fill_min_g: float = 200.0
+    fill_max_g: float = 400.0
+    target_g: float = 100.0
+    history: int = 4  # n: current state + n - 1 previous
+
+    def __post_init__(self):
+        for name in ("horizon", "num_conditions", "history"):
+            v = getattr(self, name)
+            _check(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1,
+                   name, v, "must be an integer >= 1")
+        for name in ("rate_hz", "fill_min_g", "fill_max_g", "target_g"):
+            v = getattr(self, name)
+            _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, v,
+                   "must be a finite positive number")
+        _check(self.fill_min_g <= self.fill_max_g, "fill_min_g", self.fill_min_g,
+               f"must not exceed fill_max_g={self.fill_max_g}")
+        _check(self.target_g < self.fill_min_g, "target_g", self.target_g,
+               f"the target must be less than the smallest fill (fill_min_g={self.fill_min_g})")
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def fills(self) -> np.ndarray:
+        """The conditions' initial fills in grams: [num_conditions]."""
+        return np.linspace(self.fill_min_g, self.fill_max_g, self.num_conditions)
+
+    @property
+    def state_dim(self) -> int:
+        """dx of the augmented state: 4 entries per remembered rig state."""
+        return 4 * self.history
+
+
+def check_compatible(rig: RigConfig, task: TaskConfig) -> None:
+    """Cross-checks between the rig and the task; raises ValueError."""
+    _check(task.fill_max_g <= rig.capacity_g, "fill_max_g", task.fill_max_g,
+           f"above the cup's capacity pi R^2 H = {rig.capacity_g:.1f} g "
+           f"(cup_radius_cm={rig.cup_radius_cm}, cup_height_cm={rig.cup_height_cm})")
+    _check(_is_multiple(task.dt, 1.0 / rig.scale_rate_hz), "rate_hz", task.rate_hz,
+           f"the control period must be a whole number of scale samples "
+           f"(scale_rate_hz={rig.scale_rate_hz})")
+
+
+def samples_per_control(rig: RigConfig, task: TaskConfig) -> int:
+    return int(round(task.dt * rig.scale_rate_hz))

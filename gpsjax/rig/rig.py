@@ -1,0 +1,187 @@
+"""The pouring rig: state pytree, reset / step / observe, and T-step rollouts.
+
+The rig is what GPS sees of the world: a 4-D observation at 2 Hz, a wrist
+velocity command, and a rollout's ground truth reported apart. It is a small
+protocol -- `reset(rig, fill, key) -> state`, `step(rig, state, u) -> state`,
+`observe(rig, state) -> s`, `ground_truth(state) -> grams poured` -- and
+`rollout` is written against it only, so another simulator can stand in.
+
+The observation (the paper's state), s: [4]
+    s[0] wrist angle (rad; 0 upright, pi inverted), from the joint encoder;
+    s[1] grams remaining to the target: target - scale reading;
+    s[2] its change since the last control step: reading_{t-1} - reading_t;
+    s[3] grams in the cup as the robot knows it: fill - scale reading,
+         as delayed as the scale.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax import lax
+from mujoco import mjx
+
+from gpsjax.config import RigConfig, TaskConfig, check_compatible, samples_per_control
+from gpsjax.rig import scale, water, wrist
+
+OBS_DIM = 4
+
+
+@struct.dataclass
+class Rig:
+    """The MJX model with the configs it was built from (static)."""
+
+    model: Any
+    rig_cfg: RigConfig = struct.field(pytree_node=False)
+    task_cfg: TaskConfig = struct.field(pytree_node=False)
+
+
+@struct.dataclass
+class RigState:
+    data: Any  # mjx.Data of the wrist
+    cup_g: jax.Array  # water in the cup
+    fall: jax.Array  # [fall_steps] grams in flight, the next to land first
+    bowl_g: jax.Array  # water that has landed
+    fir: jax.Array  # [window_max_samples] internal scale samples, newest first
+    window: jax.Array  # int: this rollout's FIR window, in internal samples
+    reading: jax.Array  # the latest 2 Hz scale reading (g)
+    prev_reading: jax.Array
+    fill: jax.Array  # the known initial fill (g)
+    key: jax.Array
+    t: jax.Array  # control steps taken
+
+
+def make_rig(rig_cfg: RigConfig = RigConfig(), task_cfg: TaskConfig = TaskConfig()) -> Rig:
+    check_compatible(rig_cfg, task_cfg)
+    return Rig(model=wrist.mjx_model(rig_cfg), rig_cfg=rig_cfg, task_cfg=task_cfg)
+
+
+def reset(rig: Rig, fill, key) -> RigState:
+    """An upright cup holding `fill` grams, an empty bowl and a settled, tared scale."""
+    cfg = rig.rig_cfg
+    k_window, k_read, key = jax.random.split(key, 3)
+    fill = jnp.asarray(fill, dtype=jnp.float64)
+    data = mjx.make_data(rig.model)
+    data = data.replace(qpos=jnp.full_like(data.qpos, cfg.joint_min))
+    zero = jnp.zeros((), jnp.float64)
+    reading = scale.read(zero, k_read, cfg.scale_noise_g, cfg.scale_quantum_g)
+    return RigState(
+        data=data,
+        cup_g=fill,
+        fall=jnp.zeros((cfg.fall_steps,), jnp.float64),
+        bowl_g=zero,
+        fir=jnp.zeros((cfg.window_max_samples,), jnp.float64),
+        window=scale.draw_window(k_window, cfg.window_min_samples, cfg.window_max_samples),
+        reading=reading,
+        prev_reading=reading,
+        fill=fill,
+        key=key,
+        t=jnp.zeros((), jnp.int32),
+    )
+
+
+def _physics_step(rig: Rig, state: RigState, u) -> RigState:
+    cfg = rig.rig_cfg
+    data = wrist.step(rig.model, state.data, u, state.cup_g, cfg)
+    poured = water.outflow(
+        data.qpos[0], state.cup_g, cfg.physics_dt, cfg.cup_radius_cm, cfg.cup_height_cm,
+        cfg.discharge_coeff, cfg.gravity_cm_s2, cfg.head_threshold_cm,
+    )
+    fall, landed = scale.fall_push(state.fall, poured)
+    return state.replace(data=data, cup_g=state.cup_g - poured, fall=fall, bowl_g=state.bowl_g + landed)
+
+
+def _scale_sample(rig: Rig, state: RigState, u) -> RigState:
+    """The physics steps of one internal scale period, then the scale samples the bowl."""
+    state = lax.fori_loop(0, rig.rig_cfg.substeps_per_sample, lambda _, s: _physics_step(rig, s, u), state)
+    return state.replace(fir=scale.fir_push(state.fir, state.bowl_g))
+
+
+def step(rig: Rig, state: RigState, u) -> RigState:
+    """One control step (1 / rate_hz s) with wrist velocity command u: [1] or scalar (rad/s)."""
+    cfg = rig.rig_cfg
+    u = jnp.clip(jnp.reshape(u, ()), -cfg.max_velocity, cfg.max_velocity)
+    n = samples_per_control(cfg, rig.task_cfg)
+    state = lax.fori_loop(0, n, lambda _, s: _scale_sample(rig, s, u), state)
+    k_read, key = jax.random.split(state.key)
+    reading = scale.read(scale.fir_output(state.fir, state.window), k_read,
+                         cfg.scale_noise_g, cfg.scale_quantum_g)
+    return state.replace(reading=reading, prev_reading=state.reading, key=key, t=state.t + 1)
+
+
+def observe(rig: Rig, state: RigState) -> jax.Array:
+    """The paper's 4-D state s: [4] (see the module docstring)."""
+    target = rig.task_cfg.target_g
+    return jnp.stack([
+        state.data.qpos[0],
+        target - state.reading,
+        state.prev_reading - state.reading,
+        state.fill - state.reading,
+    ])
+
+
+def ground_truth(state: RigState) -> jax.Array:
+    """Grams poured once the stream has landed: bowl + in flight (= fill - cup)."""
+    return state.bowl_g + jnp.sum(state.fall)
+
+
+class Rollout(NamedTuple):
+    """One rollout. S: [T+1, 4] observations; U: [T, 1] commands (after clipping);
+    poured: [T+1] true grams poured (bowl + in flight) at each control step;
+    angle: [T+1]; cup_g: [T+1]; error: true grams poured at T minus the target."""
+
+    S: jax.Array
+    U: jax.Array
+    poured: jax.Array
+    angle: jax.Array
+    cup_g: jax.Array
+    error: jax.Array
+
+
+# policy(carry, s: [4], t, key) -> (carry, u: [1])
+Policy = Callable[[Any, jax.Array, jax.Array, jax.Array], tuple[Any, jax.Array]]
+
+
+def rollout(rig: Rig, policy: Policy, carry0, fill, key) -> Rollout:
+    """Run `policy` for T control steps from an upright cup holding `fill` grams.
+
+    A single rollout; vmap over (carry0, fill, key) for conditions, and again
+    for seeds or samples.
+    """
+    T = rig.task_cfg.horizon
+    k_reset, k_policy = jax.random.split(key)
+    state0 = reset(rig, fill, k_reset)
+    lim = rig.rig_cfg.max_velocity
+
+    def body(c, inp):
+        state, carry = c
+        t, k = inp
+        s = observe(rig, state)
+        carry, u = policy(carry, s, t, k)
+        u = jnp.clip(jnp.reshape(u, (1,)), -lim, lim)
+        new = step(rig, state, u)
+        return (new, carry), (s, u, ground_truth(state), state.data.qpos[0], state.cup_g)
+
+    (final, _), (S, U, poured, angle, cup) = lax.scan(
+        body, (state0, carry0), (jnp.arange(T), jax.random.split(k_policy, T)))
+    app = lambda xs, x: jnp.concatenate([xs, x[None]])
+    return Rollout(
+        S=app(S, observe(rig, final)),
+        U=U,
+        poured=app(poured, ground_truth(final)),
+        angle=app(angle, final.data.qpos[0]),
+        cup_g=app(cup, final.cup_g),
+        error=ground_truth(final) - rig.task_cfg.target_g,
+    )
+
+
+def rollout_conditions(rig: Rig, policy: Policy, carry0, fills, key) -> Rollout:
+    """All conditions at once: fills: [N]; carry0 with a leading [N] axis; one key.
+
+    Extra leading axes (seeds, samples): vmap this again.
+    """
+    keys = jax.random.split(key, fills.shape[0])
+    return jax.vmap(lambda c, f, k: rollout(rig, policy, c, f, k))(carry0, fills, keys)

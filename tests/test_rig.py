@@ -1,0 +1,243 @@
+"""The rig end to end: mass balance, flow onset and stop, scale, wrist, MJX vs MuJoCo."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.rig import scale, water, wrist
+from gpsjax.rig.rig import make_rig, observe, reset, rollout, step
+
+RIG = make_rig()
+T = RIG.task_cfg.horizon
+
+
+def open_loop(carry, s, t, key):
+    """The commands are the carry: [T, 1]."""
+    return carry, carry[t]
+
+
+def tracking(ref, s, t, key):
+    """Servo the wrist to the reference angles ref: [T] (a proportional loop on the encoder)."""
+    return ref, jnp.reshape(1.5 * (ref[t] - s[0]), (1,))
+
+
+_roll = jax.jit(lambda U, fill, key: rollout(RIG, open_loop, U, fill, key))
+_roll_batch = jax.jit(jax.vmap(lambda U, fill, key: rollout(RIG, open_loop, U, fill, key)))
+_track = jax.jit(lambda ref, fill, key: rollout(RIG, tracking, ref, fill, key))
+
+
+def roll(U, fill, key=0):
+    U = jnp.asarray(U, jnp.float64).reshape(T, 1)
+    return _roll(U, fill, jax.random.PRNGKey(key))
+
+
+def track(ref, fill, key=0):
+    return _track(jnp.asarray(ref, jnp.float64), fill, jax.random.PRNGKey(key))
+
+
+def test_mass_conserved_under_random_controls():
+    rng = np.random.default_rng(1)
+    U = rng.uniform(-1, 1, size=(8, T, 1)) + 0.4  # biased so that water does flow
+    fills = jnp.asarray(rng.uniform(200, 400, size=8))
+    r = _roll_batch(jnp.asarray(U), fills, jax.random.split(jax.random.PRNGKey(2), 8))
+    total = np.asarray(r.cup_g + r.poured)  # poured = bowl + in flight
+    np.testing.assert_allclose(total, np.asarray(fills)[:, None] * np.ones_like(total), atol=1e-3)
+    assert np.asarray(r.poured[:, -1]).max() > 10.0  # the test poured something
+    assert np.all(np.asarray(r.cup_g) >= 0)
+
+
+@pytest.mark.parametrize("fill", [220.0, 380.0])
+def test_no_flow_while_held_below_onset(fill):
+    onset = float(water.onset_angle(fill, RIG.rig_cfg.cup_radius_cm, RIG.rig_cfg.cup_height_cm))
+    r = track(np.full(T, onset - 0.05), fill)
+    assert onset - 0.06 < float(r.angle[-1])  # the wrist got there and stays, despite the load
+    assert float(r.angle.max()) < onset
+    assert float(r.poured[-1]) == 0.0
+
+
+def test_rotating_back_stops_the_flow():
+    fill = 300.0
+    onset = float(water.onset_angle(fill, RIG.rig_cfg.cup_radius_cm, RIG.rig_cfg.cup_height_cm))
+    ref = np.where(np.arange(T) < 8, onset + 0.1, onset - 0.3)
+    r = track(ref, fill)
+    poured = np.asarray(r.poured)
+    assert poured[8] > 1.0  # it poured past the onset
+    # back below the onset by step ~10; the excess drains within a few seconds, then nothing
+    assert np.all(np.asarray(r.angle[14:]) < onset)
+    assert poured[20] > poured[8]
+    np.testing.assert_array_equal(poured[20:], poured[20])
+
+
+def test_scale_fir_step_response_delayed_by_window():
+    for W in [10, 15, 20]:
+        buf = jnp.zeros(20)
+        outs = []
+        for i in range(30):
+            buf = scale.fir_push(buf, jnp.where(i >= 5, 100.0, 0.0))
+            outs.append(float(scale.fir_output(buf, W)))
+        outs = np.asarray(outs)
+        full = np.argmax(outs >= 100.0 - 1e-9)
+        assert full - 5 == W - 1  # in full at the W-th sample after the step
+        assert np.all(np.diff(outs) >= -1e-12) and outs[5] == pytest.approx(100.0 / W)
+
+
+def test_scale_reading_quantized_and_noisy():
+    cfg = RIG.rig_cfg
+    keys = jax.random.split(jax.random.PRNGKey(0), 20000)
+    r = np.asarray(jax.vmap(lambda k: scale.read(jnp.float64(42.337), k, cfg.scale_noise_g,
+                                                 cfg.scale_quantum_g))(keys))
+    np.testing.assert_allclose(r / cfg.scale_quantum_g, np.round(r / cfg.scale_quantum_g), atol=1e-9)
+    # quantization adds q^2 / 12 of variance to the configured noise
+    expect = math.sqrt(cfg.scale_noise_g**2 + cfg.scale_quantum_g**2 / 12)
+    assert r.std() == pytest.approx(expect, rel=0.03)
+    assert r.mean() == pytest.approx(42.337, abs=0.01)
+
+
+def test_rig_reading_lags_the_bowl_by_the_window():
+    """In a whole rollout the (noise-free) reading follows the bowl's mass through the
+    drawn window: it equals the moving average of the bowl sampled at scale_rate_hz."""
+    cfg = dataclasses.replace(RIG.rig_cfg, scale_noise_g=0.0, scale_quantum_g=1e-9)
+    rig = make_rig(cfg, RIG.task_cfg)
+    state = reset(rig, 300.0, jax.random.PRNGKey(3))
+    W = int(state.window)
+    assert cfg.window_min_samples <= W <= cfg.window_max_samples
+    step_j = jax.jit(lambda s, u: step(rig, s, u))
+    bowl_samples, readings = [], []
+    for t in range(8):
+        state = step_j(state, jnp.array([0.9 if t < 3 else 0.0]))
+        readings.append(float(state.reading))
+        bowl_samples.extend(np.asarray(state.fir[:10])[::-1])  # this step's 10 samples
+    bowl_samples = np.concatenate([np.zeros(40), np.asarray(bowl_samples)])
+    for t, rd in enumerate(readings):
+        end = 40 + 10 * (t + 1)
+        assert rd == pytest.approx(bowl_samples[end - W:end].mean(), abs=1e-6)
+    assert readings[-1] > 1.0
+
+
+def test_wrist_tracks_velocity_and_stops_at_joint_limit():
+    cfg = RIG.rig_cfg
+    model = RIG.model
+    d = mjx.make_data(model)
+
+    def run(d, u, water_g, n):
+        return jax.lax.scan(lambda d, _: (wrist.step(model, d, u, water_g, cfg), (d.qvel[0], d.actuator_force[0])),
+                            d, None, length=n)
+
+    run = jax.jit(run, static_argnums=3)
+    d1, (qv, _) = run(d, 0.4, 0.0, 100)  # 1 s, empty cup
+    assert float(qv[-1]) == pytest.approx(0.4, abs=1e-3)
+    # loaded by 300 g of water: tracked within the load torque / kv
+    d1 = d1.replace(qvel=jnp.zeros_like(d1.qvel))
+    d2, (qv, f) = run(d1, 0.0, 300.0, 50)
+    load = float(wrist.water_torque(d2.qpos[0], 300.0, cfg))
+    assert float(qv[-1]) == pytest.approx(load / cfg.actuator_kv, rel=0.05)
+    assert float(jnp.max(jnp.abs(f))) <= cfg.torque_limit + 1e-9
+    # full speed into the upper joint limit: it stops there
+    d3, (qv, _) = run(d2, 1.0, 0.0, 500)
+    assert float(d3.qpos[0]) == pytest.approx(cfg.joint_max, abs=0.02)
+    assert abs(float(qv[-1])) < 0.02
+
+
+def test_torque_limit_binds():
+    cfg = dataclasses.replace(RIG.rig_cfg, torque_limit=0.05)
+    model = wrist.mjx_model(cfg)
+    d = mjx.make_data(model).replace(qpos=jnp.array([1.2]))
+
+    def body(d, _):
+        return wrist.step(model, d, 1.0, 400.0, cfg), (d.qvel[0], d.actuator_force[0])
+
+    _, (qv, f) = jax.jit(lambda d: jax.lax.scan(body, d, None, length=200))(d)
+    assert float(jnp.max(jnp.abs(f))) == pytest.approx(0.05, abs=1e-9)
+    assert float(qv[-1]) < 0.5  # 400 g at 1.2 rad needs more than 0.05 N m: it cannot reach 1 rad/s
+
+
+def test_mjx_step_matches_mujoco():
+    cfg = RIG.rig_cfg
+    m = wrist.mj_model(cfg)
+    d = mujoco.MjData(m)
+    model = RIG.model
+    dx = mjx.make_data(model)
+    rng = np.random.default_rng(4)
+    us = rng.uniform(-1, 1, 300)
+    water_g = 250.0
+    step_j = jax.jit(lambda d, u: wrist.step(model, d, u, water_g, cfg))
+    for u in us:
+        d.ctrl[0] = u
+        d.qfrc_applied[0] = float(wrist.water_torque(d.qpos[0], water_g, cfg))
+        mujoco.mj_step(m, d)
+        dx = step_j(dx, u)
+    assert float(dx.qpos[0]) == pytest.approx(d.qpos[0], abs=1e-5)
+    assert float(dx.qvel[0]) == pytest.approx(d.qvel[0], abs=1e-5)
+
+
+def test_jit_equals_eager():
+    rig = make_rig(RIG.rig_cfg, dataclasses.replace(RIG.task_cfg, horizon=1))
+    key = jax.random.PRNGKey(5)
+    U = jnp.array([[0.9]])
+    f = lambda: rollout(rig, open_loop, U, 390.0, key)
+    jitted = jax.jit(f)()
+    with jax.disable_jit():
+        eager = f()
+    for a, b in zip(jax.tree.leaves(jitted), jax.tree.leaves(eager)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9)
+
+
+def test_vmap_over_conditions_equals_loop():
+    fills = jnp.asarray(RIG.task_cfg.fills)
+    rng = np.random.default_rng(6)
+    U = jnp.asarray(rng.uniform(-0.5, 1.0, (10, T, 1)))
+    keys = jax.random.split(jax.random.PRNGKey(7), 10)
+    batched = _roll_batch(U, fills, keys)
+    for i in [0, 4, 9]:
+        single = _roll(U[i], fills[i], keys[i])
+        for a, b in zip(jax.tree.leaves(batched), jax.tree.leaves(single)):
+            np.testing.assert_allclose(np.asarray(a)[i], np.asarray(b), atol=1e-9)
+
+
+def test_observation_layout():
+    r = track(np.full(T, 1.3), 300.0, key=8)
+    S = np.asarray(r.S)
+    np.testing.assert_allclose(S[:, 0], np.asarray(r.angle))
+    reading = RIG.task_cfg.target_g - S[:, 1]
+    np.testing.assert_allclose(S[1:, 2], reading[:-1] - reading[1:], atol=1e-9)
+    np.testing.assert_allclose(S[:, 3], 300.0 - reading, atol=1e-9)
+    # the settled reading reports the truth within noise + quantum
+    assert reading[-1] == pytest.approx(float(r.poured[-1]), abs=1.5)
+    assert float(r.error) == pytest.approx(float(r.poured[-1]) - RIG.task_cfg.target_g)
+
+
+BAD_RIG = [
+    ("cup_radius_cm", -4.0), ("cup_height_cm", 0.0), ("discharge_coeff", 1.5),
+    ("torque_limit", -1.0), ("max_velocity", 0.0), ("scale_noise_g", -0.1),
+    ("physics_dt", 0.03),  # 1/20 s is not a whole number of 0.03 s steps
+    ("scale_window_min_s", 0.01),  # shorter than one internal sample
+    ("joint_max", 4.0), ("drop_height_cm", float("nan")),
+]
+BAD_TASK = [("horizon", 0), ("history", 0), ("num_conditions", -3), ("target_g", 250.0),
+            ("fill_min_g", 500.0), ("rate_hz", -2.0)]
+
+
+@pytest.mark.parametrize("field,value", BAD_RIG)
+def test_invalid_rig_config_raises(field, value):
+    with pytest.raises(ValueError, match=field):
+        RigConfig(**{field: value})
+
+
+@pytest.mark.parametrize("field,value", BAD_TASK)
+def test_invalid_task_config_raises(field, value):
+    with pytest.raises(ValueError, match=field):
+        TaskConfig(**{field: value})
+
+
+def test_fill_above_capacity_raises():
+    with pytest.raises(ValueError, match="fill_max_g"):
+        make_rig(RigConfig(cup_radius_cm=2.0), TaskConfig())
+    with pytest.raises(ValueError, match="rate_hz"):
+        make_rig(RigConfig(), TaskConfig(rate_hz=3.0))
