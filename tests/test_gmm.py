@@ -72,7 +72,7 @@ def test_loglik_never_decreases_and_is_the_returned_mixtures():
 
 def test_recovers_known_three_component_mixture(mixture_data):
     data, covs = mixture_data
-    gmm, _ = fit(data, jax.random.key(3), num_components=3, num_iters=60, ridge=1e-6)
+    gmm, _ = fit(data, jax.random.key(3), num_components=3, num_iters=60, ridge=1e-6)  # same compile as below
     z_true = TRUE_MEANS / SCALES
     z_fit = np.asarray(gmm.means) / SCALES
     rows, cols = linear_sum_assignment(((z_true[:, None] - z_fit[None]) ** 2).sum(-1))
@@ -86,7 +86,6 @@ def test_final_loglik_within_one_percent_of_sklearn(mixture_data):
     from sklearn.mixture import GaussianMixture
 
     data, _ = mixture_data
-    data = data[:1500]
     sk = GaussianMixture(3, covariance_type="full", random_state=0, max_iter=500, tol=1e-10).fit(data)
     sk_ll = sk.score(data)
     _, ll = fit(data, jax.random.key(4), num_components=3, num_iters=60, ridge=1e-6)

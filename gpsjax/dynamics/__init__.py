@@ -1,1 +1,47 @@
-"""gpsjax.dynamics"""
+"""gpsjax.dynamics: learned time-varying linear-Gaussian dynamics (paper §3.3)."""
+
+from gpsjax.dynamics.gmm import (
+    GMM,
+    component_log_probs,
+    fit_gmm,
+    gaussian_log_prob,
+    weighted_mean_cov,
+    weighted_standardizer,
+)
+from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
+from gpsjax.dynamics.niw import (
+    DynamicsConfig,
+    NIWPrior,
+    condition_on_xu,
+    fit_dynamics,
+    fit_dynamics_all,
+    fit_dynamics_from_gmm,
+    fit_gmm_on_points,
+    fit_prior_gmm,
+    niw_posterior,
+    prior_log_weights,
+    timestep_prior,
+    transition_points,
+)
+
+__all__ = [
+    "GMM",
+    "DynamicsConfig",
+    "LinearGaussianDynamics",
+    "NIWPrior",
+    "component_log_probs",
+    "condition_on_xu",
+    "fit_dynamics",
+    "fit_dynamics_all",
+    "fit_dynamics_from_gmm",
+    "fit_gmm",
+    "fit_gmm_on_points",
+    "fit_prior_gmm",
+    "gaussian_log_prob",
+    "niw_posterior",
+    "prior_log_weights",
+    "timestep_prior",
+    "transition_points",
+    "weighted_mean_cov",
+    "weighted_standardizer",
+]

@@ -1,0 +1,318 @@
+"""Learned time-varying linear-Gaussian dynamics: per-timestep NIW posteriors with a GMM prior.
+
+The paper's §3.3 (after Levine et al.): at each timestep t a Gaussian over the
+transition points ``z = [x_t, u_t, x_{t+1}]`` of the condition's M rollouts, with
+a normal-inverse-Wishart prior ``(mu0, Phi, m, n0)`` taken from a Gaussian
+mixture fitted over all of the condition's points (all t, all rollouts), then
+conditioned on ``[x, u]`` to give ``x_{t+1} ~ N(F_t [x_t; u_t] + f_t, Sigma_t)``.
+
+Choices:
+
+- **Posterior** (the paper's formulas, with its typo ``Mm/(n+m)`` read as
+  ``Mm/(M+m)``), with W = sum of the rollout weights at t:
+  ``mu_t = (m mu0 + W mu_hat) / (m + W)`` and
+  ``S_t = (Phi + W Sigma_hat + W m / (W + m) (mu_hat - mu0)(mu_hat - mu0)^T) / (W + n0)``,
+  with ``Sigma_hat`` the maximum-likelihood (divide by W) covariance. Then the
+  ridge ``sigma_ridge * s_d**2`` is added on the diagonal, s_d the weighted
+  standard deviation of dimension d over the condition's points: a ridge of
+  ``sigma_ridge`` in standardized units, meaningful for grams and radians alike.
+- **Prior per timestep**, ``prior_weighting="paper"`` (default): component i is
+  weighted by the joint likelihood of that timestep's samples,
+  ``log w_i = sum_j log N(z_j | mu_i, Sigma_i)`` (no mixing weight, as in the
+  paper's formula), normalized by log-sum-exp over the active components;
+  ``mu0 = sum_i w_i mu_i`` and ``Phi = n0 sum_i w_i Sigma_i`` (the paper's
+  ``Phi = n0 Sigma_bar``; it reads ``Phi = sum_i w_i Sigma_i`` with n0 = 1).
+  ``prior_weighting="responsibility"`` is the cbfinn/gps variant: w_i is the
+  mean over the timestep's samples of the posterior responsibility (mixing
+  weights included) and Phi also carries the spread of the component means,
+  ``n0 sum_i w_i (Sigma_i + (mu_i - mu0)(mu_i - mu0)^T)``.
+- **m = n0 = 1** by default, as the paper.
+- **Initial state**: ``x0_mean`` the weighted mean of the rollouts' x_0,
+  ``x0_cov`` their maximum-likelihood covariance plus the same relative ridge;
+  with one rollout it is the ridge alone.
+- **Rollout weights** (``mask``) are 0/1 or non-negative frequency weights; a
+  masked rollout has no influence, whatever it holds. At least one must be
+  positive (with none the fit returns the prior's conditional, finite, but
+  from a mixture fitted to nothing).
+- **Keys**: ``fit_dynamics`` splits its key into one for subsampling and one
+  for EM; ``fit_dynamics_all`` gives condition i the i-th of
+  ``jax.random.split(key, N)`` (or, with ``shared_prior``, the whole key to the
+  one mixture).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+
+from flax import struct
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import cho_factor, cho_solve
+from jax.scipy.special import logsumexp
+
+from gpsjax.dynamics.gmm import (
+    GMM,
+    _safe_log,
+    component_log_probs,
+    fit_gmm,
+    weighted_mean_cov,
+    weighted_standardizer,
+)
+from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
+
+PRIOR_WEIGHTINGS = ("paper", "responsibility")
+
+
+@dataclasses.dataclass(frozen=True)
+class DynamicsConfig:
+    """Hyperparameters of the dynamics fit (static: hashable, one compile per value).
+
+    num_components: mixture components K. em_iters: EM iterations (fixed, compiled in).
+    gmm_ridge, sigma_ridge: covariance ridges of the mixture and of the NIW posterior,
+    both relative to each dimension's variance. m, n0: prior strengths (paper: 1, 1).
+    shared_prior: one mixture over all conditions' points instead of one per condition.
+    prior_weighting: "paper" or "responsibility" (see the module docstring).
+    min_samples_per_component: use only floor(points / this) components (at least 1), so
+    a handful of rollouts gets one global Gaussian prior; 0 = always all K.
+    max_gmm_points: fit the mixture on a random subset of at most this many valid points
+    (None = all). kmeans_iters: Lloyd iterations of the EM initialization.
+    """
+
+    num_components: int = 8
+    em_iters: int = 50
+    gmm_ridge: float = 1e-6
+    sigma_ridge: float = 1e-6
+    m: float = 1.0
+    n0: float = 1.0
+    shared_prior: bool = False
+    prior_weighting: str = "paper"
+    min_samples_per_component: float = 40.0
+    max_gmm_points: int | None = None
+    kmeans_iters: int = 10
+
+    def __post_init__(self):
+        def fail(name, value, why):
+            raise ValueError(f"DynamicsConfig.{name} {why}, got {value!r}")
+
+        def integer(name, low):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
+                fail(name, v, f"must be an integer >= {low}")
+
+        def real(name, positive):
+            v = getattr(self, name)
+            ok = not isinstance(v, bool) and isinstance(v, numbers.Real) and math.isfinite(v)
+            if not ok or not (v > 0 if positive else v >= 0):
+                fail(name, v, f"must be a finite real {'> 0' if positive else '>= 0'}")
+
+        integer("num_components", 1)
+        integer("em_iters", 1)
+        integer("kmeans_iters", 0)
+        for name in ("gmm_ridge", "sigma_ridge", "m", "n0"):
+            real(name, positive=True)
+        real("min_samples_per_component", positive=False)
+        if not isinstance(self.shared_prior, bool):
+            fail("shared_prior", self.shared_prior, "must be a bool")
+        if self.prior_weighting not in PRIOR_WEIGHTINGS:
+            fail("prior_weighting", self.prior_weighting, f"must be one of {PRIOR_WEIGHTINGS}")
+        if self.max_gmm_points is not None:
+            integer("max_gmm_points", 1)
+
+
+@struct.dataclass
+class NIWPrior:
+    """Normal-inverse-Wishart prior of one timestep: mu0: [D]; Phi: [D, D]; m: []; n0: []."""
+
+    mu0: jax.Array
+    Phi: jax.Array
+    m: jax.Array
+    n0: jax.Array
+
+
+def transition_points(X: jax.Array, U: jax.Array) -> jax.Array:
+    """Z[j, t] = [x_t, u_t, x_{t+1}] of rollout j. X: [M, T+1, dx], U: [M, T, du] -> [M, T, 2dx+du]."""
+    return jnp.concatenate([X[:, :-1], U, X[:, 1:]], axis=-1)
+
+
+def prior_log_weights(gmm: GMM, Zt: jax.Array, w: jax.Array, config: DynamicsConfig) -> jax.Array:
+    """Normalized log weight of each component for one timestep's samples.
+
+    Zt: [M, D] samples at t; w: [M] rollout weights -> [K] (-inf for switched-off components).
+    """
+    logN = component_log_probs(Zt, gmm.means, gmm.covs)  # [M, K]
+    log_pi = _safe_log(gmm.weights)
+    if config.prior_weighting == "paper":
+        lw = w @ logN
+    else:
+        logp = logN + log_pi[None]
+        log_r = logp - logsumexp(logp, axis=1, keepdims=True)
+        lw = logsumexp(log_r + _safe_log(w)[:, None], axis=0)
+        # No samples: fall back on the mixing weights rather than 0/0.
+        lw = jnp.where(jnp.sum(w) > 0, lw, log_pi)
+    lw = jnp.where(gmm.weights > 0, lw, -jnp.inf)
+    return lw - logsumexp(lw)
+
+
+def timestep_prior(gmm: GMM, Zt: jax.Array, w: jax.Array, config: DynamicsConfig) -> NIWPrior:
+    """(mu0, Phi, m, n0) for one timestep from the mixture. Zt: [M, D]; w: [M]."""
+    wk = jnp.exp(prior_log_weights(gmm, Zt, w, config))
+    mu0 = wk @ gmm.means
+    Sigma = jnp.einsum("k,kde->de", wk, gmm.covs)
+    if config.prior_weighting == "responsibility":
+        d = gmm.means - mu0
+        Sigma = Sigma + jnp.einsum("k,kd,ke->de", wk, d, d)
+    dtype = mu0.dtype
+    n0 = jnp.asarray(config.n0, dtype)
+    return NIWPrior(mu0=mu0, Phi=n0 * 0.5 * (Sigma + Sigma.T), m=jnp.asarray(config.m, dtype), n0=n0)
+
+
+def niw_posterior(Zt: jax.Array, w: jax.Array, prior: NIWPrior, ridge: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Posterior mean and covariance of one timestep's Gaussian.
+
+    Zt: [M, D] (masked rows finite), w: [M], ridge: [D] added to the diagonal -> mu: [D], Sigma: [D, D].
+    """
+    W = jnp.sum(w)
+    mu_hat, Sigma_hat = weighted_mean_cov(Zt, w)
+    d = mu_hat - prior.mu0
+    mu = (prior.m * prior.mu0 + W * mu_hat) / (prior.m + W)
+    Sigma = (prior.Phi + W * Sigma_hat + (W * prior.m / (W + prior.m)) * jnp.outer(d, d)) / (W + prior.n0)
+    Sigma = 0.5 * (Sigma + Sigma.T) + jnp.diag(ridge)
+    return mu, Sigma
+
+
+def condition_on_xu(mu: jax.Array, Sigma: jax.Array, dxu: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Condition N(mu, Sigma) over [xu, x'] on its first dxu entries.
+
+    mu: [D], Sigma: [D, D] -> F: [D-dxu, dxu], f: [D-dxu], S: [D-dxu, D-dxu] with
+    x' | xu ~ N(F xu + f, S).
+    """
+    Sxx = Sigma[:dxu, :dxu]
+    Syx = Sigma[dxu:, :dxu]
+    F = cho_solve(cho_factor(Sxx, lower=True), Syx.T).T
+    f = mu[dxu:] - F @ mu[:dxu]
+    S = Sigma[dxu:, dxu:] - F @ Syx.T
+    return F, f, 0.5 * (S + S.T)
+
+
+def _check_condition(X, U, mask, *, batch: bool):
+    lead = "[N, M, " if batch else "[M, "
+    nd = 4 if batch else 3
+    X, U, mask = jnp.asarray(X), jnp.asarray(U), jnp.asarray(mask)
+    if X.ndim != nd:
+        raise ValueError(f"X must have shape {lead}T+1, dx], got shape {X.shape}")
+    if U.ndim != nd:
+        raise ValueError(f"U must have shape {lead}T, du], got shape {U.shape}")
+    if X.shape[:-3] != U.shape[:-3] or X.shape[-3] != U.shape[-3]:
+        raise ValueError(f"X {X.shape} and U {U.shape} disagree on the leading {lead[:-2]}] axes")
+    if X.shape[-2] != U.shape[-2] + 1 or U.shape[-2] < 1:
+        raise ValueError(f"X must have T+1 = {U.shape[-2] + 1} >= 2 steps to U's T = {U.shape[-2]}, got X {X.shape}")
+    if X.shape[-1] < 1 or U.shape[-1] < 1:
+        raise ValueError(f"dx and du must be >= 1, got X {X.shape}, U {U.shape}")
+    if mask.shape != X.shape[:-2]:
+        raise ValueError(f"mask must have shape {X.shape[:-2]} (one entry per rollout), got {mask.shape}")
+    dtype = jnp.result_type(X.dtype, U.dtype, jnp.float64)
+    w = mask.astype(dtype)
+    w = jnp.where(w > 0, w, 0.0)
+    valid = (w > 0)[..., None, None]
+    return jnp.where(valid, X.astype(dtype), 0.0), jnp.where(valid, U.astype(dtype), 0.0), w
+
+
+def _gmm_points(Z: jax.Array, w: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """All transition points as rows. Z: [..., M, T, D], w: [..., M] -> [P, D], [P]."""
+    T, D = Z.shape[-2:]
+    return Z.reshape(-1, D), jnp.broadcast_to(w[..., None], Z.shape[:-1]).reshape(-1)
+
+
+def fit_gmm_on_points(points: jax.Array, pw: jax.Array, key: jax.Array, config: DynamicsConfig):
+    """The prior mixture over transition points [P, D] with weights [P] -> (GMM, loglik: [em_iters])."""
+    k_sub, k_em = jax.random.split(key)
+    cap = config.max_gmm_points
+    if cap is not None and cap < points.shape[0]:
+        # Uniform subset of the valid rows (valid ones first); they keep their weights.
+        logits = jnp.where(pw > 0, 0.0, -jnp.inf) + jax.random.gumbel(k_sub, pw.shape, points.dtype)
+        _, idx = jax.lax.top_k(logits, cap)
+        points, pw = points[idx], pw[idx]
+    return fit_gmm(
+        points,
+        k_em,
+        config.num_components,
+        config.em_iters,
+        config.gmm_ridge,
+        pw,
+        min_samples_per_component=config.min_samples_per_component,
+        kmeans_iters=config.kmeans_iters,
+    )
+
+
+def fit_prior_gmm(X: jax.Array, U: jax.Array, mask: jax.Array, key: jax.Array, config: DynamicsConfig):
+    """The mixture ``fit_dynamics`` uses for one condition. X: [M, T+1, dx], U: [M, T, du], mask: [M].
+
+    Returns (GMM, loglik: [em_iters]).
+    """
+    X, U, w = _check_condition(X, U, mask, batch=False)
+    return fit_gmm_on_points(*_gmm_points(transition_points(X, U), w), key, config)
+
+
+def fit_dynamics_from_gmm(
+    X: jax.Array, U: jax.Array, mask: jax.Array, gmm: GMM, config: DynamicsConfig
+) -> LinearGaussianDynamics:
+    """Per-timestep NIW fits of one condition given the prior mixture.
+
+    X: [M, T+1, dx], U: [M, T, du], mask: [M] -> LinearGaussianDynamics (F: [T, dx, dx+du], ...).
+    """
+    X, U, w = _check_condition(X, U, mask, batch=False)
+    dx, du = X.shape[-1], U.shape[-1]
+    Z = transition_points(X, U)  # [M, T, D]
+    points, pw = _gmm_points(Z, w)
+    if gmm.means.shape[-1] != Z.shape[-1]:
+        raise ValueError(f"gmm has dimension {gmm.means.shape[-1]}, transition points have {Z.shape[-1]}")
+    _, scale = weighted_standardizer(points, pw)
+    ridge = config.sigma_ridge * scale**2
+
+    def one_step(Zt):
+        prior = timestep_prior(gmm, Zt, w, config)
+        mu, Sigma = niw_posterior(Zt, w, prior, ridge)
+        return condition_on_xu(mu, Sigma, dx + du)
+
+    F, f, Sigma = jax.vmap(one_step, in_axes=1)(Z)
+    x0_mean, x0_cov = weighted_mean_cov(X[:, 0], w)
+    x0_cov = x0_cov + jnp.diag(ridge[:dx])
+    return LinearGaussianDynamics(F=F, f=f, Sigma=Sigma, x0_mean=x0_mean, x0_cov=x0_cov)
+
+
+def fit_dynamics(
+    X: jax.Array, U: jax.Array, mask: jax.Array, key: jax.Array, config: DynamicsConfig
+) -> LinearGaussianDynamics:
+    """Fit one condition's time-varying linear-Gaussian dynamics from its valid rollouts.
+
+    X: [M, T+1, dx]; U: [M, T, du]; mask: [M] (bool or non-negative weights, >= 1 valid);
+    key: PRNG key -> LinearGaussianDynamics with F: [T, dx, dx+du], f: [T, dx],
+    Sigma: [T, dx, dx], x0_mean: [dx], x0_cov: [dx, dx].
+    """
+    gmm, _ = fit_prior_gmm(X, U, mask, key, config)
+    return fit_dynamics_from_gmm(X, U, mask, gmm, config)
+
+
+def fit_dynamics_all(
+    X: jax.Array, U: jax.Array, mask: jax.Array, key: jax.Array, config: DynamicsConfig
+) -> LinearGaussianDynamics:
+    """Fit every condition at once; every field gets a leading [N] axis.
+
+    X: [N, M, T+1, dx]; U: [N, M, T, du]; mask: [N, M]. With config.shared_prior one
+    mixture over all conditions' points serves every condition's NIW fits; otherwise
+    condition i fits its own mixture with key jax.random.split(key, N)[i].
+    """
+    X, U, w = _check_condition(X, U, mask, batch=True)
+    if config.shared_prior:
+        gmm, _ = fit_gmm_on_points(*_gmm_points(transition_points_all(X, U), w), key, config)
+        fit = lambda X, U, w: fit_dynamics_from_gmm(X, U, w, gmm, config)
+        return jax.vmap(fit)(X, U, w)
+    keys = jax.random.split(key, X.shape[0])
+    return jax.vmap(lambda X, U, w, k: fit_dynamics(X, U, w, k, config))(X, U, w, keys)
+
+
+def transition_points_all(X: jax.Array, U: jax.Array) -> jax.Array:
+    """transition_points over a leading condition axis. X: [N, M, T+1, dx] -> [N, M, T, D]."""
+    return jax.vmap(transition_points)(X, U)
