@@ -1,1 +1,27 @@
-"""gpsjax.policy"""
+"""gpsjax.policy: the paper's gated ReLU policy and its regression onto the iLQG controllers."""
+
+from gpsjax.policy.fit import (
+    PolicyFitConfig,
+    draw_samples,
+    fit_policy,
+    init_opt_state,
+    make_optimizer,
+    regress_policy,
+    training_set,
+)
+from gpsjax.policy.network import GatedReLU, PolicyParams, init_policy, policy_apply, policy_linearize
+
+__all__ = [
+    "GatedReLU",
+    "PolicyFitConfig",
+    "PolicyParams",
+    "draw_samples",
+    "fit_policy",
+    "init_opt_state",
+    "init_policy",
+    "make_optimizer",
+    "policy_apply",
+    "policy_linearize",
+    "regress_policy",
+    "training_set",
+]

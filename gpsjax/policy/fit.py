@@ -1,0 +1,264 @@
+"""Fitting the policy to the iLQG trajectories (§3.5 of the paper).
+
+The training set of one fit is, for every condition n and timestep t, the
+trajectory point (x_hat_t, u_hat_t) plus S samples drawn from a small Gaussian
+around x_hat_t and labelled with the controller's gains:
+
+    x ~ N(x_hat_t, diag(scale^2)),   u = u_hat_t + K_t (x - x_hat_t),
+
+with ``scale = sample_scale * x_std`` (x_std: the policy's fixed input
+normalization, so the spread is relative to the data's in every entry, radians
+and grams alike). The squared error is minimized with optax for a fixed
+``num_steps`` inside ``lax.scan``, warm-started from the given parameters and
+optimizer state.
+
+Loss. With e = (pi(x) - u) / u_std (the error in normalized output units):
+``mean_p e^T e`` by default; with ``use_precision`` each point's error is
+weighted by its controller's precision (Q_uu in iLQG, the inverse of the
+controller covariance, as GPS codes weight their policy regression):
+``mean_p e^T W_p e`` with ``W = D P D / c``, D = diag(u_std), and
+``c = mean_{n,t} tr(D P D) / du``. The scalar c leaves the minimizer unchanged
+and keeps the loss on the scale of the unweighted one, so one learning rate
+serves both.
+
+Only ``params.net`` is optimized; the normalization in ``PolicyParams`` is never
+seen by optax (``init_opt_state`` and the update both act on ``params.net``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from gpsjax.policy.network import PolicyParams, policy_apply
+
+_OPTIMIZERS = ("adam", "sgd")
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyFitConfig:
+    """Settings of one policy fit (static under jit).
+
+    num_steps: optimizer steps per fit (inside lax.scan). GPS calls the fit 10
+      times per iteration, warm-started, so a fit is short.
+    learning_rate: optax step size.
+    samples_per_point: S, samples drawn around each x_hat_t (0: trajectory points only).
+    sample_scale: std of those samples relative to the policy's x_std.
+    use_precision: weight each error by its controller's precision (``precision``
+      argument of :func:`fit_policy`, required then).
+    optimizer: "adam" (default) or "sgd".
+    batch_size: points per step, drawn without replacement each step; None: full batch.
+      Full batch is the default: at the paper's sizes (10 x 50 x 21 points, dx = 16)
+      a full-batch step costs well under a millisecond on a CPU.
+    """
+
+    num_steps: int = 200
+    learning_rate: float = 1e-2
+    samples_per_point: int = 20
+    sample_scale: float = 0.1
+    use_precision: bool = False
+    optimizer: str = "adam"
+    batch_size: int | None = None
+
+    def __post_init__(self):
+        def is_int(v):
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        if not is_int(self.num_steps) or self.num_steps < 1:
+            raise ValueError(f"num_steps must be an int >= 1, got {self.num_steps!r}")
+        if not isinstance(self.learning_rate, (int, float)) or isinstance(self.learning_rate, bool) or not (
+            math.isfinite(self.learning_rate) and self.learning_rate > 0
+        ):
+            raise ValueError(f"learning_rate must be a finite number > 0, got {self.learning_rate!r}")
+        if not is_int(self.samples_per_point) or self.samples_per_point < 0:
+            raise ValueError(f"samples_per_point must be an int >= 0, got {self.samples_per_point!r}")
+        if not isinstance(self.sample_scale, (int, float)) or isinstance(self.sample_scale, bool) or not (
+            math.isfinite(self.sample_scale) and self.sample_scale >= 0
+        ):
+            raise ValueError(f"sample_scale must be a finite number >= 0, got {self.sample_scale!r}")
+        if not isinstance(self.use_precision, bool):
+            raise ValueError(f"use_precision must be a bool, got {self.use_precision!r}")
+        if self.optimizer not in _OPTIMIZERS:
+            raise ValueError(f"optimizer must be one of {_OPTIMIZERS}, got {self.optimizer!r}")
+        if self.batch_size is not None and (not is_int(self.batch_size) or self.batch_size < 1):
+            raise ValueError(f"batch_size must be None or an int >= 1, got {self.batch_size!r}")
+
+
+def make_optimizer(config: PolicyFitConfig) -> optax.GradientTransformation:
+    if config.optimizer == "adam":
+        return optax.adam(config.learning_rate)
+    return optax.sgd(config.learning_rate)
+
+
+def init_opt_state(params: PolicyParams, config: PolicyFitConfig) -> optax.OptState:
+    """Optimizer state for ``params.net`` (the normalization is not optimized)."""
+    return make_optimizer(config).init(params.net)
+
+
+def _draw_point(key, x_hat, u_hat, K, S, scale):
+    """x_hat: [dx], u_hat: [du], K: [du, dx], scale: [dx] -> x: [S, dx], u: [S, du]."""
+    x = x_hat + scale * jax.random.normal(key, (S, x_hat.shape[-1]), x_hat.dtype)
+    u = u_hat + (x - x_hat) @ K.T
+    return x, u
+
+
+def _check_trajectories(X_hat, U_hat, K, dx=None):
+    if X_hat.ndim != 3:
+        raise ValueError(f"X_hat must be [N, T, dx], got shape {X_hat.shape}")
+    N, T, dx_ = X_hat.shape
+    if dx is not None and dx_ != dx:
+        raise ValueError(f"X_hat has dx = {dx_}, the policy has dx = {dx}")
+    if U_hat.ndim != 3 or U_hat.shape[:2] != (N, T):
+        raise ValueError(f"U_hat must be [N, T, du] = [{N}, {T}, du], got shape {U_hat.shape}")
+    du = U_hat.shape[-1]
+    if K.shape != (N, T, du, dx_):
+        raise ValueError(f"K must be [N, T, du, dx] = {(N, T, du, dx_)}, got shape {K.shape}")
+    return N, T, dx_, du
+
+
+def draw_samples(
+    key: jax.Array, X_hat: jax.Array, U_hat: jax.Array, K: jax.Array, S: int, scale: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """S samples around each trajectory point, labelled by the gains.
+
+    X_hat: [N, T, dx]; U_hat: [N, T, du]; K: [N, T, du, dx]; scale: [dx] (std per entry).
+    Returns x: [N, T, S, dx] ~ N(x_hat_t, diag(scale^2)) and
+    u: [N, T, S, du] = u_hat_t + K_t (x - x_hat_t).
+    """
+    N, T, dx, _ = _check_trajectories(X_hat, U_hat, K)
+    if not isinstance(S, int) or isinstance(S, bool) or S < 0:
+        raise ValueError(f"S must be an int >= 0, got {S!r}")
+    scale = jnp.asarray(scale, X_hat.dtype)
+    if scale.shape != (dx,):
+        raise ValueError(f"scale must be [dx] = [{dx}], got shape {scale.shape}")
+    keys = jax.random.split(key, (N, T))
+    draw = lambda k, xh, uh, Kt: _draw_point(k, xh, uh, Kt, S, scale)
+    return jax.vmap(jax.vmap(draw))(keys, X_hat, U_hat, K)
+
+
+def training_set(
+    params: PolicyParams,
+    X_hat: jax.Array,
+    U_hat: jax.Array,
+    K: jax.Array,
+    key: jax.Array,
+    config: PolicyFitConfig,
+    precision: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array, jax.Array | None]:
+    """The regression data of one fit: trajectory points plus labelled samples.
+
+    Returns x: [P, dx], u: [P, du] with P = N T (S + 1), ordered as [N, T, S + 1]
+    with the trajectory point first at each (n, t); and W: [P, du, du] (the
+    normalized precision weights, see the module docstring) or None when
+    ``config.use_precision`` is off.
+    """
+    N, T, dx, du = _check_trajectories(X_hat, U_hat, K, params.dx)
+    if du != params.du:
+        raise ValueError(f"U_hat has du = {du}, the policy has du = {params.du}")
+    if config.use_precision:
+        if precision is None:
+            raise ValueError("config.use_precision is on but precision is None")
+        if precision.shape != (N, T, du, du):
+            raise ValueError(f"precision must be [N, T, du, du] = {(N, T, du, du)}, got shape {precision.shape}")
+    S = config.samples_per_point
+    xs, us = draw_samples(key, X_hat, U_hat, K, S, config.sample_scale * params.x_std)
+    x = jnp.concatenate([X_hat[:, :, None], xs], axis=2).reshape(-1, dx)
+    u = jnp.concatenate([U_hat[:, :, None], us], axis=2).reshape(-1, du)
+    if not config.use_precision:
+        return x, u, None
+    M = params.u_std[:, None] * precision * params.u_std[None, :]
+    c = jnp.mean(jnp.trace(M, axis1=-2, axis2=-1)) / du
+    W = jnp.broadcast_to((M / c)[:, :, None], (N, T, S + 1, du, du)).reshape(-1, du, du)
+    return x, u, W
+
+
+def _loss(net, params: PolicyParams, x, u, W):
+    e = (policy_apply(params.replace(net=net), x) - u) / params.u_std
+    if W is None:
+        return jnp.mean(jnp.sum(e * e, axis=-1))
+    return jnp.mean(jnp.einsum("pi,pij,pj->p", e, W, e))
+
+
+def regress_policy(
+    params: PolicyParams,
+    opt_state: optax.OptState,
+    x: jax.Array,
+    u: jax.Array,
+    key: jax.Array,
+    config: PolicyFitConfig,
+    W: jax.Array | None = None,
+) -> tuple[PolicyParams, optax.OptState, dict]:
+    """``config.num_steps`` optimizer steps of least squares pi(x) ~ u.
+
+    x: [P, dx]; u: [P, du]; W: [P, du, du] weights on the normalized error or None.
+    key: draws the minibatches (unused with full batch).
+    Returns the new params and optimizer state, and metrics:
+    loss: [num_steps] (the loss of the (mini)batch before each step),
+    initial_loss, final_loss (full batch, before the first and after the last step),
+    mse: mean squared error in raw control units after the fit (unweighted, all points).
+    """
+    if x.ndim != 2 or x.shape[-1] != params.dx:
+        raise ValueError(f"x must be [P, dx] with dx = {params.dx}, got shape {x.shape}")
+    P = x.shape[0]
+    if u.shape != (P, params.du):
+        raise ValueError(f"u must be [P, du] = {(P, params.du)}, got shape {u.shape}")
+    if W is not None and W.shape != (P, params.du, params.du):
+        raise ValueError(f"W must be [P, du, du] = {(P, params.du, params.du)}, got shape {W.shape}")
+    B = config.batch_size
+    if B is not None and B > P:
+        raise ValueError(f"config.batch_size = {B} exceeds the {P} training points")
+    opt = make_optimizer(config)
+    grad_fn = jax.value_and_grad(_loss)
+
+    def step(carry, k):
+        net, state = carry
+        if B is None:
+            xb, ub, Wb = x, u, W
+        else:
+            idx = jax.random.choice(k, P, (B,), replace=False)
+            xb, ub, Wb = x[idx], u[idx], None if W is None else W[idx]
+        loss, g = grad_fn(net, params, xb, ub, Wb)
+        updates, state = opt.update(g, state, net)
+        return (optax.apply_updates(net, updates), state), loss
+
+    initial_loss = _loss(params.net, params, x, u, W)
+    keys = jax.random.split(key, config.num_steps)
+    (net, opt_state), losses = jax.lax.scan(step, (params.net, opt_state), keys)
+    params = params.replace(net=net)
+    metrics = {
+        "loss": losses,
+        "initial_loss": initial_loss,
+        "final_loss": _loss(net, params, x, u, W),
+        "mse": jnp.mean((policy_apply(params, x) - u) ** 2),
+    }
+    return params, opt_state, metrics
+
+
+def fit_policy(
+    params: PolicyParams,
+    opt_state: optax.OptState,
+    X_hat: jax.Array,
+    U_hat: jax.Array,
+    K: jax.Array,
+    key: jax.Array,
+    config: PolicyFitConfig,
+    precision: jax.Array | None = None,
+) -> tuple[PolicyParams, optax.OptState, dict]:
+    """Fit the policy to the local controllers u = u_hat_t + K_t (x - x_hat_t).
+
+    X_hat: [N, T, dx]; U_hat: [N, T, du]; K: [N, T, du, dx];
+    precision: [N, T, du, du] (Q_uu), used only with ``config.use_precision``.
+    Pure; jit with ``static_argnames="config"``; vmap over (params, opt_state, key)
+    for seeds. Metrics as in :func:`regress_policy`.
+    """
+    N, T, _, _ = _check_trajectories(X_hat, U_hat, K, params.dx)
+    P = N * T * (config.samples_per_point + 1)
+    if config.batch_size is not None and config.batch_size > P:
+        raise ValueError(f"config.batch_size = {config.batch_size} exceeds the {P} training points")
+    k_samples, k_batches = jax.random.split(key)
+    x, u, W = training_set(params, X_hat, U_hat, K, k_samples, config, precision)
+    return regress_policy(params, opt_state, x, u, k_batches, config, W)

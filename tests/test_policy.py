@@ -1,0 +1,423 @@
+"""The gated ReLU policy and its regression (gpsjax.policy), against NumPy references."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gpsjax.policy import (
+    PolicyFitConfig,
+    draw_samples,
+    fit_policy,
+    init_opt_state,
+    init_policy,
+    policy_apply,
+    policy_linearize,
+    regress_policy,
+    training_set,
+)
+
+# A state box like the rig's augmented state: radians, grams, grams per step, grams.
+_LO = np.array([0.0, 0.0, -5.0, 200.0] * 4)
+_HI = np.array([np.pi, 300.0, 5.0, 400.0] * 4)
+
+# Compiled once per shape and reused across tests: compiling, not running, is what costs here.
+fit_jit = jax.jit(fit_policy, static_argnames="config")
+regress_jit = jax.jit(regress_policy, static_argnames="config")
+draw_jit = jax.jit(draw_samples, static_argnums=4)
+init_jit = jax.jit(init_policy, static_argnames=("std_floor", "hidden_bias", "kernel_scale", "bias_init"))
+SMALL = PolicyFitConfig(num_steps=10, samples_per_point=3)
+MINI_PREC = dataclasses.replace(SMALL, use_precision=True, batch_size=7)
+LINEAR = PolicyFitConfig(num_steps=2000, learning_rate=1e-2, samples_per_point=50, sample_scale=0.2)
+
+
+def np_policy(params, x):
+    """Independent float64 reference of the paper's network on raw x: [..., dx]."""
+    p = jax.tree_util.tree_map(np.asarray, params.net)["params"]
+    z = (x - np.asarray(params.x_mean)) / np.asarray(params.x_std)
+    a = z @ p["hidden"]["kernel"] + (p["hidden"]["bias"] if "bias" in p["hidden"] else 0.0)
+    y = (np.maximum(a, 0.0) * z) @ p["out"]["kernel"] + p["out"]["bias"]
+    return np.asarray(params.u_mean) + np.asarray(params.u_std) * y
+
+
+def perturbed(params, rng, scale=0.5):
+    """Params with every weight moved by N(0, scale^2), so kinks and gates are all engaged."""
+    net = jax.tree_util.tree_map(lambda a: a + scale * rng.normal(size=a.shape), params.net)
+    return params.replace(net=net)
+
+
+def linear_task(rng, N, T, dx=16, du=1):
+    """Trajectory points in the state box and one global linear controller u = a + B x."""
+    X_hat = rng.uniform(_LO[:dx], _HI[:dx], (N, T, dx))
+    B = rng.normal(size=(du, dx)) / (_HI[:dx] - _LO[:dx])
+    a = rng.normal(size=du)
+    U_hat = a + X_hat @ B.T
+    K = np.broadcast_to(B, (N, T, du, dx)).copy()
+    return X_hat, U_hat, K, a, B
+
+
+def rel_err(pred, true):
+    """RMS error relative to the labels' spread (not their magnitude)."""
+    return float(np.sqrt(np.mean((np.asarray(pred) - true) ** 2) / np.var(true)))
+
+
+# ---------------------------------------------------------------- the network
+
+
+def test_architecture_is_the_papers_for_dx16():
+    rng = np.random.default_rng(0)
+    X, U = rng.uniform(_LO, _HI, (50, 16)), rng.normal(size=(50, 1))
+    params = init_jit(jax.random.key(0), X, U)
+    shapes = jax.tree_util.tree_map(lambda a: a.shape, params.net)
+    assert shapes == {
+        "params": {
+            "hidden": {"kernel": (16, 16), "bias": (16,)},
+            "out": {"kernel": (16, 1), "bias": (1,)},
+        }
+    }
+    assert all(a.dtype == jnp.float64 for a in jax.tree_util.tree_leaves(params))
+    assert (params.dx, params.du) == (16, 1)
+    # hidden units all on at init (bias 1, small weights) on the normalized data
+    p = params.net["params"]["hidden"]
+    z = (X - np.asarray(params.x_mean)) / np.asarray(params.x_std)
+    assert np.all(z @ np.asarray(p["kernel"]) + np.asarray(p["bias"]) > 0)
+
+
+def test_normalization_from_data_with_floor():
+    rng = np.random.default_rng(1)
+    X = rng.uniform(_LO[:5], _HI[:5], (2, 3, 5))
+    X[..., 2] = 3.0  # an entry that never varies
+    U = 0.3 * rng.normal(size=(2, 3, 1))
+    params = init_jit(jax.random.key(1), X, U, std_floor=1e-2)
+    Xf, Uf = X.reshape(-1, 5), U.reshape(-1, 1)
+    np.testing.assert_allclose(params.x_mean, Xf.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(params.x_std, np.maximum(Xf.std(0), 1e-2), rtol=1e-12)
+    np.testing.assert_allclose(params.u_mean, Uf.mean(0), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(params.u_std, Uf.std(0), rtol=1e-12)
+    assert float(params.x_std[2]) == 1e-2
+    assert np.all(np.isfinite(np.asarray(policy_apply(params, Xf))))
+
+
+@pytest.mark.parametrize("hidden_bias", [True, False])
+def test_policy_apply_matches_numpy_reference(hidden_bias):
+    rng = np.random.default_rng(2)
+    dx, du = 6, 2
+    X, U = rng.uniform(_LO[:dx], _HI[:dx], (40, dx)), rng.normal(size=(40, du))
+    params = perturbed(init_jit(jax.random.key(2), X, U, hidden_bias=hidden_bias), rng)
+    x = rng.uniform(_LO[:dx], _HI[:dx], (30, dx))
+    ref = np_policy(params, x)
+    np.testing.assert_allclose(jax.vmap(policy_apply, (None, 0))(params, x), ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(policy_apply(params, x), ref, rtol=1e-12, atol=1e-12)  # batch axis
+    np.testing.assert_allclose(jax.jit(policy_apply)(params, x[0]), ref[0], rtol=1e-12, atol=1e-12)
+    # some hidden units are off somewhere, so the reference exercised the ReLU
+    p = params.net["params"]["hidden"]
+    z = (x - np.asarray(params.x_mean)) / np.asarray(params.x_std)
+    a = z @ np.asarray(p["kernel"]) + (np.asarray(p["bias"]) if hidden_bias else 0.0)
+    assert 0.1 < np.mean(a > 0) < 0.9
+    if not hidden_bias:
+        # as printed in the paper: y - b2 is positively homogeneous of degree 2 in z
+        assert "bias" not in params.net["params"]["hidden"]
+        x2 = np.asarray(params.x_mean) + 2.0 * (x - np.asarray(params.x_mean))
+        y = (np.asarray(policy_apply(params, x)) - np.asarray(params.u_mean)) / np.asarray(params.u_std)
+        y2 = (np.asarray(policy_apply(params, x2)) - np.asarray(params.u_mean)) / np.asarray(params.u_std)
+        b2 = np.asarray(params.net["params"]["out"]["bias"])
+        np.testing.assert_allclose(y2 - b2, 4.0 * (y - b2), rtol=1e-10, atol=1e-10)
+
+
+def test_policy_linearize_matches_analytic_jacobian():
+    rng = np.random.default_rng(3)
+    dx, du = 5, 2
+    X, U = rng.uniform(_LO[:dx], _HI[:dx], (40, dx)), rng.normal(size=(40, du))
+    params = perturbed(init_jit(jax.random.key(3), X, U), rng)
+    x = rng.uniform(_LO[:dx], _HI[:dx], (7, dx))
+    u, J = jax.jit(jax.vmap(policy_linearize, (None, 0)))(params, x)
+    p = jax.tree_util.tree_map(np.asarray, params.net)["params"]
+    W1, b1, W2 = p["hidden"]["kernel"], p["hidden"]["bias"], p["out"]["kernel"]
+    xs, us = np.asarray(params.x_std), np.asarray(params.u_std)
+    for i in range(len(x)):
+        z = (x[i] - np.asarray(params.x_mean)) / xs
+        a = z @ W1 + b1
+        # d(h * z)/dz = diag(h) + diag(z) diag(relu'(a)) W1^T
+        dg = np.diag(np.maximum(a, 0)) + np.diag(z * (a > 0)) @ W1.T
+        J_ref = us[:, None] * (W2.T @ dg) / xs[None, :]
+        np.testing.assert_allclose(J[i], J_ref, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(u, np_policy(params, x), rtol=1e-12, atol=1e-12)
+
+
+# ---------------------------------------------------------------- the samples
+
+
+def test_draw_samples_mean_covariance_and_exact_labels():
+    rng = np.random.default_rng(4)
+    N, T, dx, du, S = 2, 3, 3, 2, 20000
+    X_hat = rng.uniform(_LO[:dx], _HI[:dx], (N, T, dx))
+    U_hat = rng.normal(size=(N, T, du))
+    K = rng.normal(size=(N, T, du, dx))
+    scale = np.array([0.01, 1.0, 30.0])  # radians, grams: very different units
+    x, u = draw_jit(jax.random.key(4), X_hat, U_hat, K, S, scale)
+    assert x.shape == (N, T, S, dx) and u.shape == (N, T, S, du)
+    x, u = np.asarray(x), np.asarray(u)
+    # labels: exactly the local controller (up to float64 rounding)
+    ref = U_hat[:, :, None] + np.einsum("ntij,ntsj->ntsi", K, x - X_hat[:, :, None])
+    np.testing.assert_allclose(u, ref, rtol=1e-12, atol=1e-12)
+    # standardized residuals ~ N(0, I) at every (n, t). 5 sigma tolerances: the sample
+    # mean has std 1/sqrt(S); a sample covariance entry has std sqrt(2/S) (diagonal) or
+    # sqrt(1/S) (off-diagonal) for Gaussian data.
+    eps = (x - X_hat[:, :, None]) / scale
+    mean = eps.mean(axis=2)
+    assert np.all(np.abs(mean) < 5 / np.sqrt(S))
+    C = np.einsum("ntsi,ntsj->ntij", eps - mean[:, :, None], eps - mean[:, :, None]) / (S - 1)
+    assert np.all(np.abs(C - np.eye(dx)) < 5 * np.sqrt(2 / S))
+    # different (n, t) draw independent noise
+    cross = np.einsum("si,sj->ij", eps[0, 0], eps[1, 2]) / S
+    assert np.all(np.abs(cross) < 5 / np.sqrt(S))
+
+
+def test_training_set_holds_trajectory_points_and_scaled_samples():
+    rng = np.random.default_rng(5)
+    N, T, dx, du, S = 2, 4, 4, 1, 500
+    X_hat, U_hat, K, _, _ = linear_task(rng, N, T, dx, du)
+    params = init_jit(jax.random.key(5), X_hat, U_hat)
+    cfg = PolicyFitConfig(samples_per_point=S, sample_scale=0.05)
+    x, u, W = jax.jit(training_set, static_argnames="config")(params, X_hat, U_hat, K, jax.random.key(6), config=cfg)
+    assert W is None and x.shape == (N * T * (S + 1), dx) and u.shape == (N * T * (S + 1), du)
+    x, u = np.asarray(x).reshape(N, T, S + 1, dx), np.asarray(u).reshape(N, T, S + 1, du)
+    np.testing.assert_array_equal(x[:, :, 0], X_hat)
+    np.testing.assert_array_equal(u[:, :, 0], U_hat)
+    eps = (x[:, :, 1:] - X_hat[:, :, None]) / (0.05 * np.asarray(params.x_std))
+    sd = eps.reshape(-1, dx).std(axis=0)
+    # std of a sample std of n Gaussian draws ~ 1/sqrt(2 n)
+    assert np.all(np.abs(sd - 1) < 5 / np.sqrt(2 * N * T * S))
+
+
+# ---------------------------------------------------------------- the fit
+
+
+def test_fit_recovers_a_linear_controller_on_held_out_samples():
+    rng = np.random.default_rng(6)
+    N, T = 3, 8
+    X_hat, U_hat, K, a, B = linear_task(rng, N, T)
+    cfg = LINEAR
+    params = init_jit(jax.random.key(6), X_hat, U_hat)
+    params, _, m = fit_jit(params, init_opt_state(params, cfg), X_hat, U_hat, K, jax.random.key(7), cfg)
+    # held out: fresh samples, labelled by the true controller, drawn in NumPy
+    xs = X_hat[:, :, None] + cfg.sample_scale * np.asarray(params.x_std) * rng.normal(size=(N, T, 20, 16))
+    xs = xs.reshape(-1, 16)
+    us = a + xs @ B.T
+    err = rel_err(policy_apply(params, xs), us)
+    assert err < 0.01, err
+    assert float(m["final_loss"]) < 1e-3 * float(m["initial_loss"])
+    assert m["loss"].shape == (cfg.num_steps,)
+
+
+def test_fit_recovers_a_random_gated_relu_teacher():
+    rng = np.random.default_rng(7)
+    P, dx, du = 2000, 16, 1
+    X, Xv = rng.uniform(_LO, _HI, (P, dx)), rng.uniform(_LO, _HI, (1000, dx))
+    teacher = init_jit(jax.random.key(70), X, np.zeros((P, du)), kernel_scale=1.0, bias_init=0.0)
+    net = jax.tree_util.tree_map(lambda a: a, teacher.net)
+    net["params"]["hidden"]["bias"] = jnp.asarray(0.5 + 0.5 * rng.normal(size=dx))  # kinks inside the data
+    teacher = teacher.replace(net=net, u_std=jnp.ones(du))
+    U, Uv = np_policy(teacher, X), np_policy(teacher, Xv)
+    cfg = PolicyFitConfig(num_steps=2000, learning_rate=1e-2)
+    student = init_jit(jax.random.key(71), X, U)
+    student, _, _ = regress_jit(student, init_opt_state(student, cfg), X, U, jax.random.key(72), cfg)
+    err = rel_err(policy_apply(student, Xv), Uv)
+    # the teacher is far from linear: the best linear fit misses most of its variance
+    A = np.c_[X, np.ones(P)]
+    lin = rel_err(np.c_[Xv, np.ones(len(Xv))] @ np.linalg.lstsq(A, U, rcond=None)[0], Uv)
+    assert lin > 0.3, lin
+    assert err < 0.1 and err < 0.1 * lin, (err, lin)
+
+
+def test_warm_start_starts_at_the_low_loss():
+    rng = np.random.default_rng(8)
+    X_hat, U_hat, K, _, _ = linear_task(rng, 3, 8)
+    cfg = LINEAR
+    params = init_jit(jax.random.key(8), X_hat, U_hat)
+    opt0 = init_opt_state(params, cfg)
+    p1, s1, m1 = fit_jit(params, opt0, X_hat, U_hat, K, jax.random.key(9), cfg)
+    p2, s2, m2 = fit_jit(p1, s1, X_hat, U_hat, K, jax.random.key(10), cfg)  # fresh samples
+    l0, l1 = float(m1["loss"][0]), float(m1["final_loss"])
+    assert l1 < 1e-3 * l0
+    assert float(m2["loss"][0]) < 2.0 * l1  # new samples, same controller: still low
+    assert float(m2["final_loss"]) <= float(m2["loss"][0])
+    # the optimizer state went on counting from the first fit
+    counts = [int(c) for c in jax.tree_util.tree_leaves(s2) if jnp.ndim(c) == 0 and c.dtype == jnp.int32]
+    assert counts == [2 * cfg.num_steps]
+    # the normalization is never trained
+    for name in ("x_mean", "x_std", "u_mean", "u_std"):
+        np.testing.assert_array_equal(getattr(p2, name), getattr(params, name))
+    assert jax.tree_util.tree_structure(s2) == jax.tree_util.tree_structure(opt0)
+
+
+def _small_problem(seed, du=1, dx=5):
+    rng = np.random.default_rng(seed)
+    N, T = 2, 3
+    X_hat = rng.uniform(_LO[:dx], _HI[:dx], (N, T, dx))
+    U_hat = rng.normal(size=(N, T, du))
+    K = rng.normal(size=(N, T, du, dx)) / (_HI[:dx] - _LO[:dx])
+    A = rng.normal(size=(N, T, du, du))
+    prec = np.einsum("ntij,ntkj->ntik", A, A) + 0.5 * np.eye(du)
+    return X_hat, U_hat, K, prec
+
+
+@pytest.mark.parametrize("cfg", [SMALL, MINI_PREC], ids=["full-batch", "minibatch-weighted"])
+def test_fit_metrics_match_numpy_reference(cfg):
+    X_hat, U_hat, K, prec = _small_problem(9)
+    rng = np.random.default_rng(10)
+    params = perturbed(init_jit(jax.random.key(9), X_hat, U_hat), rng, 0.2)
+    p1, _, m = fit_jit(params, init_opt_state(params, cfg), X_hat, U_hat, K, jax.random.key(11), cfg, prec)
+    # rebuild the same training set from the same key split, then the losses from the formulas
+    k_samples, _ = jax.random.split(jax.random.key(11))
+    xs, us = draw_jit(k_samples, X_hat, U_hat, K, cfg.samples_per_point, cfg.sample_scale * params.x_std)
+    x = np.concatenate([X_hat[:, :, None], np.asarray(xs)], axis=2)
+    u = np.concatenate([U_hat[:, :, None], np.asarray(us)], axis=2)
+    u_std = np.asarray(params.u_std)
+
+    def loss(p):
+        e = np_policy(p, x) - u  # raw units, [N, T, S+1, du]
+        if cfg.use_precision:  # precision scaled to normalized units, then to mean trace du
+            M = u_std[:, None] * prec * u_std[None, :]
+            c = np.mean(np.trace(M, axis1=-2, axis2=-1)) / M.shape[-1]
+            return np.mean(np.einsum("ntsi,ntij,ntsj->nts", e, prec, e)) / c
+        return np.mean(np.sum((e / u_std) ** 2, axis=-1))
+
+    np.testing.assert_allclose(m["initial_loss"], loss(params), rtol=1e-10)
+    if cfg.batch_size is None:
+        np.testing.assert_allclose(m["loss"][0], loss(params), rtol=1e-10)
+    np.testing.assert_allclose(m["final_loss"], loss(p1), rtol=1e-10)
+    np.testing.assert_allclose(m["mse"], np.mean((np_policy(p1, x) - u) ** 2), rtol=1e-10)
+    assert loss(p1) < loss(params)
+
+
+def test_regress_with_matrix_weights_matches_numpy_reference():
+    rng = np.random.default_rng(20)
+    P, dx, du = 30, 5, 2
+    x, u = rng.uniform(_LO[:dx], _HI[:dx], (P, dx)), rng.normal(size=(P, du))
+    A = rng.normal(size=(P, du, du))
+    W = np.einsum("pij,pkj->pik", A, A) + 0.1 * np.eye(du)  # full, off-diagonal weights
+    params = perturbed(init_jit(jax.random.key(20), x, u), rng, 0.2)
+    p1, _, m = regress_jit(params, init_opt_state(params, SMALL), x, u, jax.random.key(21), SMALL, W)
+
+    def loss(p):
+        e = (np_policy(p, x) - u) / np.asarray(params.u_std)
+        return np.mean(np.einsum("pi,pij,pj->p", e, W, e))
+
+    np.testing.assert_allclose(m["initial_loss"], loss(params), rtol=1e-10)
+    np.testing.assert_allclose(m["loss"][0], loss(params), rtol=1e-10)
+    np.testing.assert_allclose(m["final_loss"], loss(p1), rtol=1e-10)
+    assert loss(p1) < loss(params)
+
+
+def test_precision_weighting_gives_the_weighted_mean():
+    # Two conditions at the same states ask for constant controls +1 and -1 with
+    # precisions 9 and 1: the weighted least-squares policy outputs 0.8 there (unweighted: 0).
+    # (No samples: samples would put the two conditions at slightly different states.)
+    rng = np.random.default_rng(12)
+    T, dx = 3, 5
+    X1 = rng.uniform(_LO[:dx], _HI[:dx], (1, T, dx))
+    X_hat = np.concatenate([X1, X1])
+    U_hat = np.concatenate([np.ones((1, T, 1)), -np.ones((1, T, 1))])
+    K = np.zeros((2, T, 1, dx))
+    prec = np.concatenate([9 * np.ones((1, T, 1, 1)), np.ones((1, T, 1, 1))])
+    params = init_jit(jax.random.key(12), X_hat, U_hat)
+    cfg = PolicyFitConfig(num_steps=500, samples_per_point=0, use_precision=True)
+    p, _, _ = fit_jit(params, init_opt_state(params, cfg), X_hat, U_hat, K, jax.random.key(13), cfg, prec)
+    np.testing.assert_allclose(policy_apply(p, X1[0]), 0.8, atol=0.02)
+
+
+def test_jit_equals_eager():
+    cfg = MINI_PREC  # the optional paths at once: minibatches and precision weights
+    X_hat, U_hat, K, prec = _small_problem(14)
+    params = init_jit(jax.random.key(14), X_hat, U_hat)
+    args = (params, init_opt_state(params, cfg), X_hat, U_hat, K, jax.random.key(15), cfg, prec)
+    out_jit = fit_jit(*args)
+    with jax.disable_jit():
+        out_eager = fit_policy(*args)
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12), out_jit, out_eager)
+    assert float(out_jit[2]["final_loss"]) < float(out_jit[2]["initial_loss"])
+
+
+def test_minibatch_of_everything_equals_full_batch():
+    X_hat, U_hat, K, _ = _small_problem(16)
+    params = init_jit(jax.random.key(16), X_hat, U_hat)
+    full = SMALL
+    P = X_hat.shape[0] * X_hat.shape[1] * 4
+    mini = dataclasses.replace(full, batch_size=P)  # each step: a permutation of all points
+    a = fit_jit(params, init_opt_state(params, full), X_hat, U_hat, K, jax.random.key(17), full)
+    b = fit_jit(params, init_opt_state(params, mini), X_hat, U_hat, K, jax.random.key(17), mini)
+    jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12), a, b)
+
+
+def test_fit_vmapped_over_seeds_equals_loop():
+    X_hat, U_hat, K, _ = _small_problem(18)
+    cfg = SMALL
+    fit_keys = jax.random.split(jax.random.key(18), 3)
+    seeds = [init_jit(jax.random.key(180 + i), X_hat, U_hat) for i in range(3)]
+    params = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *seeds)
+    opt = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[init_opt_state(p, cfg) for p in seeds])
+    fit = jax.jit(jax.vmap(fit_policy, in_axes=(0, 0, None, None, None, 0, None)), static_argnums=6)
+    batched = fit(params, opt, X_hat, U_hat, K, fit_keys, cfg)
+    for i, p_i in enumerate(seeds):
+        one = fit_jit(p_i, init_opt_state(p_i, cfg), X_hat, U_hat, K, fit_keys[i], cfg)
+        jax.tree_util.tree_map(
+            lambda a, b: np.testing.assert_allclose(a[i], b, rtol=1e-9, atol=1e-12), batched, one
+        )
+    # the seeds really differ
+    w = batched[0].net["params"]["out"]["kernel"]
+    assert not np.allclose(w[0], w[1])
+
+
+# ---------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("num_steps", 0),
+        ("num_steps", 2.0),
+        ("learning_rate", 0.0),
+        ("learning_rate", float("nan")),
+        ("samples_per_point", -1),
+        ("samples_per_point", True),
+        ("sample_scale", -0.1),
+        ("sample_scale", float("inf")),
+        ("use_precision", 1),
+        ("optimizer", "rmsprop"),
+        ("batch_size", 0),
+    ],
+)
+def test_bad_config_raises(field, value):
+    with pytest.raises(ValueError, match=field):
+        PolicyFitConfig(**{field: value})
+
+
+def test_bad_shapes_raise():
+    X_hat, U_hat, K, prec = _small_problem(19)
+    params = init_jit(jax.random.key(19), X_hat, U_hat)
+    cfg = SMALL
+    opt = init_opt_state(params, cfg)
+    key = jax.random.key(0)
+    with pytest.raises(ValueError, match="K"):
+        fit_policy(params, opt, X_hat, U_hat, K[:, :, :, :-1], key, cfg)
+    with pytest.raises(ValueError, match="dx"):
+        fit_policy(params, opt, X_hat[..., :-1], U_hat, K[..., :-1], key, cfg)
+    with pytest.raises(ValueError, match="U_hat"):
+        fit_policy(params, opt, X_hat, U_hat[:, :-1], K, key, cfg)
+    with pytest.raises(ValueError, match="precision"):
+        fit_policy(params, opt, X_hat, U_hat, K, key, dataclasses.replace(cfg, use_precision=True))
+    with pytest.raises(ValueError, match="precision"):
+        fit_policy(params, opt, X_hat, U_hat, K, key, dataclasses.replace(cfg, use_precision=True), prec[..., 0])
+    with pytest.raises(ValueError, match="batch_size"):
+        fit_policy(params, opt, X_hat, U_hat, K, key, dataclasses.replace(cfg, batch_size=10**6))
+    with pytest.raises(ValueError, match="dx"):
+        policy_apply(params, X_hat[0, 0, :-1])
+    with pytest.raises(ValueError, match="scale"):
+        draw_samples(key, X_hat, U_hat, K, 3, np.ones(2))
+    with pytest.raises(ValueError, match="std_floor"):
+        init_policy(key, X_hat, U_hat, std_floor=0.0)
+    with pytest.raises(ValueError, match="share"):
+        init_policy(key, X_hat, U_hat[:1])
