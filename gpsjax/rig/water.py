@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from jax import lax
 
 _EPS = 1e-7  # clamps |cos|, sin away from 0 so every rate stays finite
-_BISECTION_STEPS = 40
+_BISECTION_STEPS = 32  # halves a <= 30 cm bracket to below 1e-8 cm
 _SIN_MIN = 0.05
 
 
@@ -80,7 +80,9 @@ def head(theta, V, R, H):
         below = volume_below(theta, mid, R, H) < V
         return jnp.where(below, mid, lo), jnp.where(below, hi, mid)
 
-    lo, hi = lax.fori_loop(0, _BISECTION_STEPS, bisect, (jnp.zeros_like(hi0), hi0))
+    # unrolled: this runs in every physics step, and on a GPU each iteration of a rolled
+    # loop costs a kernel launch
+    lo, hi = lax.fori_loop(0, _BISECTION_STEPS, bisect, (jnp.zeros_like(hi0), hi0), unroll=True)
     h = 0.5 * (lo + hi)
     return jnp.where(V > v_cap(theta, R, H), h, 0.0)
 

@@ -1,0 +1,56 @@
+"""Shared pieces of the benchmark modules: timing, the machine's description, writing rows."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import jax
+
+BENCH_DIR = Path(__file__).resolve().parent.parent / "benchmarks"
+
+
+def machine() -> str:
+    dev = jax.devices()[0]
+    if dev.platform == "cpu":
+        return f"CPU: {platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+    return f"{dev.platform.upper()}: {dev.device_kind} (jax {jax.__version__})"
+
+
+def time_call(fn, *args, repeats: int = 5):
+    """(compile_s, run_s): the first call (compile + run) minus the median of later calls."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        runs.append(time.perf_counter() - t0)
+    run = statistics.median(runs)
+    return max(first - run, 0.0), run
+
+
+def markdown_table(rows: list[dict], columns: list[str]) -> str:
+    out = ["| " + " | ".join(columns) + " |", "|" + "---:|" * len(columns)]
+    for r in rows:
+        cells = []
+        for c in columns:
+            v = r.get(c, "")
+            cells.append(f"{v:.4g}" if isinstance(v, float) else str(v))
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def write(name: str, rows: list[dict], columns: list[str], title: str, suffix: str = "") -> str:
+    """Write benchmarks/<name><suffix>.json and .md; return the Markdown."""
+    BENCH_DIR.mkdir(exist_ok=True)
+    m = machine()
+    (BENCH_DIR / f"{name}{suffix}.json").write_text(json.dumps({"machine": m, "rows": rows}, indent=2))
+    md = f"### {title}\n\nMachine: {m}.\n\n{markdown_table(rows, columns)}\n"
+    (BENCH_DIR / f"{name}{suffix}.md").write_text(md)
+    return md

@@ -1,0 +1,89 @@
+"""Rig throughput: 25-second rollouts per second and physics steps per second.
+
+    python experiments/bench_rig.py [--quick] [--batches 10,1024,16384]
+
+Batched MJX rollouts (jit of vmap of the T-step scan) beside plain MuJoCo stepping
+the same wrist model in a Python loop (the physics alone, no water or scale).
+Writes benchmarks/rig[_<platform>].json and .md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gpsjax  # noqa: F401
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from bench_common import machine, time_call, write
+from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.rig import wrist
+from gpsjax.rig.rig import make_rig, rollout
+
+COLUMNS = ["implementation", "batch", "compile_s", "run_s", "rollouts_per_s", "physics_steps_per_s"]
+
+
+def _policy(carry, s, t, key):
+    # a closed loop on the reading, so the scan cannot be simplified away
+    return carry, jnp.reshape(0.004 * s[1] - 0.3 * (t > 20), (1,))
+
+
+def mjx_row(batch: int) -> dict:
+    rig_cfg, task_cfg = RigConfig(), TaskConfig()
+    rig = make_rig(rig_cfg, task_cfg)
+    fills = jnp.linspace(task_cfg.fill_min_g, task_cfg.fill_max_g, batch)
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    fn = jax.jit(jax.vmap(lambda f, k: rollout(rig, _policy, 0.0, f, k).error))
+    compile_s, run_s = time_call(fn, fills, keys, repeats=3)
+    steps = task_cfg.horizon * round(task_cfg.dt / rig_cfg.physics_dt)
+    return {"implementation": "MJX rollout (jit+vmap)", "batch": batch, "compile_s": compile_s,
+            "run_s": run_s, "rollouts_per_s": batch / run_s, "physics_steps_per_s": batch * steps / run_s}
+
+
+def mujoco_row(n_rollouts: int = 3) -> dict:
+    rig_cfg, task_cfg = RigConfig(), TaskConfig()
+    m = wrist.mj_model(rig_cfg)
+    d = mujoco.MjData(m)
+    steps = task_cfg.horizon * round(task_cfg.dt / rig_cfg.physics_dt)
+    t0 = time.perf_counter()
+    for _ in range(n_rollouts):
+        mujoco.mj_resetData(m, d)
+        for i in range(steps):
+            d.ctrl[0] = 0.5 if i < steps // 2 else -0.5
+            d.qfrc_applied[0] = -0.05 * np.sin(d.qpos[0])
+            mujoco.mj_step(m, d)
+    run_s = (time.perf_counter() - t0) / n_rollouts
+    return {"implementation": "plain MuJoCo, Python loop (wrist only)", "batch": 1, "compile_s": 0.0,
+            "run_s": run_s, "rollouts_per_s": 1 / run_s, "physics_steps_per_s": steps / run_s}
+
+
+def run(batches=(10, 1024, 16384)) -> list[dict]:
+    rows = []
+    if jax.devices()[0].platform == "cpu":
+        rows.append(mujoco_row())
+        print(rows[-1], flush=True)
+    for b in batches:
+        rows.append(mjx_row(b))
+        print(rows[-1], flush=True)
+    return rows
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--batches", default="10,1024,16384", help="comma-separated batch sizes")
+    p.add_argument("--quick", action="store_true", help="batches 10 and 64 only")
+    a = p.parse_args()
+    batches = (10, 64) if a.quick else tuple(int(b) for b in a.batches.split(","))
+    rows = run(batches)
+    plat = jax.devices()[0].platform
+    md = write("rig", rows, COLUMNS, f"Rig rollouts (T = 50 steps of 0.5 s, 2,500 physics steps), {plat}",
+               suffix="" if plat == "cpu" else f"_{plat}")
+    print(md)
+    print(machine())
+
+
+if __name__ == "__main__":
+    main()
