@@ -7,10 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from gpsjax.control.controller import LinearGaussianController, Trajectory
 from gpsjax.policy import (
     PolicyFitConfig,
     draw_samples,
     fit_policy,
+    fit_policy_to_controllers,
     init_opt_state,
     init_policy,
     policy_apply,
@@ -28,7 +30,7 @@ fit_jit = jax.jit(fit_policy, static_argnames="config")
 regress_jit = jax.jit(regress_policy, static_argnames="config")
 draw_jit = jax.jit(draw_samples, static_argnums=4)
 init_jit = jax.jit(init_policy, static_argnames=("std_floor", "hidden_bias", "kernel_scale", "bias_init"))
-SMALL = PolicyFitConfig(num_steps=10, samples_per_point=3)
+SMALL = PolicyFitConfig(num_steps=10, samples_per_point=3, batch_size=None)
 MINI_PREC = dataclasses.replace(SMALL, use_precision=True, batch_size=7)
 LINEAR = PolicyFitConfig(num_steps=2000, learning_rate=1e-2, samples_per_point=50, sample_scale=0.2)
 
@@ -341,12 +343,31 @@ def test_jit_equals_eager():
     assert float(out_jit[2]["final_loss"]) < float(out_jit[2]["initial_loss"])
 
 
+def test_fit_to_controllers_is_fit_policy_on_their_arrays():
+    X_hat, U_hat, K, prec = _small_problem(22)
+    X_end = np.random.default_rng(23).normal(size=(X_hat.shape[0], 1, X_hat.shape[2]))
+    traj = Trajectory(X=np.concatenate([X_hat, X_end], axis=1), U=U_hat)
+    cov = np.linalg.inv(prec)
+    ctrl = LinearGaussianController(
+        K=K, k=U_hat - np.einsum("ntux,ntx->ntu", K, X_hat), cov=cov, chol_cov=np.linalg.cholesky(cov), inv_cov=prec
+    )
+    params = init_jit(jax.random.key(22), X_hat, U_hat)
+    opt = init_opt_state(params, MINI_PREC)
+    a = jax.jit(fit_policy_to_controllers, static_argnames="config")(
+        params, opt, traj, ctrl, jax.random.key(24), config=MINI_PREC
+    )
+    b = fit_jit(params, opt, X_hat, U_hat, K, jax.random.key(24), MINI_PREC, prec)
+    jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-14), a, b)
+    with pytest.raises(ValueError, match="T\\+1"):
+        fit_policy_to_controllers(params, opt, Trajectory(X=X_hat, U=U_hat), ctrl, jax.random.key(0), MINI_PREC)
+
+
 def test_minibatch_of_everything_equals_full_batch():
     X_hat, U_hat, K, _ = _small_problem(16)
     params = init_jit(jax.random.key(16), X_hat, U_hat)
     full = SMALL
-    P = X_hat.shape[0] * X_hat.shape[1] * 4
-    mini = dataclasses.replace(full, batch_size=P)  # each step: a permutation of all points
+    # a batch larger than the data is all of it: each step takes all points, permuted
+    mini = dataclasses.replace(full, batch_size=10**6)
     a = fit_jit(params, init_opt_state(params, full), X_hat, U_hat, K, jax.random.key(17), full)
     b = fit_jit(params, init_opt_state(params, mini), X_hat, U_hat, K, jax.random.key(17), mini)
     jax.tree_util.tree_map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12), a, b)
@@ -411,8 +432,6 @@ def test_bad_shapes_raise():
         fit_policy(params, opt, X_hat, U_hat, K, key, dataclasses.replace(cfg, use_precision=True))
     with pytest.raises(ValueError, match="precision"):
         fit_policy(params, opt, X_hat, U_hat, K, key, dataclasses.replace(cfg, use_precision=True), prec[..., 0])
-    with pytest.raises(ValueError, match="batch_size"):
-        fit_policy(params, opt, X_hat, U_hat, K, key, dataclasses.replace(cfg, batch_size=10**6))
     with pytest.raises(ValueError, match="dx"):
         policy_apply(params, X_hat[0, 0, :-1])
     with pytest.raises(ValueError, match="scale"):

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from gpsjax.control.controller import LinearGaussianController, Trajectory
 from gpsjax.policy.network import PolicyParams, policy_apply
 
 _OPTIMIZERS = ("adam", "sgd")
@@ -51,9 +52,12 @@ class PolicyFitConfig:
     use_precision: weight each error by its controller's precision (``precision``
       argument of :func:`fit_policy`, required then).
     optimizer: "adam" (default) or "sgd".
-    batch_size: points per step, drawn without replacement each step; None: full batch.
-      Full batch is the default: at the paper's sizes (10 x 50 x 21 points, dx = 16)
-      a full-batch step costs well under a millisecond on a CPU.
+    batch_size: points per step, at most all of them (consecutive windows of one random
+      permutation of the points, so none repeats before all were used); None: the
+      full batch every step. The default, 1024, is about a tenth of the paper's
+      10 x 50 x 21 points: on a CPU a step costs about 5x less than a full-batch
+      one and fits the benchmark's linear controller as well (benchmarks/policy.md);
+      smaller problems get full batches anyway.
     """
 
     num_steps: int = 200
@@ -62,7 +66,7 @@ class PolicyFitConfig:
     sample_scale: float = 0.1
     use_precision: bool = False
     optimizer: str = "adam"
-    batch_size: int | None = None
+    batch_size: int | None = 1024
 
     def __post_init__(self):
         def is_int(v):
@@ -195,7 +199,7 @@ def regress_policy(
     """``config.num_steps`` optimizer steps of least squares pi(x) ~ u.
 
     x: [P, dx]; u: [P, du]; W: [P, du, du] weights on the normalized error or None.
-    key: draws the minibatches (unused with full batch).
+    key: the permutation the minibatches walk through (unused with full batch).
     Returns the new params and optimizer state, and metrics:
     loss: [num_steps] (the loss of the (mini)batch before each step),
     initial_loss, final_loss (full batch, before the first and after the last step),
@@ -208,26 +212,28 @@ def regress_policy(
         raise ValueError(f"u must be [P, du] = {(P, params.du)}, got shape {u.shape}")
     if W is not None and W.shape != (P, params.du, params.du):
         raise ValueError(f"W must be [P, du, du] = {(P, params.du, params.du)}, got shape {W.shape}")
-    B = config.batch_size
-    if B is not None and B > P:
-        raise ValueError(f"config.batch_size = {B} exceeds the {P} training points")
+    B = None if config.batch_size is None else min(config.batch_size, P)
     opt = make_optimizer(config)
     grad_fn = jax.value_and_grad(_loss)
 
-    def step(carry, k):
+    # Minibatches walk through one random permutation of the points, wrapping around:
+    # no point repeats before all have been used, and a step costs a gather of B rows
+    # instead of a fresh permutation (a sort of all P points).
+    perm = jax.random.permutation(key, P) if B is not None else None
+
+    def step(carry, i):
         net, state = carry
         if B is None:
             xb, ub, Wb = x, u, W
         else:
-            idx = jax.random.choice(k, P, (B,), replace=False)
+            idx = perm[(i * B + jnp.arange(B)) % P]
             xb, ub, Wb = x[idx], u[idx], None if W is None else W[idx]
         loss, g = grad_fn(net, params, xb, ub, Wb)
         updates, state = opt.update(g, state, net)
         return (optax.apply_updates(net, updates), state), loss
 
     initial_loss = _loss(params.net, params, x, u, W)
-    keys = jax.random.split(key, config.num_steps)
-    (net, opt_state), losses = jax.lax.scan(step, (params.net, opt_state), keys)
+    (net, opt_state), losses = jax.lax.scan(step, (params.net, opt_state), jnp.arange(config.num_steps))
     params = params.replace(net=net)
     metrics = {
         "loss": losses,
@@ -255,10 +261,30 @@ def fit_policy(
     Pure; jit with ``static_argnames="config"``; vmap over (params, opt_state, key)
     for seeds. Metrics as in :func:`regress_policy`.
     """
-    N, T, _, _ = _check_trajectories(X_hat, U_hat, K, params.dx)
-    P = N * T * (config.samples_per_point + 1)
-    if config.batch_size is not None and config.batch_size > P:
-        raise ValueError(f"config.batch_size = {config.batch_size} exceeds the {P} training points")
     k_samples, k_batches = jax.random.split(key)
     x, u, W = training_set(params, X_hat, U_hat, K, k_samples, config, precision)
     return regress_policy(params, opt_state, x, u, k_batches, config, W)
+
+
+def fit_policy_to_controllers(
+    params: PolicyParams,
+    opt_state: optax.OptState,
+    trajectory: Trajectory,
+    controller: LinearGaussianController,
+    key: jax.Array,
+    config: PolicyFitConfig,
+) -> tuple[PolicyParams, optax.OptState, dict]:
+    """:func:`fit_policy` on the iLQG output of all conditions.
+
+    trajectory: X [N, T+1, dx], U [N, T, du] (the final state has no control and
+    is left out); controller: K [N, T, du, dx] (the paper's L_t), inv_cov
+    [N, T, du, du] (Q_uu), the precision used with ``config.use_precision``.
+    """
+    if trajectory.X.ndim != 3 or trajectory.U.ndim != 3 or trajectory.X.shape[1] != trajectory.U.shape[1] + 1:
+        raise ValueError(
+            f"trajectory wants X: [N, T+1, dx], U: [N, T, du]; got X {trajectory.X.shape}, U {trajectory.U.shape}"
+        )
+    precision = controller.inv_cov if config.use_precision else None
+    return fit_policy(
+        params, opt_state, trajectory.X[:, :-1], trajectory.U, controller.K, key, config, precision
+    )
