@@ -1,0 +1,241 @@
+"""Guided policy search with delayed sensing: the GPS state, its init, and one iteration.
+
+One iteration (the paper's section 3.2), for all conditions at once:
+
+1. fit the time-varying linear-Gaussian dynamics of every condition from its
+   rollouts so far (NIW posterior per timestep, GMM prior);
+2. ``inner_steps`` times: one iLQG step on every condition with the cost
+   ``l(x, u) + lam ||u - pi(x)||^2``, then one fit of the policy pi to all
+   conditions' trajectories and gains;
+3. roll the policy out on the rig from every condition's start (one
+   noise-free evaluation rollout, whose error is the iteration's result, and
+   ``samples_per_iteration`` rollouts with exploration noise); add them all to
+   the data.
+
+``make_gps(config, rollout_fn, fills)`` returns ``(init, iteration)``, pure
+functions of a key and of a `GPSState`: ``jax.jit(iteration)`` is the one
+compiled program per GPS iteration, and ``jax.vmap`` of both runs many seeds
+in one program (purejaxrl's pattern).
+
+The rig comes in only through ``rollout_fn(policy, carry0, fill, key) ->
+rollout`` with ``rollout.S: [T+1, 4]`` (observations), ``rollout.U: [T, du]``
+and ``rollout.error`` (true grams poured minus the target, used for reporting
+only, never by the learner), where ``policy(carry, s, t, key) -> (carry, u)``.
+`gpsjax.rig.rig.rollout` is one; a real robot can stand in behind
+``jax.pure_callback`` without touching the algorithm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from gpsjax import history
+from gpsjax.control.controller import LinearGaussianController, Trajectory
+from gpsjax.control.cost import PouringCost, make_pouring_cost, total_cost
+from gpsjax.control.ilqg import ILQGConfig, ilqg_step
+from gpsjax.control.pid import PID
+from gpsjax.dynamics import DynamicsConfig, LinearGaussianDynamics, fit_dynamics_all
+from gpsjax.policy import PolicyFitConfig, PolicyParams, fit_policy_to_controllers, init_opt_state
+from gpsjax.policy import init_policy, policy_apply
+
+
+@dataclasses.dataclass(frozen=True)
+class GPSConfig:
+    """The algorithm's settings (the task and the rig are configured apart).
+
+    inner_steps: iLQG step + policy fit pairs per iteration (the paper: 10).
+    lam: weight of the policy-deviation term lam ||u - pi(x)||^2 (rad/s)^-2.
+    initial_rollouts: noisy PID rollouts per condition that seed the data.
+    pid_noise: their exploration noise (rad/s).
+    samples_per_iteration: noisy policy rollouts per condition and iteration,
+        beside the noise-free evaluation rollout (also kept as data).
+    explore_std: their exploration noise (rad/s).
+    max_rollouts: rollouts kept per condition; the oldest go first.
+    """
+
+    history: int = 4
+    inner_steps: int = 10
+    lam: float = 1.0
+    initial_rollouts: int = 5
+    pid_noise: float = 0.1
+    samples_per_iteration: int = 2
+    explore_std: float = 0.05
+    max_rollouts: int = 30
+    cost: PouringCost = PouringCost()
+    dynamics: DynamicsConfig = DynamicsConfig()
+    ilqg: ILQGConfig = ILQGConfig()
+    policy_fit: PolicyFitConfig = PolicyFitConfig()
+
+    def __post_init__(self):
+        for name in ("history", "inner_steps", "initial_rollouts", "max_rollouts"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}={v!r}: must be an integer >= 1")
+        v = self.samples_per_iteration
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ValueError(f"samples_per_iteration={v!r}: must be an integer >= 0")
+        for name in ("lam", "pid_noise", "explore_std"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
+                raise ValueError(f"{name}={v!r}: must be a finite number >= 0")
+        if self.max_rollouts < self.initial_rollouts + 1:
+            raise ValueError(f"max_rollouts={self.max_rollouts!r}: must hold the initial data "
+                             f"(initial_rollouts + 1 = {self.initial_rollouts + 1})")
+
+
+@struct.dataclass
+class GPSState:
+    """Everything one seed's GPS run carries between iterations (N conditions, M = max_rollouts).
+
+    X: [N, M, T+1, dx] augmented states and U: [N, M, T, du] controls of the rollouts
+    kept; valid: [N, M] which slots hold one; count: rollouts written per condition
+    (the next goes to slot count % M). nominal: the last evaluation rollouts
+    (X [N, T+1, dx], U [N, T, du]), where iLQG starts. dynamics, trajectory,
+    controller: the last fit and iLQG result, with a leading [N]. params,
+    opt_state: the policy and its optimizer. key; iteration.
+    """
+
+    X: jax.Array
+    U: jax.Array
+    valid: jax.Array
+    count: jax.Array
+    nominal: Trajectory
+    dynamics: LinearGaussianDynamics
+    trajectory: Trajectory
+    controller: LinearGaussianController
+    params: PolicyParams
+    opt_state: Any
+    key: jax.Array
+    iteration: jax.Array
+
+
+def rig_policy(params: PolicyParams, n: int, noise_std=0.0):
+    """The policy as the rig runs it: the carry is the history [n, 4] of observations.
+
+    At t = 0 the history is padded with copies of s_0 (gpsjax.history).
+    """
+
+    def policy(hist, s, t, key):
+        hist = jnp.where(t == 0, history.init_history(s, n), history.push(hist, s))
+        u = policy_apply(params, history.flatten(hist))
+        u = u + noise_std * jax.random.normal(key, u.shape, u.dtype)
+        return hist, u
+
+    return policy
+
+
+def _insert(state_X, state_U, valid, count, X_new, U_new):
+    """Write rollouts X_new: [N, S, T+1, dx], U_new: [N, S, T, du] into the ring buffer."""
+    M = state_X.shape[1]
+    S = X_new.shape[1]
+    slots = (count[:, None] + jnp.arange(S)[None, :]) % M  # [N, S]
+    rows = jnp.arange(state_X.shape[0])[:, None]
+    return (state_X.at[rows, slots].set(X_new), state_U.at[rows, slots].set(U_new),
+            valid.at[rows, slots].set(True), count + S)
+
+
+def make_gps(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt: float,
+             max_velocity: float = 1.0, du: int = 1):
+    """Build (init, iteration, evaluate) for the conditions fills: [N] (grams).
+
+    init(key) -> GPSState; iteration(state) -> (state, metrics);
+    evaluate(params, fills, key) -> rollouts of the noise-free policy on other fills.
+    All pure and jittable; vmap them over keys / states for several seeds.
+    """
+    fills = jnp.asarray(fills, jnp.float64)
+    N, n = fills.shape[0], config.history
+    M = config.max_rollouts
+    cost = make_pouring_cost(config.cost, T)
+
+    def roll(policy, carry0, fills_, keys):
+        """Rollouts of one policy on fills_: [N] with keys: [N, S] -> fields [N, S, ...]."""
+        per = lambda f, ks: jax.vmap(lambda k: rollout_fn(policy, carry0, f, k))(ks)
+        r = jax.vmap(per)(fills_, keys)
+        X = jax.vmap(jax.vmap(lambda S: history.augment(S, n)))(r.S)
+        return X, r.U, r.error
+
+    def policy_rollouts(params, key):
+        """The evaluation rollout + samples_per_iteration noisy ones on every condition."""
+        k_eval, k_noisy = jax.random.split(key)
+        s0 = jnp.zeros((n, 4))
+        Xe, Ue, err = roll(rig_policy(params, n), s0, fills, jax.random.split(k_eval, (N, 1)))
+        if config.samples_per_iteration:
+            Xs, Us, _ = roll(rig_policy(params, n, config.explore_std), s0, fills,
+                             jax.random.split(k_noisy, (N, config.samples_per_iteration)))
+            Xe, Ue = jnp.concatenate([Xe, Xs], 1), jnp.concatenate([Ue, Us], 1)
+        return Xe, Ue, err[:, 0]
+
+    def init(key) -> GPSState:
+        k_pid, k_eval, k_pol, k_dyn, key = jax.random.split(key, 5)
+        pid = PID(dt=dt, noise_std=config.pid_noise, max_velocity=max_velocity)
+        X, U, _ = roll(pid, pid.init(), fills, jax.random.split(k_pid, (N, config.initial_rollouts)))
+        clean = dataclasses.replace(pid, noise_std=0.0)
+        Xe, Ue, _ = roll(clean, clean.init(), fills, jax.random.split(k_eval, (N, 1)))
+        X, U = jnp.concatenate([Xe, X], 1), jnp.concatenate([Ue, U], 1)
+        dx = X.shape[-1]
+        bX = jnp.zeros((N, M, T + 1, dx))
+        bU = jnp.zeros((N, M, T, du))
+        bX, bU, valid, count = _insert(bX, bU, jnp.zeros((N, M), bool), jnp.zeros((N,), jnp.int32), X, U)
+        params = init_policy(k_pol, X[:, :, :-1], U)
+        nominal = Trajectory(X=Xe[:, 0], U=Ue[:, 0])
+        dynamics = fit_dynamics_all(bX, bU, valid, k_dyn, config.dynamics)
+        zeros_ctrl = LinearGaussianController(
+            K=jnp.zeros((N, T, du, dx)), k=Ue[:, 0], cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)),
+            chol_cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)), inv_cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)))
+        return GPSState(X=bX, U=bU, valid=valid, count=count, nominal=nominal, dynamics=dynamics,
+                        trajectory=nominal, controller=zeros_ctrl, params=params,
+                        opt_state=init_opt_state(params, config.policy_fit), key=key,
+                        iteration=jnp.zeros((), jnp.int32))
+
+    def iteration(state: GPSState):
+        k_dyn, k_fit, k_roll, key = jax.random.split(state.key, 4)
+        dynamics = fit_dynamics_all(state.X, state.U, state.valid, k_dyn, config.dynamics)
+
+        def inner(carry, inp):
+            traj, params, opt_state = carry
+            j, k = inp
+            # before the first policy fit the network is untrained: no pull toward it
+            lam = jnp.where((state.iteration == 0) & (j == 0), 0.0, config.lam)
+            pi = lambda x, t: policy_apply(params, x)
+            step = lambda d, tr: ilqg_step(d, cost, tr, pi, lam, config.ilqg)
+            traj, ctrl, info = jax.vmap(step)(dynamics, traj)
+            params, opt_state, fit = fit_policy_to_controllers(params, opt_state, traj, ctrl, k,
+                                                               config.policy_fit)
+            return (traj, params, opt_state), (ctrl, info, fit)
+
+        (traj, params, opt_state), (ctrls, infos, fits) = jax.lax.scan(
+            inner, (state.nominal, state.params, state.opt_state),
+            (jnp.arange(config.inner_steps), jax.random.split(k_fit, config.inner_steps)))
+        ctrl = jax.tree.map(lambda a: a[-1], ctrls)
+
+        Xn, Un, errors = policy_rollouts(params, k_roll)
+        bX, bU, valid, count = _insert(state.X, state.U, state.valid, state.count, Xn, Un)
+        eval_cost = jax.vmap(lambda X, U: total_cost(cost, X, U))(Xn[:, 0], Un[:, 0])
+        new = state.replace(X=bX, U=bU, valid=valid, count=count,
+                            nominal=Trajectory(X=Xn[:, 0], U=Un[:, 0]), dynamics=dynamics,
+                            trajectory=traj, controller=ctrl, params=params, opt_state=opt_state,
+                            key=key, iteration=state.iteration + 1)
+        metrics = {
+            "errors_g": errors,  # [N] true grams poured - target, noise-free policy rollouts
+            "cost": jnp.mean(eval_cost),  # the pouring cost of those rollouts
+            "ilqg_cost_before": infos["cost_before"][0],  # [N], under the model, first inner step
+            "ilqg_cost_after": infos["cost_after"][-1],  # [N], last inner step
+            "ilqg_status": jnp.max(infos["status"], axis=0),  # [N] worst status over inner steps
+            "policy_loss": fits["final_loss"][-1],
+        }
+        return new, metrics
+
+    def evaluate(params, eval_fills, key):
+        """Noise-free policy rollouts on eval_fills: [E] -> errors: [E] (g)."""
+        eval_fills = jnp.asarray(eval_fills, jnp.float64)
+        _, _, err = roll(rig_policy(params, n), jnp.zeros((n, 4)), eval_fills,
+                         jax.random.split(key, (eval_fills.shape[0], 1)))
+        return err[:, 0]
+
+    return init, iteration, evaluate
