@@ -192,8 +192,10 @@ def _m_step(u, z, w, r, active, num_active, ridge, global_cov):
     Nk = jnp.sum(wr, 0)
     Nk_safe = jnp.maximum(Nk, _tiny(z))
     means = wr.T @ z / Nk_safe[:, None]
-    diff = z[None] - means[:, None]
-    covs = jnp.einsum("nk,knd,kne->kde", wr, diff, diff) / Nk_safe[:, None, None]
+    # Second moments about the standardized origin, then the mean removed: no
+    # [K, N, D] temporary. z is standardized and the ridge is >= 1e-6-ish, so the
+    # cancellation costs at most ~eps |mean|^2 / ridge relative.
+    covs = jnp.einsum("nk,nd,ne->kde", wr, z, z) / Nk_safe[:, None, None] - means[:, :, None] * means[:, None, :]
     covs = 0.5 * (covs + jnp.swapaxes(covs, 1, 2)) + ridge * jnp.eye(D, dtype=z.dtype)
 
     dead = active & (Nk < _DEAD_FRACTION * W / num_active)

@@ -141,8 +141,12 @@ def prior_log_weights(gmm: GMM, Zt: jax.Array, w: jax.Array, config: DynamicsCon
 
     Zt: [M, D] samples at t; w: [M] rollout weights -> [K] (-inf for switched-off components).
     """
-    logN = component_log_probs(Zt, gmm.means, gmm.covs)  # [M, K]
-    log_pi = _safe_log(gmm.weights)
+    return _log_weights(component_log_probs(Zt, gmm.means, gmm.covs), w, gmm.weights, config)
+
+
+def _log_weights(logN: jax.Array, w: jax.Array, pi: jax.Array, config: DynamicsConfig) -> jax.Array:
+    """prior_log_weights from logN: [M, K] = log N(z_j | mu_k, Sigma_k); w: [M]; pi: [K] -> [K]."""
+    log_pi = _safe_log(pi)
     if config.prior_weighting == "paper":
         lw = w @ logN
     else:
@@ -151,13 +155,17 @@ def prior_log_weights(gmm: GMM, Zt: jax.Array, w: jax.Array, config: DynamicsCon
         lw = logsumexp(log_r + _safe_log(w)[:, None], axis=0)
         # No samples: fall back on the mixing weights rather than 0/0.
         lw = jnp.where(jnp.sum(w) > 0, lw, log_pi)
-    lw = jnp.where(gmm.weights > 0, lw, -jnp.inf)
+    lw = jnp.where(pi > 0, lw, -jnp.inf)
     return lw - logsumexp(lw)
 
 
 def timestep_prior(gmm: GMM, Zt: jax.Array, w: jax.Array, config: DynamicsConfig) -> NIWPrior:
     """(mu0, Phi, m, n0) for one timestep from the mixture. Zt: [M, D]; w: [M]."""
-    wk = jnp.exp(prior_log_weights(gmm, Zt, w, config))
+    return _prior_from_log_weights(gmm, prior_log_weights(gmm, Zt, w, config), config)
+
+
+def _prior_from_log_weights(gmm: GMM, lw: jax.Array, config: DynamicsConfig) -> NIWPrior:
+    wk = jnp.exp(lw)
     mu0 = wk @ gmm.means
     Sigma = jnp.einsum("k,kde->de", wk, gmm.covs)
     if config.prior_weighting == "responsibility":
@@ -271,12 +279,15 @@ def fit_dynamics_from_gmm(
     _, scale = weighted_standardizer(points, pw)
     ridge = config.sigma_ridge * scale**2
 
-    def one_step(Zt):
-        prior = timestep_prior(gmm, Zt, w, config)
+    # The mixture's covariances are factored once for all timesteps.
+    logN = component_log_probs(points, gmm.means, gmm.covs).reshape(*Z.shape[:2], -1)  # [M, T, K]
+
+    def one_step(Zt, logNt):
+        prior = _prior_from_log_weights(gmm, _log_weights(logNt, w, gmm.weights, config), config)
         mu, Sigma = niw_posterior(Zt, w, prior, ridge)
         return condition_on_xu(mu, Sigma, dx + du)
 
-    F, f, Sigma = jax.vmap(one_step, in_axes=1)(Z)
+    F, f, Sigma = jax.vmap(one_step, in_axes=(1, 1))(Z, logN)
     x0_mean, x0_cov = weighted_mean_cov(X[:, 0], w)
     x0_cov = x0_cov + jnp.diag(ridge[:dx])
     return LinearGaussianDynamics(F=F, f=f, Sigma=Sigma, x0_mean=x0_mean, x0_cov=x0_cov)
