@@ -1,0 +1,278 @@
+"""Seeds sharded over devices give the unsharded vmapped results (gpsjax.sharding).
+
+The multi-device checks run in a subprocess (this file run as a script) with
+XLA_FLAGS=--xla_force_host_platform_device_count=4, which must be set before
+jax is imported; this process has one CPU device and checks the validation.
+
+The GPS run uses a stand-in rig (a few lines of jnp behind the same rollout_fn
+protocol) instead of the MJX rig: tracing and compiling MJX inside GPS costs
+minutes on two CPU cores, and the sharding does not see what the rig is.
+experiments/bench_sharding.py runs the real rig sharded.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+import gpsjax  # noqa: F401  (float64)
+from gpsjax import sharding as sh
+
+REPO = Path(__file__).resolve().parent.parent
+NUM_DEVICES, NUM_SEEDS, ITERS = 4, 8, 2
+# Sharded and unsharded programs differ in XLA's fusion and loop order for a batch of
+# S / D vs S, so the rounding differs; the ill-conditioned NIW intercept f amplifies it
+# to ~1e-9 of its scale after two iterations (one device running 2-seed chunks differs
+# from the 8-seed run as much). Different seeds differ by O(1) of the scale.
+RTOL = 1e-7
+
+
+# ---- the stand-in rig and the tiny GPS problem ---------------------------------------
+
+class ToyRollout(NamedTuple):
+    S: jax.Array  # [T+1, 4]
+    U: jax.Array  # [T, 1]
+    error: jax.Array
+
+
+def toy_rollout(policy, carry0, fill, key, *, T=10, dt=0.5, target=100.0):
+    """A cup tilted by u, pouring in proportion to how far past 1 rad, read by a noisy scale one step late."""
+
+    def observe(angle, read, prev):
+        return jnp.stack([angle, target - read, prev - read, fill - read])
+
+    def body(c, inp):
+        angle, cup, prev, read, carry = c
+        t, k = inp
+        k_pol, k_scale = jax.random.split(k)
+        s = observe(angle, read, prev)
+        carry, u = policy(carry, s, t, k_pol)
+        u = jnp.clip(jnp.reshape(u, (1,)), -1.0, 1.0)
+        new_angle = jnp.clip(angle + dt * u[0], 0.0, jnp.pi)
+        out = 20.0 * jnp.maximum(new_angle - 1.0, 0.0) * cup / fill
+        new_read = fill - cup + 0.1 * jax.random.normal(k_scale)
+        return (new_angle, cup - out, read, new_read, carry), (s, u)
+
+    zero = jnp.zeros(())
+    (angle, cup, prev, read, _), (S, U) = lax.scan(
+        body, (zero, fill, zero, zero, carry0), (jnp.arange(T), jax.random.split(key, T)))
+    S = jnp.concatenate([S, observe(angle, read, prev)[None]])
+    return ToyRollout(S=S, U=U, error=fill - cup - target)
+
+
+def tiny_gps():
+    from gpsjax.dynamics import DynamicsConfig
+    from gpsjax.gps import GPSConfig, make_gps
+    from gpsjax.policy import PolicyFitConfig
+
+    cfg = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1,
+                    max_rollouts=5, dynamics=DynamicsConfig(num_components=2, em_iters=10),
+                    policy_fit=PolicyFitConfig(num_steps=20))
+    init, iteration, _ = make_gps(cfg, toy_rollout, np.linspace(200.0, 400.0, 3), T=10, dt=0.5)
+    return init, iteration
+
+
+def cheap(key):
+    """A per-seed function with the patterns that matter: a key-dependent while loop, and the
+    lax.cond of MJX's solver, whose one branch returns a constant (invariant across devices)."""
+    k_n, k_x = jax.random.split(key)
+    n = jax.random.randint(k_n, (), 1, 20)
+    i, x = lax.while_loop(lambda c: c[0] < n, lambda c: (c[0] + 1, 0.5 * c[1] + jnp.sin(c[1])),
+                          (0, jax.random.normal(k_x, (3,))))
+    y, flag = lax.cond(x[0] > 0, lambda v: (v + 1.0, v[1] > 0), lambda v: (v, False), x)
+    return {"x": y, "n": i, "flag": flag, "key": k_x}
+
+
+# ---- comparisons ----------------------------------------------------------------------
+
+def worst_differences(ref, got) -> dict:
+    """{leaf path: max|got - ref| / max(1, max|ref|)} for float leaves, exact 0/1 for the others."""
+    out = {}
+    for (path, r), g in zip(jax.tree_util.tree_leaves_with_path(ref), jax.tree.leaves(got)):
+        r, g = np.asarray(r), np.asarray(g)
+        if r.shape != g.shape:
+            out[jax.tree_util.keystr(path)] = float("inf")
+        elif np.issubdtype(r.dtype, np.floating):
+            out[jax.tree_util.keystr(path)] = float(np.max(np.abs(g - r)) / max(1.0, np.max(np.abs(r))))
+        else:
+            out[jax.tree_util.keystr(path)] = float(not np.array_equal(r, g))
+    return out
+
+
+def layouts(tree) -> dict:
+    """{leaf path: (devices it spans, its spec, rows of each addressable shard)}."""
+    out = {}
+    for path, x in jax.tree_util.tree_leaves_with_path(tree):
+        rows = sorted({s.data.shape[0] if s.data.ndim else 0 for s in x.addressable_shards})
+        out[jax.tree_util.keystr(path)] = (len(x.sharding.device_set), str(x.sharding.spec), rows)
+    return out
+
+
+def child() -> dict:
+    """The checks on 4 devices; returns what the parent asserts on."""
+    report = {"devices": len(jax.devices())}
+    mesh = sh.seed_mesh()
+    keys = jax.random.split(jax.random.PRNGKey(0), NUM_SEEDS)
+
+    ref = jax.vmap(cheap)(keys)
+    for method in sh.METHODS:
+        got = sh.sharded_init(cheap, mesh, method=method)(keys)
+        report[f"cheap_{method}"] = {"diff": worst_differences(ref, got), "layout": layouts(got)}
+    expected = jax.device_get((jax.vmap(cheap)(ref["key"]), ref["n"]))
+    placed = sh.shard_states(ref, mesh)
+    donated = sh.sharded_iteration(lambda s: (cheap(s["key"]), s["n"]), mesh, donate=True)(placed)
+    report["donated"] = worst_differences(expected, donated)
+
+    states = {"batched": np.arange(NUM_SEEDS * 3.0).reshape(NUM_SEEDS, 3), "scalar": np.float64(2.5)}
+    placed = sh.shard_states(states, mesh)
+    report["shard_states"] = {"layout": layouts(placed),
+                              "gathered": worst_differences(states, sh.gather(placed))}
+
+    try:
+        sh.sharded_init(cheap, mesh)(keys[:6])
+        report["six_seeds"] = None
+    except ValueError as e:
+        report["six_seeds"] = str(e)
+
+    init, iteration = tiny_gps()
+    state0 = jax.jit(jax.vmap(init))(keys)
+    step = jax.jit(jax.vmap(iteration))
+    sharded_step = sh.sharded_iteration(iteration, mesh)
+    ref_s, got_s = state0, sh.shard_states(state0, mesh)
+    ref_m, got_m = [], []
+    for _ in range(ITERS):
+        ref_s, m = step(ref_s)
+        ref_m.append(m)
+        got_s, m = sharded_step(got_s)
+        got_m.append(m)
+    report["gps"] = {
+        "diff": worst_differences((ref_s, ref_m), (got_s, got_m)),
+        "layout": layouts((got_s, got_m)),
+        # the same comparison against other devices' seeds: what a mix-up would look like
+        "rolled": worst_differences(jax.tree.map(lambda x: np.roll(np.asarray(x), 2, axis=0), ref_m),
+                                    got_m),
+        "errors_g_ref": np.asarray(ref_m[-1]["errors_g"]).tolist(),
+    }
+    return report
+
+
+@pytest.fixture(scope="module")
+def report():
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={NUM_DEVICES}",
+               JAX_COMPILATION_CACHE_DIR=str(REPO / ".jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
+               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.run([sys.executable, str(Path(__file__).resolve())], env=env, cwd=REPO,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-5000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+# ---- on 4 devices -----------------------------------------------------------------------
+
+def _assert_seed_layout(layout: dict):
+    assert layout
+    for path, (ndev, spec, rows) in layout.items():
+        assert ndev == NUM_DEVICES, path
+        assert spec == str(sh.P(sh.SEEDS)), (path, spec)
+        assert rows == [NUM_SEEDS // NUM_DEVICES], (path, rows)
+
+
+def test_child_sees_four_devices(report):
+    assert report["devices"] == NUM_DEVICES
+
+
+@pytest.mark.parametrize("method", sh.METHODS)
+def test_cheap_function_sharded_matches_vmap(report, method):
+    r = report[f"cheap_{method}"]
+    assert r["diff"] and max(r["diff"].values()) <= 1e-12, r["diff"]
+    _assert_seed_layout(r["layout"])
+
+
+def test_donated_iteration_matches(report):
+    assert max(report["donated"].values()) <= 1e-12, report["donated"]
+
+
+def test_shard_states_splits_batched_and_replicates_scalars(report):
+    r = report["shard_states"]
+    assert r["layout"]["['batched']"] == [NUM_DEVICES, str(sh.P(sh.SEEDS)), [NUM_SEEDS // NUM_DEVICES]]
+    assert r["layout"]["['scalar']"][:2] == [NUM_DEVICES, str(sh.P())]
+    assert max(r["gathered"].values()) == 0.0
+
+
+def test_indivisible_seed_count_names_both(report):
+    msg = report["six_seeds"]
+    assert msg is not None and "num_seeds=6" in msg and "4 devices" in msg
+
+
+def test_gps_sharded_matches_unsharded(report):
+    r = report["gps"]
+    diff = r["diff"]
+    assert any("errors_g" in p for p in diff) and any(".dynamics.F" in p for p in diff)
+    bad = {p: d for p, d in diff.items() if not d <= RTOL}
+    assert not bad, bad
+    # the tolerance separates seeds: the reference's seeds shifted by one device fail it
+    assert max(r["rolled"].values()) > 1e3 * RTOL
+    assert np.all(np.isfinite(r["errors_g_ref"]))
+
+
+def test_gps_outputs_sharded_over_four_devices(report):
+    _assert_seed_layout(report["gps"]["layout"])
+
+
+# ---- on this process's one device: validation and the single-device path ---------------
+
+def test_seed_mesh_default_spans_all_devices():
+    mesh = sh.seed_mesh()
+    assert mesh.axis_names == (sh.SEEDS,)
+    assert mesh.size == len(jax.devices())
+
+
+def test_one_device_sharded_equals_vmap():
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    mesh = sh.seed_mesh(jax.devices()[:1])
+    got = sh.sharded_init(cheap, mesh)(keys)
+    with jax.disable_jit():
+        ref = jax.vmap(cheap)(keys)
+    assert max(worst_differences(ref, got).values()) <= 1e-12
+
+
+def test_bad_arguments_raise():
+    dev = jax.devices()[0]
+    mesh = sh.seed_mesh([dev])
+    with pytest.raises(ValueError, match="at least one device"):
+        sh.seed_mesh([])
+    with pytest.raises(ValueError, match="listed twice"):
+        sh.seed_mesh([dev, dev])
+    with pytest.raises(ValueError, match="method='pmap'"):
+        sh.sharded_iteration(cheap, mesh, method="pmap")
+    with pytest.raises(ValueError, match="mesh="):
+        sh.sharded_iteration(cheap, "mesh")
+    with pytest.raises(ValueError, match="mesh="):
+        sh.shard_states({"a": jnp.zeros(2)}, jax.sharding.Mesh(np.array([dev]), ("batch",)))
+    with pytest.raises(ValueError, match=r"leading axes \[3, 4\]"):
+        sh.shard_states({"a": jnp.zeros(4), "b": jnp.zeros((3, 2))}, mesh)
+
+
+def test_initialize_distributed_validates_and_skips_one_process():
+    assert sh.initialize_distributed(None, 1, 0) is None
+    assert not jax.distributed.is_initialized()
+    with pytest.raises(ValueError, match="num_processes=0"):
+        sh.initialize_distributed("host:1234", 0, 0)
+    with pytest.raises(ValueError, match="process_id=2"):
+        sh.initialize_distributed("host:1234", 2, 2)
+    with pytest.raises(ValueError, match="coordinator_address='host'"):
+        sh.initialize_distributed("host", 2, 0)
+
+
+if __name__ == "__main__":
+    print(json.dumps(child()))
