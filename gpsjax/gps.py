@@ -36,11 +36,13 @@ import optax
 from flax import struct
 
 from gpsjax import history
-from gpsjax.control.controller import LinearGaussianController, Trajectory
-from gpsjax.control.cost import PouringCost, make_pouring_cost, total_cost
+from gpsjax.control.controller import (LinearGaussianController, Trajectory, controller_as_policy,
+                                      controller_mean)
+from gpsjax.control.cost import PouringCost, make_pouring_cost, policy_deviation_cost, total_cost
 from gpsjax.control.ilqg import ILQGConfig, ilqg_step
 from gpsjax.control.pid import PID
-from gpsjax.dynamics import DynamicsConfig, LinearGaussianDynamics, fit_dynamics_all
+from gpsjax.dynamics import (DynamicsConfig, LinearGaussianDynamics, fit_dynamics_all,
+                             fit_dynamics_from_gmm, fit_prior_gmm)
 from gpsjax.policy import PolicyFitConfig, PolicyParams, fit_policy_to_controllers, init_opt_state
 from gpsjax.policy import init_policy, policy_apply
 
@@ -57,6 +59,16 @@ class GPSConfig:
         beside the noise-free evaluation rollout (also kept as data).
     explore_std: their exploration noise (rad/s).
     max_rollouts: rollouts kept per condition; the oldest go first.
+    fit_recent: how many of a condition's newest rollouts the per-timestep NIW fits
+        use; the GMM prior is fitted over all that are kept. A time-varying
+        linear model is only valid near the trajectory it linearizes; old rollouts
+        of other controllers visit other states at the same t and would blur it
+        (cbfinn/gps fits the current samples with the prior over a buffer, too).
+    eta_init, eta_min, eta_max, eta_factor: the trust region. iLQG also pays
+        eta_c ||u - u_prev(x)||^2 for leaving condition c's previous controller,
+        so that one step cannot run far outside the data the model was fitted
+        to; eta_c shrinks by eta_factor after an iteration whose rollout cost
+        fell and grows by eta_factor^2 after one whose cost rose.
     """
 
     history: int = 4
@@ -64,26 +76,36 @@ class GPSConfig:
     lam: float = 1.0
     initial_rollouts: int = 5
     pid_noise: float = 0.1
-    samples_per_iteration: int = 2
+    samples_per_iteration: int = 4
     explore_std: float = 0.05
     max_rollouts: int = 30
+    fit_recent: int = 5
+    eta_init: float = 10.0
+    eta_min: float = 0.1
+    eta_max: float = 1e4
+    eta_factor: float = 2.0
     cost: PouringCost = PouringCost()
     dynamics: DynamicsConfig = DynamicsConfig()
     ilqg: ILQGConfig = ILQGConfig()
     policy_fit: PolicyFitConfig = PolicyFitConfig()
 
     def __post_init__(self):
-        for name in ("history", "inner_steps", "initial_rollouts", "max_rollouts"):
+        for name in ("history", "inner_steps", "initial_rollouts", "max_rollouts", "fit_recent"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 1")
         v = self.samples_per_iteration
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
             raise ValueError(f"samples_per_iteration={v!r}: must be an integer >= 0")
-        for name in ("lam", "pid_noise", "explore_std"):
+        for name in ("lam", "pid_noise", "explore_std", "eta_init", "eta_min", "eta_max"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
                 raise ValueError(f"{name}={v!r}: must be a finite number >= 0")
+        if not self.eta_factor >= 1.0:
+            raise ValueError(f"eta_factor={self.eta_factor!r}: must be >= 1")
+        if not self.eta_min <= self.eta_init <= self.eta_max:
+            raise ValueError(f"eta_init={self.eta_init!r}: must lie in [eta_min, eta_max] = "
+                             f"[{self.eta_min}, {self.eta_max}]")
         if self.max_rollouts < self.initial_rollouts + 1:
             raise ValueError(f"max_rollouts={self.max_rollouts!r}: must hold the initial data "
                              f"(initial_rollouts + 1 = {self.initial_rollouts + 1})")
@@ -97,8 +119,10 @@ class GPSState:
     kept; valid: [N, M] which slots hold one; count: rollouts written per condition
     (the next goes to slot count % M). nominal: the last evaluation rollouts
     (X [N, T+1, dx], U [N, T, du]), where iLQG starts. dynamics, trajectory,
-    controller: the last fit and iLQG result, with a leading [N]. params,
-    opt_state: the policy and its optimizer. key; iteration.
+    controller: the last fit and iLQG result, with a leading [N]. eta: [N] the
+    trust-region weights; lam: the policy term's weight (a traced scalar, so a
+    sweep over it is one program); last_cost: [N] the pouring cost of the last evaluation
+    rollouts. params, opt_state: the policy and its optimizer. key; iteration.
     """
 
     X: jax.Array
@@ -109,6 +133,9 @@ class GPSState:
     dynamics: LinearGaussianDynamics
     trajectory: Trajectory
     controller: LinearGaussianController
+    eta: jax.Array
+    lam: jax.Array
+    last_cost: jax.Array
     params: PolicyParams
     opt_state: Any
     key: jax.Array
@@ -130,6 +157,17 @@ def rig_policy(params: PolicyParams, n: int, noise_std=0.0):
     return policy
 
 
+def controller_rig_policy(ctrl: LinearGaussianController, n: int, noise_std=0.0):
+    """One condition's linear-Gaussian controller (mean + optional noise) in the rig's form."""
+
+    def policy(hist, s, t, key):
+        hist = jnp.where(t == 0, history.init_history(s, n), history.push(hist, s))
+        u = controller_mean(ctrl, history.flatten(hist), t)
+        return hist, u + noise_std * jax.random.normal(key, u.shape, u.dtype)
+
+    return policy
+
+
 def _insert(state_X, state_U, valid, count, X_new, U_new):
     """Write rollouts X_new: [N, S, T+1, dx], U_new: [N, S, T, du] into the ring buffer."""
     M = state_X.shape[1]
@@ -138,6 +176,32 @@ def _insert(state_X, state_U, valid, count, X_new, U_new):
     rows = jnp.arange(state_X.shape[0])[:, None]
     return (state_X.at[rows, slots].set(X_new), state_U.at[rows, slots].set(U_new),
             valid.at[rows, slots].set(True), count + S)
+
+
+def recent_mask(valid, count, recent: int):
+    """valid: [N, M], count: [N] -> [N, M]: the slots of the `recent` newest rollouts."""
+    M = valid.shape[1]
+    age = (count[:, None] - 1 - jnp.arange(M)[None, :]) % M  # 0 = newest
+    return valid & (age < recent)
+
+
+def fit_local_dynamics(X, U, valid, count, key, config: "GPSConfig") -> LinearGaussianDynamics:
+    """Every condition's dynamics: NIW on the newest `fit_recent` rollouts, GMM prior on all kept.
+
+    X: [N, M, T+1, dx], U: [N, M, T, du], valid: [N, M], count: [N]. With a shared
+    prior (config.dynamics.shared_prior) the one mixture is fitted over the recent
+    rollouts of all conditions.
+    """
+    dyn = config.dynamics
+    recent = recent_mask(valid, count, config.fit_recent)
+    if dyn.shared_prior:
+        return fit_dynamics_all(X, U, recent, key, dyn)
+
+    def one(X, U, v, r, k):
+        gmm, _ = fit_prior_gmm(X, U, v, k, dyn)
+        return fit_dynamics_from_gmm(X, U, r, gmm, dyn)
+
+    return jax.vmap(one)(X, U, valid, recent, jax.random.split(key, X.shape[0]))
 
 
 def make_gps(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt: float,
@@ -151,7 +215,13 @@ def make_gps(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt: floa
     fills = jnp.asarray(fills, jnp.float64)
     N, n = fills.shape[0], config.history
     M = config.max_rollouts
-    cost = make_pouring_cost(config.cost, T)
+    pour_cost = make_pouring_cost(config.cost, T)
+
+    def cost(x, u, t):
+        # the rig clips commands at +-max_velocity; without this the optimizer plans
+        # with commands the wrist will not execute
+        over = jax.nn.relu(jnp.abs(u) - max_velocity)
+        return pour_cost(x, u, t) + jnp.where(t < T, 100.0 * jnp.sum(over**2), 0.0)
 
     def roll(policy, carry0, fills_, keys):
         """Rollouts of one policy on fills_: [N] with keys: [N, S] -> fields [N, S, ...]."""
@@ -171,7 +241,8 @@ def make_gps(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt: floa
             Xe, Ue = jnp.concatenate([Xe, Xs], 1), jnp.concatenate([Ue, Us], 1)
         return Xe, Ue, err[:, 0]
 
-    def init(key) -> GPSState:
+    def init(key, lam=None, eta=None) -> GPSState:
+        """The initial state; lam, eta override config.lam, config.eta_init (may be traced)."""
         k_pid, k_eval, k_pol, k_dyn, key = jax.random.split(key, 5)
         pid = PID(dt=dt, noise_std=config.pid_noise, max_velocity=max_velocity)
         X, U, _ = roll(pid, pid.init(), fills, jax.random.split(k_pid, (N, config.initial_rollouts)))
@@ -184,27 +255,35 @@ def make_gps(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt: floa
         bX, bU, valid, count = _insert(bX, bU, jnp.zeros((N, M), bool), jnp.zeros((N,), jnp.int32), X, U)
         params = init_policy(k_pol, X[:, :, :-1], U)
         nominal = Trajectory(X=Xe[:, 0], U=Ue[:, 0])
-        dynamics = fit_dynamics_all(bX, bU, valid, k_dyn, config.dynamics)
+        dynamics = fit_local_dynamics(bX, bU, valid, count, k_dyn, config)
         zeros_ctrl = LinearGaussianController(
             K=jnp.zeros((N, T, du, dx)), k=Ue[:, 0], cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)),
             chol_cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)), inv_cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)))
+        pid_cost = jax.vmap(lambda X, U: total_cost(cost, X, U))(Xe[:, 0], Ue[:, 0])
         return GPSState(X=bX, U=bU, valid=valid, count=count, nominal=nominal, dynamics=dynamics,
-                        trajectory=nominal, controller=zeros_ctrl, params=params,
+                        trajectory=nominal, controller=zeros_ctrl,
+                        eta=jnp.full((N,), config.eta_init if eta is None else eta, jnp.float64),
+                        lam=jnp.asarray(config.lam if lam is None else lam, jnp.float64),
+                        last_cost=pid_cost, params=params,
                         opt_state=init_opt_state(params, config.policy_fit), key=key,
                         iteration=jnp.zeros((), jnp.int32))
 
     def iteration(state: GPSState):
         k_dyn, k_fit, k_roll, key = jax.random.split(state.key, 4)
-        dynamics = fit_dynamics_all(state.X, state.U, state.valid, k_dyn, config.dynamics)
+        dynamics = fit_local_dynamics(state.X, state.U, state.valid, state.count, k_dyn, config)
 
         def inner(carry, inp):
             traj, params, opt_state = carry
             j, k = inp
             # before the first policy fit the network is untrained: no pull toward it
-            lam = jnp.where((state.iteration == 0) & (j == 0), 0.0, config.lam)
+            lam = jnp.where((state.iteration == 0) & (j == 0), 0.0, state.lam)
             pi = lambda x, t: policy_apply(params, x)
-            step = lambda d, tr: ilqg_step(d, cost, tr, pi, lam, config.ilqg)
-            traj, ctrl, info = jax.vmap(step)(dynamics, traj)
+
+            def step(d, tr, prev, eta):
+                trusted = policy_deviation_cost(cost, controller_as_policy(prev), eta, T)
+                return ilqg_step(d, trusted, tr, pi, lam, config.ilqg)
+
+            traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.controller, state.eta)
             params, opt_state, fit = fit_policy_to_controllers(params, opt_state, traj, ctrl, k,
                                                                config.policy_fit)
             return (traj, params, opt_state), (ctrl, info, fit)
@@ -217,9 +296,12 @@ def make_gps(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt: floa
         Xn, Un, errors = policy_rollouts(params, k_roll)
         bX, bU, valid, count = _insert(state.X, state.U, state.valid, state.count, Xn, Un)
         eval_cost = jax.vmap(lambda X, U: total_cost(cost, X, U))(Xn[:, 0], Un[:, 0])
+        eta = jnp.clip(jnp.where(eval_cost < state.last_cost, state.eta / config.eta_factor,
+                                 state.eta * config.eta_factor**2), config.eta_min, config.eta_max)
         new = state.replace(X=bX, U=bU, valid=valid, count=count,
                             nominal=Trajectory(X=Xn[:, 0], U=Un[:, 0]), dynamics=dynamics,
-                            trajectory=traj, controller=ctrl, params=params, opt_state=opt_state,
+                            trajectory=traj, controller=ctrl, eta=eta, last_cost=eval_cost,
+                            params=params, opt_state=opt_state,
                             key=key, iteration=state.iteration + 1)
         metrics = {
             "errors_g": errors,  # [N] true grams poured - target, noise-free policy rollouts
@@ -228,6 +310,7 @@ def make_gps(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt: floa
             "ilqg_cost_after": infos["cost_after"][-1],  # [N], last inner step
             "ilqg_status": jnp.max(infos["status"], axis=0),  # [N] worst status over inner steps
             "policy_loss": fits["final_loss"][-1],
+            "eta": eta,  # [N] trust-region weights for the next iteration
         }
         return new, metrics
 

@@ -1,0 +1,66 @@
+"""Sweep GPS's traced hyperparameters (policy weight lam, initial trust weight eta) in one program.
+
+    python experiments/sweep_gps.py --iterations 20 --lams 1,100 --etas 100,1000 --seeds 2
+
+Every (lam, eta, seed) combination is one vmapped lane of the same compiled iteration,
+so a sweep costs one compile; on a GPU the lanes run side by side. Prints the mean and
+max |error| per iteration for each combination and writes benchmarks/../runs/sweep.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import time
+from pathlib import Path
+
+import gpsjax  # noqa: F401
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.gps import GPSConfig, make_gps
+from gpsjax.rig.rig import make_rig, rollout
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--iterations", type=int, default=20)
+    p.add_argument("--lams", default="1,100")
+    p.add_argument("--etas", default="100,1000")
+    p.add_argument("--seeds", type=int, default=2)
+    p.add_argument("--out", default="runs/sweep.json")
+    a = p.parse_args()
+    lams = [float(v) for v in a.lams.split(",")]
+    etas = [float(v) for v in a.etas.split(",")]
+    combos = list(itertools.product(lams, etas, range(a.seeds)))
+    rig = make_rig(RigConfig(), TaskConfig())
+    tc = rig.task_cfg
+    cfg = GPSConfig(eta_max=1e7)
+    init, iteration, _ = make_gps(cfg, lambda pol, c, f, k: rollout(rig, pol, c, f, k), tc.fills,
+                                  T=tc.horizon, dt=tc.dt)
+    keys = jnp.stack([jax.random.PRNGKey(s) for _, _, s in combos])
+    L = jnp.array([c[0] for c in combos])
+    E = jnp.array([c[1] for c in combos])
+    t0 = time.time()
+    st = jax.jit(jax.vmap(init))(keys, L, E)
+    it = jax.jit(jax.vmap(iteration))
+    jax.block_until_ready(st)
+    print(f"init {time.time() - t0:.1f}s", flush=True)
+    hist = []
+    for i in range(a.iterations):
+        t0 = time.time()
+        st, m = it(st)
+        e = np.asarray(m["errors_g"])
+        hist.append(e.tolist())
+        print(f"iter {i + 1} {time.time() - t0:.1f}s " + " ".join(
+            f"[{l:g},{et:g},{s}]{np.abs(e[j]).mean():.0f}/{np.abs(e[j]).max():.0f}"
+            for j, (l, et, s) in enumerate(combos)), flush=True)
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps({"combos": combos, "errors": hist}))
+
+
+if __name__ == "__main__":
+    main()
