@@ -284,6 +284,10 @@ def test_masked_rollouts_have_no_influence(conditions):
         got = fit_one(Xg, Ug, m, jax.random.key(10), config=cfg)
         for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
             np.testing.assert_array_equal(a, b)
+    # No valid rollout at all (not a supported input) still gives finite numbers.
+    empty = fit_one(X, U, np.zeros_like(m), jax.random.key(10), config=cfg)
+    for leaf in jax.tree.leaves(empty):
+        assert np.all(np.isfinite(leaf))
     # One component makes the mixture key-free: padded buffer == only the valid rollouts.
     one = dataclasses.replace(cfg, num_components=1)
     padded = fit_one(X, U, m, jax.random.key(11), config=one)

@@ -26,7 +26,7 @@ Choices (documented because the numbers mix grams, 0..400, with radians):
   (a traced number, so one compiled program serves a growing buffer); the rest
   get weight 0 and finite placeholder parameters.
 - **Dead components** (an active component whose mass falls below 1/1000 of an
-  even share, ``N_k < 1e-3 sum(w) / K_active``) are re-seeded at a random valid
+  even share, ``N_k <= 1e-3 sum(w) / K_active``) are re-seeded at a random valid
   row with the global covariance and an even share of the weight, never NaN.
   A re-seed may lower the log-likelihood at that iteration; without one the
   trace never decreases beyond the O(ridge) effect of the ridge.
@@ -198,7 +198,7 @@ def _m_step(u, z, w, r, active, num_active, ridge, global_cov):
     covs = jnp.einsum("nk,nd,ne->kde", wr, z, z) / Nk_safe[:, None, None] - means[:, :, None] * means[:, None, :]
     covs = 0.5 * (covs + jnp.swapaxes(covs, 1, 2)) + ridge * jnp.eye(D, dtype=z.dtype)
 
-    dead = active & (Nk < _DEAD_FRACTION * W / num_active)
+    dead = active & (Nk <= _DEAD_FRACTION * W / num_active)
     idx = jax.vmap(_sample_row, in_axes=(None, 0))(w, u)
     means = jnp.where(dead[:, None], z[idx], means)
     covs = jnp.where(dead[:, None, None], global_cov, covs)

@@ -27,6 +27,15 @@ Choices:
   weights included) and Phi also carries the spread of the component means,
   ``n0 sum_i w_i (Sigma_i + (mu_i - mu0)(mu_i - mu0)^T)``.
 - **m = n0 = 1** by default, as the paper.
+- **How many components**: K = 8, but only ``floor(points / 40)`` of them
+  (at least 1) while data are scarce (``min_samples_per_component``), since a
+  full 33-D covariance needs more than 33 points. One rollout of T = 50 thus
+  gets one Gaussian over all its points, the paper's §3.3.1 global prior; ten
+  rollouts get all 8 components. The count is traced, so one compiled program
+  serves the growing buffer.
+- **Shared mixture** (``shared_prior=True``): one mixture over every
+  condition's valid points; each condition still weights its components by its
+  own samples and gets its own ridge scale.
 - **Initial state**: ``x0_mean`` the weighted mean of the rollouts' x_0,
   ``x0_cov`` their maximum-likelihood covariance plus the same relative ridge;
   with one rollout it is the ridge alone.
