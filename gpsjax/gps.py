@@ -28,7 +28,7 @@ only, never by the learner), where ``policy(carry, s, t, key) -> (carry, u)``.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -204,7 +204,7 @@ def fit_local_dynamics(X, U, valid, count, key, config: "GPSConfig") -> LinearGa
     return jax.vmap(one)(X, U, valid, recent, jax.random.split(key, X.shape[0]))
 
 
-def make_gps(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt: float,
+def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt: float,
              max_velocity: float = 1.0, du: int = 1):
     """Build (init, iteration, evaluate) for the conditions fills: [N] (grams).
 
@@ -268,9 +268,8 @@ def make_gps(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt: floa
                         opt_state=init_opt_state(params, config.policy_fit), key=key,
                         iteration=jnp.zeros((), jnp.int32))
 
-    def iteration(state: GPSState):
-        k_dyn, k_fit, k_roll, key = jax.random.split(state.key, 4)
-        dynamics = fit_local_dynamics(state.X, state.U, state.valid, state.count, k_dyn, config)
+    def inner_loop(state: GPSState, dynamics, key):
+        """inner_steps x (iLQG step on every condition, one policy fit)."""
 
         def inner(carry, inp):
             traj, params, opt_state = carry
@@ -290,8 +289,17 @@ def make_gps(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt: floa
 
         (traj, params, opt_state), (ctrls, infos, fits) = jax.lax.scan(
             inner, (state.nominal, state.params, state.opt_state),
-            (jnp.arange(config.inner_steps), jax.random.split(k_fit, config.inner_steps)))
+            (jnp.arange(config.inner_steps), jax.random.split(key, config.inner_steps)))
         ctrl = jax.tree.map(lambda a: a[-1], ctrls)
+        return traj, ctrl, params, opt_state, infos, fits
+
+    def fit(state: GPSState, key):
+        return fit_local_dynamics(state.X, state.U, state.valid, state.count, key, config)
+
+    def iteration(state: GPSState):
+        k_dyn, k_fit, k_roll, key = jax.random.split(state.key, 4)
+        dynamics = fit(state, k_dyn)
+        traj, ctrl, params, opt_state, infos, fits = inner_loop(state, dynamics, k_fit)
 
         Xn, Un, errors = policy_rollouts(params, k_roll)
         bX, bU, valid, count = _insert(state.X, state.U, state.valid, state.count, Xn, Un)
@@ -321,4 +329,23 @@ def make_gps(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt: floa
                          jax.random.split(key, (eval_fills.shape[0], 1)))
         return err[:, 0]
 
-    return init, iteration, evaluate
+    return GPSFunctions(init, iteration, evaluate, fit, inner_loop, policy_rollouts)
+
+
+class GPSFunctions(NamedTuple):
+    """What make_gps_parts builds. The last three are the iteration's parts, apart for
+    benchmarks and notebooks: fit(state, key) -> dynamics; inner_loop(state, dynamics, key)
+    -> (trajectory, controller, params, opt_state, infos, fits); policy_rollouts(params, key)
+    -> (X: [N, 1+S, T+1, dx], U, errors: [N])."""
+
+    init: Callable
+    iteration: Callable
+    evaluate: Callable
+    fit: Callable
+    inner_loop: Callable
+    policy_rollouts: Callable
+
+
+def make_gps(config: GPSConfig, rollout_fn: Callable, fills, **kw):
+    """(init, iteration, evaluate): see make_gps_parts."""
+    return make_gps_parts(config, rollout_fn, fills, **kw)[:3]

@@ -1,0 +1,68 @@
+"""Wall time of one GPS iteration (10 conditions), split into dynamics fit, inner loop, rollouts.
+
+    python experiments/bench_gps.py [--seeds 1,256] [--parts]
+
+For each seed count K the whole iteration is timed as one program (jit of vmap over
+seeds); with --parts (K = 1 only) its three parts are jitted and timed apart. Writes
+benchmarks/gps[_<platform>].json and .md.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import gpsjax  # noqa: F401
+import jax
+
+from bench_common import machine, time_call, write
+from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.gps import GPSConfig, make_gps_parts
+from gpsjax.rig.rig import make_rig, rollout
+
+COLUMNS = ["part", "seeds", "compile_s", "run_s", "seed_iterations_per_s"]
+
+
+def run(seeds=(1,), parts=True) -> list[dict]:
+    rig = make_rig(RigConfig(), TaskConfig())
+    tc = rig.task_cfg
+    g = make_gps_parts(GPSConfig(), lambda p, c, f, k: rollout(rig, p, c, f, k), tc.fills,
+                       T=tc.horizon, dt=tc.dt)
+    rows = []
+    for K in seeds:
+        keys = jax.random.split(jax.random.PRNGKey(0), K)
+        states = jax.jit(jax.vmap(g.init))(keys)
+        it = jax.jit(jax.vmap(g.iteration))
+        c, r = time_call(it, states, repeats=3)
+        rows.append({"part": "whole iteration", "seeds": K, "compile_s": c, "run_s": r,
+                     "seed_iterations_per_s": K / r})
+        print(rows[-1], flush=True)
+    if parts:
+        state = jax.jit(g.init)(jax.random.PRNGKey(0))
+        key = jax.random.PRNGKey(1)
+        fit = jax.jit(g.fit)
+        c, r = time_call(fit, state, key, repeats=3)
+        rows.append({"part": "dynamics fit", "seeds": 1, "compile_s": c, "run_s": r})
+        dyn = fit(state, key)
+        c, r = time_call(jax.jit(g.inner_loop), state, dyn, key, repeats=3)
+        rows.append({"part": "inner loop (10 x iLQG + policy fit)", "seeds": 1, "compile_s": c, "run_s": r})
+        c, r = time_call(jax.jit(g.policy_rollouts), state.params, key, repeats=3)
+        rows.append({"part": "policy rollouts (1 + 4 per condition)", "seeds": 1, "compile_s": c, "run_s": r})
+        for row in rows[-3:]:
+            print(row, flush=True)
+    return rows
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", default="1", help="comma-separated seed counts")
+    p.add_argument("--no-parts", action="store_true", help="skip timing the parts apart")
+    a = p.parse_args()
+    rows = run(tuple(int(s) for s in a.seeds.split(",")), parts=not a.no_parts)
+    plat = jax.devices()[0].platform
+    print(write("gps", rows, COLUMNS, f"One GPS iteration, 10 conditions, T = 50, n = 4 ({plat})",
+                suffix="" if plat == "cpu" else f"_{plat}"))
+    print(machine())
+
+
+if __name__ == "__main__":
+    main()
