@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 
 .PHONY: pour test baselines benchmark
 pour: $(STAMP)
-	$(PY) experiments/baselines.py
+	$(PY) experiments/pour.py
 
 baselines: $(STAMP)
 	$(PY) experiments/baselines.py

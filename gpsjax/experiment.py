@@ -1,0 +1,656 @@
+"""The paper's experiment: GPS on the rig for many iterations, with results, figures and checkpoints.
+
+The thin Python loop around the one jitted GPS iteration (``gpsjax.gps``): it
+builds and validates the configs, compiles the programs (timed apart from the
+run), rolls the iterations with a progress bar, checkpoints the GPS state with
+orbax after every iteration, writes the results and draws the paper's Figure 3.
+
+Library use (tests, notebooks)::
+
+    results = run_experiment(RigConfig(), TaskConfig(), GPSConfig(), iterations=40,
+                             out="runs/pour")
+
+Command line: ``python experiments/pour.py --help`` (the typer app ``app``).
+
+Seeds. ``seeds=K, seed=s`` runs K independent GPS runs in one program,
+``jax.jit(jax.vmap(iteration))``, whose keys are ``PRNGKey(s), ...,
+PRNGKey(s + K - 1)``: seed k of a K-seed run is the run with ``seed=s + k``.
+The single-seed run goes through the same vmapped code with K = 1.
+
+Outputs in ``out``:
+
+- ``results.json`` (rewritten atomically after every iteration)::
+
+    {"config": {"rig": {...}, "task": {...}, "gps": {...}, "experiment": {...}},
+     "fills_g": [N] the training conditions,
+     "iterations": [{"iteration": i, "errors_g": [N] (K = 1) or [K][N],
+                     "mean_abs_error_g", "max_abs_error_g", "std_error_g", "cost",
+                     "wall_s", "diagnostics": {...}}, ...],
+     "converged_iteration": int | null (K = 1) or [K] of them,
+     "summary": {...}, "generalization": {...} | null,
+     "timing": {"compile_s", "run_s"}, "device": str, "versions": {...}}
+
+  Iteration i is the noise-free policy rollout after i GPS iterations
+  (numbered from 1; the initial PID controller has no row). errors_g are
+  signed, poured - target (g). With K seeds the statistics of a row are over
+  all K x N errors, ``cost`` is the mean over seeds of the mean pouring cost
+  over conditions, and ``converged_iteration`` is a list with one entry per
+  seed (the first i at which all of that seed's conditions are within
+  10 g). ``summary`` adds what RESULTS.md reports (see :func:`summarize`);
+  ``generalization`` the final policy on ``eval_fills`` fills drawn uniformly
+  from [fill_min, fill_max] with a fixed seed (:data:`EVAL_FILL_SEED`), none
+  a training condition. ``timing``: compile_s is the compile time of init,
+  iteration and evaluation; run_s their run time (the compiled calls only,
+  not the checkpoints and files); both summed over resumed sessions.
+- ``errors.csv``: one line per iteration and seed: ``iteration, seed, e_0 .. e_{N-1}``
+  (seed is the seed's value, s + k).
+- ``fig3a_errors.png``, ``fig3b_mean_std.png`` (``gpsjax.plots``), at the end.
+- ``checkpoints/``: an orbax ``CheckpointManager``: after every iteration the
+  GPS state (leading seed axis) and the result rows so far;
+  ``checkpoints/experiment_config.json`` the config it belongs to.
+  ``resume=True`` continues from the latest checkpoint, and ends with the same
+  results as an uninterrupted run (the state carries its keys).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import io
+import json
+import math
+import os
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import typer
+
+import gpsjax  # noqa: F401  (float64)
+from gpsjax.config import RigConfig, TaskConfig, check_compatible
+from gpsjax.control.cost import make_pouring_cost
+from gpsjax.gps import GPSConfig, make_gps
+from gpsjax.rig.rig import make_rig, rollout
+
+TOLERANCE_G = 10.0  # the paper's +-10 g
+EVAL_FILL_SEED = 20160516  # the generalization fills (numpy default_rng)
+EVAL_KEY_SEED = 7  # the generalization rollouts' key, folded with each run's seed
+CONFIG_FILE = "experiment_config.json"
+# The parts of the config a checkpoint must match to be resumed.
+RESUME_KEYS = ("rig", "task", "gps", "seeds", "seed")
+
+
+# ----------------------------------------------------------------------------- configs
+
+
+def config_to_json(cfg) -> dict:
+    """A frozen config dataclass (nested ones included) as plain JSON types."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _replace_path(cfg, path: list[str], value):
+    """dataclasses.replace along a dotted path; value coerced to the field's current type."""
+    name = path[0]
+    fields = {f.name for f in dataclasses.fields(cfg)}
+    if name not in fields:
+        raise ValueError(f"{type(cfg).__name__} has no field {name!r} (fields: {', '.join(sorted(fields))})")
+    cur = getattr(cfg, name)
+    if len(path) > 1:
+        if not dataclasses.is_dataclass(cur):
+            raise ValueError(f"{type(cfg).__name__}.{name} is not a config section")
+        return dataclasses.replace(cfg, **{name: _replace_path(cur, path[1:], value)})
+    if dataclasses.is_dataclass(cur):
+        raise ValueError(f"{type(cfg).__name__}.{name} is a section: set one of its fields")
+    if isinstance(cur, tuple) and isinstance(value, list):
+        value = tuple(value)
+    elif isinstance(cur, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    return dataclasses.replace(cfg, **{name: value})
+
+
+def apply_overrides(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, overrides=()):
+    """Apply ``section.field[.field]=VALUE`` strings (section: rig, task or gps; VALUE
+    parsed as JSON, else taken as a string) -> (rig_cfg, task_cfg, gps_cfg).
+
+    Raises ValueError naming the bad override (the configs validate their values).
+    """
+    cfgs = {"rig": rig_cfg, "task": task_cfg, "gps": gps_cfg}
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected SECTION.FIELD=VALUE")
+        key, raw = item.split("=", 1)
+        path = key.strip().split(".")
+        if path[0] not in cfgs or len(path) < 2:
+            raise ValueError(f"--set {item!r}: the key must start with rig., task. or gps.")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        try:
+            cfgs[path[0]] = _replace_path(cfgs[path[0]], path[1:], value)
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"--set {item!r}: {e}") from None
+    return cfgs["rig"], cfgs["task"], cfgs["gps"]
+
+
+def validate(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, *, iterations: int = 1,
+             seeds: int = 1, seed: int = 0, eval_fills: int = 0) -> None:
+    """Every check that can fail before anything is compiled or written; raises ValueError."""
+    for name, v, low in (("iterations", iterations, 1), ("seeds", seeds, 1), ("seed", seed, 0),
+                         ("eval_fills", eval_fills, 0)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+            raise ValueError(f"{name}={v!r}: must be an integer >= {low}")
+    for cfg, cls in ((rig_cfg, RigConfig), (task_cfg, TaskConfig), (gps_cfg, GPSConfig)):
+        if not isinstance(cfg, cls):
+            raise ValueError(f"expected a {cls.__name__}, got {type(cfg).__name__}")
+    if gps_cfg.history != task_cfg.history:
+        raise ValueError(f"history: the task's n={task_cfg.history!r} and the algorithm's "
+                         f"n={gps_cfg.history!r} differ")
+    check_compatible(rig_cfg, task_cfg)
+    make_pouring_cost(gps_cfg.cost, task_cfg.horizon)
+
+
+def experiment_config(rig_cfg, task_cfg, gps_cfg, *, iterations, seeds, seed, eval_fills) -> dict:
+    """The "config" entry of results.json."""
+    return {"rig": config_to_json(rig_cfg), "task": config_to_json(task_cfg),
+            "gps": config_to_json(gps_cfg),
+            "experiment": {"iterations": iterations, "seeds": seeds, "seed": seed,
+                           "eval_fills": eval_fills, "tolerance_g": TOLERANCE_G,
+                           "eval_fill_seed": EVAL_FILL_SEED, "eval_key_seed": EVAL_KEY_SEED}}
+
+
+def _resume_view(config: dict) -> dict:
+    exp = config["experiment"]
+    return {"rig": config["rig"], "task": config["task"], "gps": config["gps"],
+            "seeds": exp["seeds"], "seed": exp["seed"]}
+
+
+def seed_keys(seed: int, seeds: int) -> jax.Array:
+    """[seeds, 2] keys PRNGKey(seed + k): seed k of a K-seed run is the run with seed + k."""
+    return jnp.stack([jax.random.PRNGKey(seed + k) for k in range(seeds)])
+
+
+def eval_fill_values(task_cfg: TaskConfig, count: int) -> np.ndarray:
+    """count: fills drawn uniformly from [fill_min_g, fill_max_g] with EVAL_FILL_SEED,
+    redrawn where one comes within 1e-6 g of a training condition -> [count]."""
+    rng = np.random.default_rng(EVAL_FILL_SEED)
+    lo, hi = task_cfg.fill_min_g, task_cfg.fill_max_g
+    fills = rng.uniform(lo, hi, count)
+    if hi > lo:
+        train = task_cfg.fills
+        for i in range(count):
+            while np.min(np.abs(fills[i] - train)) < 1e-6:
+                fills[i] = rng.uniform(lo, hi)
+    return fills
+
+
+# ----------------------------------------------------------------------------- programs
+
+
+@dataclasses.dataclass(frozen=True)
+class Programs:
+    """The compiled programs of one configuration and seed count K.
+
+    init(keys: [K, 2] of seed_keys) -> GPSState [K, ...]; iteration(state) -> (state,
+    metrics [K, ...]); evaluate(E) -> the compiled (params [K, ...], fills: [E],
+    keys: [K, 2]) -> errors [K, E], compiled on first use per E. state_shape: the
+    GPSState's ShapeDtypeStructs (to restore checkpoints); compile_s: init + iteration.
+    """
+
+    init: Any
+    iteration: Any
+    evaluate_fn: Any
+    state_shape: Any
+    compile_s: float
+    _evaluate: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
+
+    def evaluate(self, E: int):
+        """-> (compiled evaluation for E fills, its compile time (0 when cached))."""
+        if E in self._evaluate:
+            return self._evaluate[E], 0.0
+        K = jax.tree.leaves(self.state_shape)[0].shape[0]
+        key = self.state_shape.key
+        c, t = _compiled(jax.vmap(self.evaluate_fn, in_axes=(0, None, 0)), self.state_shape.params,
+                         jax.ShapeDtypeStruct((E,), jnp.float64),
+                         jax.ShapeDtypeStruct((K,) + key.shape[1:], key.dtype))
+        self._evaluate[E] = c
+        return c, t
+
+
+def _compiled(fn, *args):
+    """AOT-compile fn for args (arrays or ShapeDtypeStructs) -> (compiled, seconds)."""
+    t0 = time.perf_counter()
+    c = jax.jit(fn).lower(*args).compile()
+    return c, time.perf_counter() - t0
+
+
+@functools.lru_cache(maxsize=8)
+def build_programs(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, seeds: int) -> Programs:
+    """Compile init and iteration of make_gps, vmapped over `seeds`; cached by the (frozen,
+    hashable) configs so every run of a process with the same configs reuses them."""
+    validate(rig_cfg, task_cfg, gps_cfg, seeds=seeds)
+    rig = make_rig(rig_cfg, task_cfg)
+    init, iteration, evaluate = make_gps(
+        gps_cfg, lambda p, c, f, k: rollout(rig, p, c, f, k), task_cfg.fills,
+        T=task_cfg.horizon, dt=task_cfg.dt, max_velocity=rig_cfg.max_velocity, du=1)
+    k = jax.eval_shape(lambda: jax.random.PRNGKey(0))
+    keys = jax.ShapeDtypeStruct((seeds,) + k.shape, k.dtype)
+
+    def gps_init(key):  # the key only: lam and eta keep their defaults
+        return init(key)
+
+    vinit = jax.vmap(gps_init)
+    init_c, t_init = _compiled(vinit, keys)
+    state_shape = jax.eval_shape(vinit, keys)
+    iter_c, t_iter = _compiled(jax.vmap(iteration), state_shape)
+    return Programs(init=init_c, iteration=iter_c, evaluate_fn=evaluate, state_shape=state_shape,
+                    compile_s=t_init + t_iter)
+
+
+# ----------------------------------------------------------------------------- results
+
+
+def iteration_row(i: int, metrics: dict, wall_s: float) -> dict:
+    """One entry of results["iterations"] from the [K, ...] metrics of iteration i."""
+    e = np.asarray(metrics["errors_g"], np.float64)  # [K, N]
+    K = e.shape[0]
+    return {
+        "iteration": int(i),
+        "errors_g": (e[0] if K == 1 else e).tolist(),
+        "mean_abs_error_g": float(np.mean(np.abs(e))),
+        "max_abs_error_g": float(np.max(np.abs(e))),
+        "std_error_g": float(np.std(e)),
+        "cost": float(np.mean(metrics["cost"])),
+        "wall_s": float(wall_s),
+        "diagnostics": {
+            "ilqg_cost_before": float(np.mean(metrics["ilqg_cost_before"])),
+            "ilqg_cost_after": float(np.mean(metrics["ilqg_cost_after"])),
+            "ilqg_status_max": int(np.max(metrics["ilqg_status"])),
+            "policy_loss": float(np.mean(metrics["policy_loss"])),
+        },
+    }
+
+
+def errors_array(results: dict) -> np.ndarray:
+    """The errors of every iteration as [I, K, N] (K = 1 for a single-seed run)."""
+    e = np.asarray([r["errors_g"] for r in results["iterations"]], np.float64)
+    return e[:, None, :] if e.ndim == 2 else e
+
+
+def _first(mask: np.ndarray, its: np.ndarray):
+    """First iteration where mask: [I] holds, or None."""
+    return int(its[np.argmax(mask)]) if mask.any() else None
+
+
+def _first_staying(mask: np.ndarray, its: np.ndarray):
+    """First iteration from which mask: [I] holds to the end, or None."""
+    if not mask.size or not mask[-1]:
+        return None
+    bad = np.nonzero(~mask)[0]
+    return int(its[bad[-1] + 1]) if bad.size else int(its[0])
+
+
+def summarize(results: dict, tolerance: float = TOLERANCE_G, by: int = 33) -> dict:
+    """What RESULTS.md reports, per seed (lists of K; scalars when K = 1):
+
+    converged_iteration: the first iteration with every |error| <= tolerance;
+    converged_stays_iteration: the first from which that holds to the last iteration;
+    std_below_tol_iteration / std_below_tol_stays_iteration: the same for the std over
+    conditions < tolerance; final_mean_abs_error_g, final_max_abs_error_g; and
+    seeds_converged_by: how many seeds converged at iteration `by` (33, the paper's) or earlier.
+    """
+    e = errors_array(results)  # [I, K, N]
+    its = np.asarray([r["iteration"] for r in results["iterations"]])
+    K = e.shape[1] if e.size else results["config"]["experiment"]["seeds"]
+    ok = np.all(np.abs(e) <= tolerance, axis=-1)  # [I, K]
+    std_ok = np.std(e, axis=-1) < tolerance
+    per = {
+        "converged_iteration": [_first(ok[:, k], its) for k in range(K)],
+        "converged_stays_iteration": [_first_staying(ok[:, k], its) for k in range(K)],
+        "std_below_tol_iteration": [_first(std_ok[:, k], its) for k in range(K)],
+        "std_below_tol_stays_iteration": [_first_staying(std_ok[:, k], its) for k in range(K)],
+        "final_mean_abs_error_g": [float(np.mean(np.abs(e[-1, k]))) if e.size else None for k in range(K)],
+        "final_max_abs_error_g": [float(np.max(np.abs(e[-1, k]))) if e.size else None for k in range(K)],
+    }
+    out = {k: (v[0] if K == 1 else v) for k, v in per.items()}
+    out["tolerance_g"] = tolerance
+    out["seeds_converged_by"] = {"iteration": by, "seeds": sum(
+        c is not None and c <= by for c in per["converged_iteration"]), "of": K}
+    return out
+
+
+def versions() -> dict:
+    out = {}
+    for key, dist in (("jax", "jax"), ("jaxlib", "jaxlib"), ("flax", "flax"), ("optax", "optax"),
+                      ("orbax", "orbax-checkpoint"), ("mujoco", "mujoco"), ("mjx", "mujoco-mjx"),
+                      ("numpy", "numpy"), ("gpsjax", "gpsjax")):
+        try:
+            out[key] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[key] = gpsjax.__version__ if key == "gpsjax" else None
+    return out
+
+
+def device() -> str:
+    d = jax.devices()
+    return f"{d[0].device_kind} ({d[0].platform}, {len(d)} device{'s' if len(d) > 1 else ''})"
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """Write to a temporary file beside path, then os.replace: never a half-written file."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: Path, obj) -> None:
+    _atomic_write(Path(path), (json.dumps(obj, indent=1) + "\n").encode())
+
+
+def errors_csv(results: dict) -> str:
+    """iteration, seed, e_0 .. e_{N-1}: one line per iteration and seed."""
+    seed0 = results["config"]["experiment"]["seed"]
+    e = errors_array(results)
+    N = len(results["fills_g"])
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["iteration", "seed"] + [f"e_{c}" for c in range(N)])
+    for r, ei in zip(results["iterations"], e):
+        for k, ek in enumerate(ei):
+            w.writerow([r["iteration"], seed0 + k] + [repr(float(x)) for x in ek])
+    return buf.getvalue()
+
+
+def write_outputs(out: Path, results: dict) -> None:
+    write_json(out / "results.json", results)
+    _atomic_write(out / "errors.csv", errors_csv(results).encode())
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+
+def _manager(ckpt_dir: Path, max_to_keep: int):
+    import orbax.checkpoint as ocp
+
+    return ocp.CheckpointManager(
+        ckpt_dir.absolute(), options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
+
+
+def _save(mngr, step: int, state, history: dict) -> None:
+    import orbax.checkpoint as ocp
+
+    mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                            history=ocp.args.JsonSave(history)))
+
+
+def _restore(mngr, step: int, state_shape):
+    import orbax.checkpoint as ocp
+
+    r = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(state_shape),
+                                                   history=ocp.args.JsonRestore()))
+    return r["state"], r["history"]
+
+
+def _check_resumable(out: Path, config: dict, iterations: int, resume: bool) -> Optional[int]:
+    """The latest checkpointed iteration to resume from (None: start afresh); raises
+    ValueError when the checkpoints belong to another config, or exist without resume."""
+    ckpt = out / "checkpoints"
+    cfg_file = ckpt / CONFIG_FILE
+    steps = sorted(int(p.name) for p in ckpt.iterdir() if p.is_dir() and p.name.isdigit()) \
+        if ckpt.is_dir() else []
+    if not steps and not cfg_file.exists():
+        return None
+    if not resume:
+        raise ValueError(f"out={str(out)!r} already holds checkpoints of a run: pass --resume to "
+                         f"continue it, --overwrite to start afresh, or another --out")
+    if cfg_file.exists():
+        saved = json.loads(cfg_file.read_text())
+        want, have = _resume_view(config), _resume_view(saved)
+        if want != have:
+            diffs = _diff(have, want)
+            raise ValueError(f"resume: the checkpoints in {str(ckpt)!r} were made with another "
+                             f"config; differences (checkpoint -> now): {'; '.join(diffs[:8])}")
+    if steps and steps[-1] > iterations:
+        raise ValueError(f"iterations={iterations}: the latest checkpoint is already at iteration "
+                         f"{steps[-1]}")
+    return steps[-1] if steps else None
+
+
+def _diff(a, b, prefix=""):
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [f"{prefix[:-1]}: {a!r} -> {b!r}"]
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, *,
+                   iterations: int = 40, seeds: int = 1, seed: int = 0, out="runs/pour",
+                   resume: bool = False, overwrite: bool = False, eval_fills: int = 50,
+                   progress: bool = True, figures: bool = True, max_to_keep: int = 3) -> dict:
+    """Run GPS for `iterations` iterations on `seeds` seeds (seed, ..., seed + seeds - 1)
+    and return the results dict (the content of out/results.json, see the module doc).
+
+    Everything is validated (ValueError) and compiled before anything is written to out.
+    resume: continue from the latest checkpoint in out/checkpoints (from scratch if none);
+    overwrite: delete out's checkpoints first (otherwise existing ones are refused).
+    eval_fills: fills of the generalization test (0: none). figures: write Figure 3.
+    """
+    validate(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds, seed=seed,
+             eval_fills=eval_fills)
+    if isinstance(max_to_keep, bool) or not isinstance(max_to_keep, int) or max_to_keep < 1:
+        raise ValueError(f"max_to_keep={max_to_keep!r}: must be an integer >= 1")
+    if resume and overwrite:
+        raise ValueError("resume and overwrite exclude each other")
+    out = Path(out)
+    config = experiment_config(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds,
+                               seed=seed, eval_fills=eval_fills)
+    start = None if overwrite else _check_resumable(out, config, iterations, resume)
+
+    misses = build_programs.cache_info().misses
+    progs = build_programs(rig_cfg, task_cfg, gps_cfg, seeds)
+    compile_s = progs.compile_s if build_programs.cache_info().misses > misses else 0.0
+    if eval_fills:
+        evaluate, t_eval = progs.evaluate(eval_fills)
+        compile_s += t_eval
+
+    # Nothing has been written up to here.
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_dir = out / "checkpoints"
+    if overwrite and ckpt_dir.exists():
+        import shutil
+
+        shutil.rmtree(ckpt_dir)
+    mngr = _manager(ckpt_dir, max_to_keep)
+    write_json(ckpt_dir / CONFIG_FILE, config)
+    keys = seed_keys(seed, seeds)
+
+    if start is not None:
+        state, hist = _restore(mngr, start, progs.state_shape)
+        rows, timing = hist["rows"], hist["timing"]
+        timing["compile_s"] += compile_s
+    else:
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(progs.init(keys))
+        rows, timing = [], {"compile_s": compile_s, "run_s": time.perf_counter() - t0}
+        start = 0
+
+    results = {"config": config, "fills_g": task_cfg.fills.tolist(), "iterations": rows,
+               "converged_iteration": None, "summary": None, "generalization": None,
+               "timing": timing, "device": device(), "versions": versions()}
+
+    def refresh():
+        results["summary"] = summarize(results)
+        results["converged_iteration"] = results["summary"]["converged_iteration"]
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=iterations, initial=start, desc="GPS", unit="it", disable=not progress,
+               dynamic_ncols=True)
+    try:
+        for i in range(start + 1, iterations + 1):
+            t0 = time.perf_counter()
+            state, metrics = progs.iteration(state)
+            metrics = jax.device_get(metrics)
+            wall = time.perf_counter() - t0
+            timing["run_s"] += wall
+            rows.append(iteration_row(i, metrics, wall))
+            _save(mngr, i, state, {"rows": rows, "timing": timing})
+            refresh()
+            write_outputs(out, results)
+            bar.set_postfix(mean=f"{rows[-1]['mean_abs_error_g']:.1f}g",
+                            max=f"{rows[-1]['max_abs_error_g']:.1f}g")
+            bar.update(1)
+    finally:
+        bar.close()
+        mngr.wait_until_finished()
+        mngr.close()
+
+    refresh()
+    if eval_fills:
+        fills = eval_fill_values(task_cfg, eval_fills)
+        ekeys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(EVAL_KEY_SEED), seed + k)
+                           for k in range(seeds)])
+        t0 = time.perf_counter()
+        err = np.asarray(jax.device_get(evaluate(state.params, jnp.asarray(fills), ekeys)), np.float64)
+        timing["run_s"] += time.perf_counter() - t0
+        results["generalization"] = {
+            "fills_g": fills.tolist(),
+            "errors_g": (err[0] if seeds == 1 else err).tolist(),
+            "mean_abs_error_g": float(np.mean(np.abs(err))),
+            "max_abs_error_g": float(np.max(np.abs(err))),
+            "std_error_g": float(np.std(err)),
+            "within_tolerance": float(np.mean(np.abs(err) <= TOLERANCE_G)),
+        }
+    write_outputs(out, results)
+    if figures:
+        from gpsjax import plots
+
+        plots.save_figure3(results, out)
+    return results
+
+
+# ----------------------------------------------------------------------------- command line
+
+app = typer.Typer(add_completion=False, rich_markup_mode=None,
+                  help="Guided policy search on the simulated pouring rig (the paper's experiment).")
+
+_D_RIG, _D_TASK, _D_GPS = RigConfig(), TaskConfig(), GPSConfig()
+
+# config field -> the option that sets it, to name the option in error messages
+_OPTION_OF = {
+    "history": "--history", "num_conditions": "--conditions", "target_g": "--target",
+    "fill_min_g": "--fill-min", "fill_max_g": "--fill-max", "horizon": "--horizon",
+    "rate_hz": "--rate-hz", "cup_radius_cm": "--cup-radius", "cup_height_cm": "--cup-height",
+    "scale_window_min_s": "--scale-window-min", "scale_window_max_s": "--scale-window-max",
+    "scale_noise_g": "--scale-noise", "inner_steps": "--inner-steps", "iterations": "--iterations",
+    "seeds": "--seeds", "seed": "--seed", "eval_fills": "--eval-fills", "max_to_keep": "--max-to-keep",
+}
+
+
+def _bad(e: Exception) -> typer.BadParameter:
+    """A config's ValueError ("field=value: why") as a usage error naming the option."""
+    msg = str(e)
+    head = msg.split(":", 1)[0]
+    if head.startswith("--set"):
+        return typer.BadParameter(msg, param_hint="'--set'")
+    field = head.split("=", 1)[0].strip() if "=" in head else None
+    hint = _OPTION_OF.get(field)
+    return typer.BadParameter(msg, param_hint=f"'{hint}'" if hint else None)
+
+
+@app.command()
+def main(
+    iterations: int = typer.Option(40, help="GPS iterations to run (in all, counting resumed ones)."),
+    seed: int = typer.Option(0, help="Seed of the first run (PRNGKey(seed))."),
+    seeds: int = typer.Option(1, help="Independent runs, vmapped in one program; run k uses seed + k."),
+    history: int = typer.Option(_D_TASK.history, help="n: states in the policy's and the dynamics' "
+                                "input (the current one + n - 1 previous)."),
+    conditions: int = typer.Option(_D_TASK.num_conditions, help="Training conditions: initial fills "
+                                   "evenly spaced over [fill-min, fill-max]."),
+    target: float = typer.Option(_D_TASK.target_g, help="Grams to pour (below --fill-min)."),
+    fill_min: float = typer.Option(_D_TASK.fill_min_g, help="Smallest initial fill (g)."),
+    fill_max: float = typer.Option(_D_TASK.fill_max_g, help="Largest initial fill (g), at most the "
+                                   "cup's capacity pi R^2 H."),
+    horizon: int = typer.Option(_D_TASK.horizon, help="T: control steps per rollout."),
+    rate_hz: float = typer.Option(_D_TASK.rate_hz, help="Control rate (Hz); a whole number of "
+                                  "scale samples per step."),
+    cup_radius: float = typer.Option(_D_RIG.cup_radius_cm, help="Rig: the cup's radius (cm)."),
+    cup_height: float = typer.Option(_D_RIG.cup_height_cm, help="Rig: the cup's height (cm)."),
+    scale_window_min: float = typer.Option(_D_RIG.scale_window_min_s, help="Rig: shortest moving-"
+                                           "average window of the scale (s), drawn per rollout."),
+    scale_window_max: float = typer.Option(_D_RIG.scale_window_max_s, help="Rig: longest one (s)."),
+    scale_noise: float = typer.Option(_D_RIG.scale_noise_g, help="Rig: std of the scale's reading "
+                                      "noise (g)."),
+    eval_fills: int = typer.Option(50, help="Generalization: evaluate the final policy on this many "
+                                   "fills drawn uniformly from [fill-min, fill-max] (fixed seed, no "
+                                   "training condition); 0 skips it."),
+    out: Path = typer.Option(Path("runs/pour"), help="Output directory: results.json, errors.csv, "
+                             "fig3a_errors.png, fig3b_mean_std.png, checkpoints/."),
+    resume: bool = typer.Option(False, help="Continue from the latest checkpoint in OUT (which must "
+                                "come from the same config); from scratch if there is none."),
+    overwrite: bool = typer.Option(False, help="Delete the checkpoints in OUT and start afresh."),
+    progress: bool = typer.Option(True, help="Show a progress bar (mean and max |error|)."),
+    figures: bool = typer.Option(True, help="Draw Figure 3 into OUT at the end."),
+    max_to_keep: int = typer.Option(3, help="Checkpoints kept (the latest ones)."),
+    inner_steps: Optional[int] = typer.Option(None, hidden=True, help="iLQG + policy-fit pairs per "
+                                              "iteration (default: GPSConfig's)."),
+    overrides: Optional[list[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="Advanced: override any config field, "
+                                        "SECTION.FIELD=VALUE with SECTION rig, task or gps (nested: "
+                                        "gps.policy_fit.num_steps=50), VALUE as JSON. Repeatable; "
+                                        "applied after the other options."),
+) -> None:
+    """Run guided policy search on the pouring rig, write the results, the figures and
+    checkpoints to OUT, and print a summary. Bad values fail before anything is written."""
+    try:
+        rig_cfg = RigConfig(cup_radius_cm=cup_radius, cup_height_cm=cup_height,
+                            scale_window_min_s=scale_window_min, scale_window_max_s=scale_window_max,
+                            scale_noise_g=scale_noise)
+        task_cfg = TaskConfig(horizon=horizon, rate_hz=rate_hz, num_conditions=conditions,
+                              fill_min_g=fill_min, fill_max_g=fill_max, target_g=target, history=history)
+        gps_kw = {"history": history}
+        if inner_steps is not None:
+            gps_kw["inner_steps"] = inner_steps
+        gps_cfg = GPSConfig(**gps_kw)
+        rig_cfg, task_cfg, gps_cfg = apply_overrides(rig_cfg, task_cfg, gps_cfg, overrides or ())
+        validate(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds, seed=seed,
+                 eval_fills=eval_fills)
+        res = run_experiment(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds, seed=seed,
+                             out=out, resume=resume, overwrite=overwrite, eval_fills=eval_fills,
+                             progress=progress, figures=figures, max_to_keep=max_to_keep)
+    except ValueError as e:
+        raise _bad(e) from None
+    s, t = res["summary"], res["timing"]
+    typer.echo(f"compile {t['compile_s']:.1f} s, run {t['run_s']:.1f} s on {res['device']}")
+    if res["iterations"]:
+        last = res["iterations"][-1]
+        typer.echo(f"iteration {last['iteration']}: mean |error| {last['mean_abs_error_g']:.2f} g, "
+                   f"max {last['max_abs_error_g']:.2f} g, std {last['std_error_g']:.2f} g")
+    typer.echo(f"converged (all within {TOLERANCE_G:g} g) at iteration: {s['converged_iteration']}")
+    if res["generalization"]:
+        g = res["generalization"]
+        typer.echo(f"generalization on {len(g['fills_g'])} fills: mean |error| "
+                   f"{g['mean_abs_error_g']:.2f} g, max {g['max_abs_error_g']:.2f} g")
+    typer.echo(f"results in {out}")
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,156 @@
+"""The paper's Figure 3 and the history ablation, from results dicts (gpsjax.experiment).
+
+Every function takes the results dict (the content of results.json) and
+returns a matplotlib ``Figure`` built without pyplot, so it neither needs a
+display nor changes a notebook's backend; ``path`` saves it as a PNG
+(atomically: a temporary file, then os.replace).
+
+- :func:`plot_errors`: Figure 3(a), the signed error of every condition per
+  iteration with the +-10 g band (with K seeds: every seed's lines, lighter);
+- :func:`plot_mean_std`: Figure 3(b), the mean +- std of the errors per
+  iteration (with K seeds: over seeds and conditions);
+- :func:`plot_history_ablation`: mean |error| per iteration of several runs,
+  labelled (e.g. n = 1 against n = 4), with the spread over seeds.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
+
+TOLERANCE_G = 10.0
+
+
+def _errors(results: dict):
+    """(iterations: [I], errors: [I, K, N]) of a results dict."""
+    its = np.asarray([r["iteration"] for r in results["iterations"]])
+    e = np.asarray([r["errors_g"] for r in results["iterations"]], np.float64)
+    if e.ndim == 2:
+        e = e[:, None, :]
+    return its, e
+
+
+def _save(fig: Figure, path) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _band(ax, tol: float) -> None:
+    ax.axhspan(-tol, tol, color="tab:green", alpha=0.12, lw=0, label=f"±{tol:g} g")
+    ax.axhline(0.0, color="k", lw=0.6)
+
+
+def plot_errors(results: dict, path=None, tolerance: float = TOLERANCE_G) -> Figure:
+    """Figure 3(a): error (g, poured - target) of each condition per iteration.
+
+    One line per condition (and per seed), labelled by its fill; ax.lines[k * N + c]
+    holds seed k's condition c.
+    """
+    its, e = _errors(results)
+    K, N = e.shape[1], e.shape[2]
+    fills = results.get("fills_g") or [None] * N
+    fig = Figure(figsize=(7, 4.2))
+    ax = fig.add_subplot()
+    colors = [f"C{c % 10}" for c in range(N)]
+    for k in range(K):
+        for c in range(N):
+            label = (f"{fills[c]:.0f} g" if fills[c] is not None else f"condition {c}") if k == 0 else None
+            ax.plot(its, e[:, k, c], color=colors[c], lw=1.2 if K == 1 else 0.7,
+                    alpha=1.0 if K == 1 else 0.5, marker="." if K == 1 else None, label=label)
+    _band(ax, tolerance)
+    ax.set_xlabel("iteration")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_ylabel("error (g)")
+    ax.set_title("Error of each condition" + (f" ({K} seeds)" if K > 1 else ""))
+    if N <= 12:
+        ax.legend(title="initial fill", fontsize=7, title_fontsize=7, ncol=2, loc="best")
+    if path is not None:
+        _save(fig, path)
+    return fig
+
+
+def mean_std(results: dict):
+    """(iterations [I], mean [I], std [I]) of the errors over seeds and conditions."""
+    its, e = _errors(results)
+    flat = e.reshape(e.shape[0], -1)
+    return its, flat.mean(axis=1), flat.std(axis=1)
+
+
+def plot_mean_std(results: dict, path=None, tolerance: float = TOLERANCE_G) -> Figure:
+    """Figure 3(b): mean +- std of the errors per iteration (over seeds and conditions).
+
+    ax.lines[0] is the mean; ax.collections[-1] the +-std region.
+    """
+    its, m, s = mean_std(results)
+    fig = Figure(figsize=(7, 4.2))
+    ax = fig.add_subplot()
+    ax.plot(its, m, color="tab:blue", marker="." if len(its) < 60 else None, label="mean")
+    _band(ax, tolerance)
+    ax.fill_between(its, m - s, m + s, color="tab:blue", alpha=0.25, lw=0, label="± std")
+    K = _errors(results)[1].shape[1]
+    ax.set_xlabel("iteration")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_ylabel("error (g)")
+    ax.set_title("Mean and standard deviation of the error"
+                 + (f" (over {K} seeds x conditions)" if K > 1 else ""))
+    ax.legend(fontsize=8)
+    if path is not None:
+        _save(fig, path)
+    return fig
+
+
+def save_figure3(results: dict, out) -> list[Path]:
+    """Write fig3a_errors.png and fig3b_mean_std.png into out -> their paths."""
+    out = Path(out)
+    paths = [out / "fig3a_errors.png", out / "fig3b_mean_std.png"]
+    plot_errors(results, paths[0])
+    plot_mean_std(results, paths[1])
+    return paths
+
+
+def mean_abs_per_seed(results: dict):
+    """(iterations [I], mean |error| over conditions [I, K])."""
+    its, e = _errors(results)
+    return its, np.abs(e).mean(axis=2)
+
+
+def plot_history_ablation(runs: Mapping[str, dict], path=None, log: bool = True,
+                          tolerance: float = TOLERANCE_G) -> Figure:
+    """Mean |error| per iteration for several runs, e.g. {"n = 1": r1, "n = 4": r4}.
+
+    The line is the mean over seeds of the mean |error| over conditions (ax.lines[j]
+    for the j-th run); with several seeds the min-max over seeds is shaded.
+    """
+    fig = Figure(figsize=(7, 4.2))
+    ax = fig.add_subplot()
+    for j, (label, res) in enumerate(runs.items()):
+        its, a = mean_abs_per_seed(res)
+        ax.plot(its, a.mean(axis=1), color=f"C{j}", label=label + (f" ({a.shape[1]} seeds)"
+                                                                   if a.shape[1] > 1 else ""))
+        if a.shape[1] > 1:
+            ax.fill_between(its, a.min(axis=1), a.max(axis=1), color=f"C{j}", alpha=0.2, lw=0)
+    ax.axhline(tolerance, color="tab:green", ls="--", lw=0.8, label=f"{tolerance:g} g")
+    if log:
+        ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_ylabel("mean |error| (g)")
+    ax.set_title("History length n")
+    ax.legend(fontsize=8)
+    if path is not None:
+        _save(fig, path)
+    return fig

@@ -1,0 +1,366 @@
+"""The experiment runner: one jitted iteration, resume, seeds, results.json, CLI validation, figures.
+
+Every GPS run here uses ONE tiny configuration (T = 10, 3 conditions, n = 2, 2 inner
+steps, short fits), so the whole file compiles exactly five programs: init and
+iteration for K = 1 and K = 2 seeds, and the K = 1 evaluation (build_programs caches
+them by config; the CLI runs hit the same cache). The runs are module fixtures that
+several tests read.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from gpsjax import experiment as ex
+from gpsjax import plots
+from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.control.cost import make_pouring_cost, total_cost
+from gpsjax.dynamics import DynamicsConfig
+from gpsjax.gps import GPSConfig
+from gpsjax.policy import PolicyFitConfig
+
+RIG = RigConfig()
+TASK = TaskConfig(horizon=10, num_conditions=3, fill_min_g=200.0, fill_max_g=400.0, history=2)
+GPS = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, max_rollouts=8,
+                policy_fit=PolicyFitConfig(num_steps=20, samples_per_point=5),
+                dynamics=DynamicsConfig(em_iters=10, num_components=2, kmeans_iters=3))
+# The same configuration on the command line.
+TINY_ARGS = ["--horizon", "10", "--conditions", "3", "--history", "2", "--inner-steps", "2",
+             "--set", "gps.initial_rollouts=2", "--set", "gps.samples_per_iteration=1",
+             "--set", "gps.max_rollouts=8", "--set", "gps.policy_fit.num_steps=20",
+             "--set", "gps.policy_fit.samples_per_point=5", "--set", "gps.dynamics.em_iters=10",
+             "--set", "gps.dynamics.num_components=2", "--set", "gps.dynamics.kmeans_iters=3",
+             "--no-progress"]
+EVAL = 4
+runner = CliRunner()
+
+
+def run(out, **kw):
+    kw = {"iterations": 3, "seed": 0, "seeds": 1, "eval_fills": EVAL, "progress": False,
+          "figures": False, **kw}
+    return ex.run_experiment(RIG, TASK, GPS, out=out, **kw)
+
+
+def cli(*args):
+    return runner.invoke(ex.app, [*TINY_ARGS, *map(str, args)])
+
+
+@pytest.fixture(scope="module")
+def tmp(tmp_path_factory):
+    return tmp_path_factory.mktemp("exp")
+
+
+@pytest.fixture(scope="module")
+def full(tmp):
+    """3 uninterrupted iterations, seed 0, with figures."""
+    return run(tmp / "full", figures=True)
+
+
+@pytest.fixture(scope="module")
+def resumed(tmp, full):
+    """2 iterations through the CLI, then --resume to 3."""
+    out = tmp / "resumed"
+    r1 = cli("--iterations", 2, "--eval-fills", EVAL, "--no-figures", "--out", out)
+    assert r1.exit_code == 0, r1.output
+    first = json.loads((out / "results.json").read_text())
+    r2 = cli("--iterations", 3, "--eval-fills", EVAL, "--no-figures", "--out", out, "--resume")
+    assert r2.exit_code == 0, r2.output
+    return first, json.loads((out / "results.json").read_text()), out
+
+
+@pytest.fixture(scope="module")
+def seed1(tmp, full):
+    return run(tmp / "seed1", seed=1, iterations=2, eval_fills=0)
+
+
+@pytest.fixture(scope="module")
+def two_seeds(tmp, full):
+    return run(tmp / "two", seed=0, seeds=2, iterations=2, eval_fills=0)
+
+
+# ----------------------------------------------------------------------------- one iteration
+
+
+def test_one_iteration_jitted_finite_and_lowers_the_cost():
+    progs = ex.build_programs(RIG, TASK, GPS, 1)
+    assert ex.build_programs(RIG, TASK, GPS, 1) is progs  # cached by config
+    state0 = progs.init(ex.seed_keys(3, 1))
+    state1, m = progs.iteration(state0)
+    m = jax.device_get(m)
+    N = TASK.num_conditions
+    for k in ("errors_g", "ilqg_cost_before", "ilqg_cost_after", "ilqg_status"):
+        assert np.shape(m[k]) == (1, N), k
+    for k, v in m.items():
+        assert np.all(np.isfinite(v)), k
+    assert int(state1.iteration[0]) == 1
+    assert np.all(np.asarray(state1.count) == np.asarray(state0.count) + 1 + GPS.samples_per_iteration)
+    # iLQG lowers the cost under the learned model: the last inner step's result is
+    # cheaper than the PID nominal it started from (the first step has lam = 0, so its
+    # cost_before is the plain pouring cost)
+    assert np.all(m["ilqg_cost_after"] < m["ilqg_cost_before"]), m
+    cost = make_pouring_cost(GPS.cost, TASK.horizon)
+    c = lambda tr: np.asarray(jax.vmap(jax.vmap(lambda X, U: total_cost(cost, X, U)))(tr.X, tr.U))
+    np.testing.assert_allclose(c(state0.nominal), m["ilqg_cost_before"], rtol=1e-9)
+    assert np.all(c(state1.trajectory) < c(state0.nominal))
+    # the reported errors are the evaluation rollouts', error = poured - target in [-target, fill - target]
+    assert np.all(m["errors_g"] >= -TASK.target_g - 1e-9)
+    assert np.all(m["errors_g"] <= TASK.fills - TASK.target_g + 1e-9)
+
+
+# ----------------------------------------------------------------------------- results.json
+
+
+def test_results_follow_the_schema(full, tmp):
+    out = tmp / "full"
+    on_disk = json.loads((out / "results.json").read_text())
+    assert on_disk == json.loads(json.dumps(full))
+    r = on_disk
+    assert {"config", "iterations", "converged_iteration", "timing", "device", "versions",
+            "generalization", "summary", "fills_g"} <= set(r)
+    assert set(r["config"]) == {"rig", "task", "gps", "experiment"}
+    assert r["config"]["rig"] == dataclasses.asdict(RIG)
+    assert r["config"]["task"] == dataclasses.asdict(TASK)
+    assert r["config"]["gps"]["dynamics"]["em_iters"] == 10
+    assert r["config"]["gps"]["ilqg"]["alphas"] == list(GPS.ilqg.alphas)
+    assert r["config"]["experiment"]["seeds"] == 1
+    np.testing.assert_array_equal(r["fills_g"], TASK.fills)
+    assert [row["iteration"] for row in r["iterations"]] == [1, 2, 3]
+    for row in r["iterations"]:
+        assert {"iteration", "errors_g", "mean_abs_error_g", "max_abs_error_g", "std_error_g",
+                "cost", "wall_s"} <= set(row)
+        e = np.asarray(row["errors_g"])
+        assert e.shape == (TASK.num_conditions,) and isinstance(row["errors_g"][0], float)
+        assert row["mean_abs_error_g"] == pytest.approx(np.mean(np.abs(e)), rel=1e-12)
+        assert row["max_abs_error_g"] == pytest.approx(np.max(np.abs(e)), rel=1e-12)
+        assert row["std_error_g"] == pytest.approx(np.std(e), rel=1e-12, abs=1e-12)
+        assert isinstance(row["cost"], float) and math.isfinite(row["cost"])
+        assert isinstance(row["wall_s"], float) and row["wall_s"] > 0
+    within = [all(abs(x) <= 10 for x in row["errors_g"]) for row in r["iterations"]]
+    conv = next((row["iteration"] for row, w in zip(r["iterations"], within) if w), None)
+    assert r["converged_iteration"] == conv
+    assert set(r["timing"]) == {"compile_s", "run_s"}
+    assert all(isinstance(v, float) and v >= 0 for v in r["timing"].values())
+    assert r["timing"]["run_s"] >= sum(row["wall_s"] for row in r["iterations"])
+    assert isinstance(r["device"], str) and r["device"]
+    assert {"jax", "flax", "optax", "orbax", "mujoco", "mjx", "numpy", "gpsjax"} <= set(r["versions"])
+    assert all(isinstance(v, str) for v in r["versions"].values())
+    g = r["generalization"]
+    assert len(g["fills_g"]) == len(g["errors_g"]) == EVAL
+    np.testing.assert_array_equal(g["fills_g"], ex.eval_fill_values(TASK, EVAL))
+    assert g["mean_abs_error_g"] == pytest.approx(np.mean(np.abs(g["errors_g"])), rel=1e-12)
+    assert g["max_abs_error_g"] == pytest.approx(np.max(np.abs(g["errors_g"])), rel=1e-12)
+
+
+def test_errors_csv_matches_results(full, tmp):
+    with open(tmp / "full" / "errors.csv") as f:
+        rows = list(csv.reader(f))
+    N = TASK.num_conditions
+    assert rows[0] == ["iteration", "seed"] + [f"e_{c}" for c in range(N)]
+    assert len(rows) == 1 + len(full["iterations"])
+    for line, it in zip(rows[1:], full["iterations"]):
+        assert int(line[0]) == it["iteration"] and int(line[1]) == 0
+        assert [float(x) for x in line[2:]] == it["errors_g"]  # repr: exact round trip
+
+
+def test_checkpoints_kept_with_their_config(full, tmp):
+    ckpt = tmp / "full" / "checkpoints"
+    steps = sorted(int(p.name) for p in ckpt.iterdir() if p.name.isdigit())
+    assert steps == [1, 2, 3]  # max_to_keep = 3
+    saved = json.loads((ckpt / ex.CONFIG_FILE).read_text())
+    assert saved == full["config"]
+    mngr = ex._manager(ckpt, 3)
+    state, hist = ex._restore(mngr, 3, ex.build_programs(RIG, TASK, GPS, 1).state_shape)
+    mngr.close()
+    assert int(state.iteration[0]) == 3
+    assert hist["rows"] == full["iterations"]
+
+
+def test_figure3_written_and_drawn_from_the_results(full, tmp):
+    for name in ("fig3a_errors.png", "fig3b_mean_std.png"):
+        data = (tmp / "full" / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+    its = [r["iteration"] for r in full["iterations"]]
+    e = np.asarray([r["errors_g"] for r in full["iterations"]])
+    ax = plots.plot_errors(full).axes[0]
+    for c in range(TASK.num_conditions):
+        np.testing.assert_array_equal(ax.lines[c].get_xdata(), its)
+        np.testing.assert_array_equal(ax.lines[c].get_ydata(), e[:, c])
+    ax = plots.plot_mean_std(full).axes[0]
+    np.testing.assert_allclose(ax.lines[0].get_ydata(), e.mean(axis=1), rtol=1e-12)
+
+
+def test_history_ablation_figure(full, two_seeds, tmp):
+    path = tmp / "ablation.png"
+    fig = plots.plot_history_ablation({"a": full, "b": two_seeds}, path)
+    ax = fig.axes[0]
+    np.testing.assert_allclose(ax.lines[0].get_ydata(), [r["mean_abs_error_g"] for r in full["iterations"]])
+    e2 = np.asarray([r["errors_g"] for r in two_seeds["iterations"]])  # [I, K, N]
+    np.testing.assert_allclose(ax.lines[1].get_ydata(), np.abs(e2).mean(axis=(1, 2)))
+    assert path.read_bytes()[:4] == b"\x89PNG"
+
+
+# ----------------------------------------------------------------------------- resume, seeds
+
+
+def test_resume_equals_an_uninterrupted_run(full, resumed):
+    first, final, out = resumed
+    assert [r["iteration"] for r in first["iterations"]] == [1, 2]
+    assert [r["iteration"] for r in final["iterations"]] == [1, 2, 3]
+    for a, b in zip(final["iterations"], full["iterations"]):
+        assert a["errors_g"] == b["errors_g"]  # bitwise: same program, same state, same keys
+        assert a["cost"] == b["cost"]
+    assert final["generalization"]["errors_g"] == full["generalization"]["errors_g"]
+    assert final["converged_iteration"] == full["converged_iteration"]
+    # the first two rows came from the checkpoint, untouched
+    assert final["iterations"][:2] == first["iterations"]
+
+
+def test_resume_with_another_config_fails_and_writes_nothing(resumed):
+    _, final, out = resumed
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*")}
+    r = cli("--iterations", 4, "--out", out, "--resume", "--target", 90)
+    assert r.exit_code != 0
+    assert "another config" in r.output and "target_g" in r.output and "90" in r.output
+    r = cli("--iterations", 4, "--out", out)  # no --resume: refuses to clobber
+    assert r.exit_code != 0 and "--resume" in r.output
+    r = cli("--iterations", 2, "--out", out, "--resume")  # behind the checkpoint
+    assert r.exit_code != 0 and "iterations=2" in r.output
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before
+
+
+def test_seeds_vmapped_equal_single_seed_runs(full, seed1, two_seeds, tmp):
+    np.testing.assert_array_equal(ex.seed_keys(5, 2)[1], jax.random.PRNGKey(6))
+    rows = two_seeds["iterations"]
+    assert np.shape(rows[0]["errors_g"]) == (2, TASK.num_conditions)
+    # K = 2 and K = 1 are two XLA programs whose batched reductions round differently
+    # (~1e-16); the fits amplify that to ~1e-8 g in two iterations. A wrong key
+    # derivation or a mixed-up seed axis would differ by grams.
+    for i, row in enumerate(rows):
+        e = np.asarray(row["errors_g"])
+        np.testing.assert_allclose(e[0], full["iterations"][i]["errors_g"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(e[1], seed1["iterations"][i]["errors_g"], rtol=0, atol=1e-6)
+        assert np.max(np.abs(e[0] - e[1])) > 1e-3  # the two seeds are different runs
+        assert row["mean_abs_error_g"] == pytest.approx(np.mean(np.abs(e)), rel=1e-12)
+        assert row["std_error_g"] == pytest.approx(np.std(e), rel=1e-12, abs=1e-12)
+    s = two_seeds["summary"]
+    assert isinstance(two_seeds["converged_iteration"], list) and len(two_seeds["converged_iteration"]) == 2
+    assert s["converged_iteration"] == two_seeds["converged_iteration"]
+    with open(tmp / "two" / "errors.csv") as f:
+        lines = list(csv.reader(f))[1:]
+    assert [(int(a[0]), int(a[1])) for a in lines] == [(1, 0), (1, 1), (2, 0), (2, 1)]
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+@pytest.mark.parametrize("args, option, value", [
+    (["--history", "0"], "--history", "0"),
+    (["--fill-max", "5000"], "--fill-max", "5000"),
+    (["--cup-radius", "-1"], "--cup-radius", "-1"),
+    (["--seeds", "0"], "--seeds", "0"),
+    (["--iterations", "0"], "--iterations", "0"),
+    (["--target", "250"], "--target", "250"),
+    (["--set", "gps.dynamics.num_components=0"], "--set", "0"),
+    (["--set", "gps.no_such_field=1"], "--set", "no_such_field"),
+])
+def test_bad_value_exits_nonzero_and_writes_nothing(tmp, args, option, value):
+    out = tmp / f"bad_{option.strip('-')}_{value}"
+    r = runner.invoke(ex.app, ["--out", str(out), "--no-progress", *args])
+    assert r.exit_code != 0
+    assert option in r.output and value in r.output, r.output
+    assert not out.exists()
+
+
+def test_help_explains_every_option():
+    r = runner.invoke(ex.app, ["--help"], env={"COLUMNS": "200"})
+    assert r.exit_code == 0
+    for opt in ("--iterations", "--seed ", "--seeds", "--history", "--conditions", "--target",
+                "--fill-min", "--fill-max", "--cup-radius", "--cup-height", "--scale-window-min",
+                "--scale-window-max", "--scale-noise", "--out", "--resume", "--eval-fills", "--set"):
+        line = next(l for l in r.output.splitlines() if l.strip().startswith(opt.strip()))
+        assert len(line.split(opt.strip(), 1)[1].strip()) > 10, line  # has a help text
+
+
+# ----------------------------------------------------------------------------- pieces
+
+
+def test_overrides_replace_nested_fields_and_name_bad_ones():
+    rig, task, gps = ex.apply_overrides(RIG, TASK, GPS, ["gps.ilqg.alphas=[1, 0.5]", "rig.cup_radius_cm=5",
+                                                         "gps.dynamics.prior_weighting=responsibility"])
+    assert gps.ilqg.alphas == (1, 0.5) and rig.cup_radius_cm == 5.0 and isinstance(rig.cup_radius_cm, float)
+    assert gps.dynamics.prior_weighting == "responsibility" and task == TASK
+    with pytest.raises(ValueError, match="lam"):
+        ex.apply_overrides(RIG, TASK, GPS, ["gps.lam=-1"])
+    with pytest.raises(ValueError, match="SECTION"):
+        ex.apply_overrides(RIG, TASK, GPS, ["gps.lam"])
+    with pytest.raises(ValueError, match="history"):
+        ex.validate(RIG, TASK, dataclasses.replace(GPS, history=3))
+
+
+def test_eval_fills_uniform_fixed_and_not_training_conditions():
+    f = ex.eval_fill_values(TaskConfig(), 2000)
+    np.testing.assert_array_equal(f, ex.eval_fill_values(TaskConfig(), 2000))
+    assert f.min() >= 200 and f.max() <= 400
+    assert np.min(np.abs(f[:, None] - TaskConfig().fills[None])) > 1e-6
+    hist, _ = np.histogram(f, bins=4, range=(200, 400))
+    assert np.all(np.abs(hist - 500) < 5 * math.sqrt(500 * 0.75))  # uniform, loosely
+
+
+def _first_ref(flags, its):
+    for f, i in zip(flags, its):
+        if f:
+            return i
+    return None
+
+
+def _stays_ref(flags, its):
+    best = None
+    for j in range(len(flags)):
+        if all(flags[j:]):
+            return its[j]
+    return best
+
+
+def test_summarize_against_a_loop_reference():
+    rng = np.random.default_rng(0)
+    I, K, N = 12, 3, 4
+    e = rng.normal(0, 1, (I, K, N)) * np.linspace(40, 2, I)[:, None, None]
+    res = {"config": {"experiment": {"seeds": K, "seed": 0}},
+           "iterations": [{"iteration": i + 1, "errors_g": e[i].tolist()} for i in range(I)]}
+    s = ex.summarize(res, tolerance=10.0, by=8)
+    its = list(range(1, I + 1))
+    for k in range(K):
+        ok = [all(abs(x) <= 10 for x in e[i, k]) for i in range(I)]
+        sd = [float(np.std(e[i, k])) < 10 for i in range(I)]
+        assert s["converged_iteration"][k] == _first_ref(ok, its)
+        assert s["converged_stays_iteration"][k] == _stays_ref(ok, its)
+        assert s["std_below_tol_iteration"][k] == _first_ref(sd, its)
+        assert s["std_below_tol_stays_iteration"][k] == _stays_ref(sd, its)
+        assert s["final_max_abs_error_g"][k] == pytest.approx(np.abs(e[-1, k]).max())
+    assert s["seeds_converged_by"]["seeds"] == sum(
+        c is not None and c <= 8 for c in s["converged_iteration"])
+    one = ex.summarize({"config": res["config"],
+                        "iterations": [{"iteration": i + 1, "errors_g": e[i, 1].tolist()} for i in range(I)]})
+    assert one["converged_iteration"] == s["converged_iteration"][1]  # a scalar when K = 1
+
+
+def test_atomic_write_leaves_the_old_file_on_failure(tmp, monkeypatch):
+    path = tmp / "atomic.json"
+    ex.write_json(path, {"a": 1})
+    def boom(*a):
+        raise OSError("disk full")
+    monkeypatch.setattr(os, "replace", boom)
+    with pytest.raises(OSError):
+        ex.write_json(path, {"a": 2})
+    assert json.loads(path.read_text()) == {"a": 1}
+    assert [p.name for p in tmp.iterdir() if p.name.startswith(".atomic")] == []
