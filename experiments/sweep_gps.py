@@ -1,10 +1,10 @@
-"""Sweep GPS's traced hyperparameters (policy weight lam, initial trust weight eta) in one program.
+"""Sweep the initial policy-term weight lam of GPS, with seeds, in one program.
 
-    python experiments/sweep_gps.py --iterations 20 --lams 1,100 --etas 100,1000 --seeds 2
+    python experiments/sweep_gps.py --iterations 20 --lams 10,100,1000 --seeds 2
 
-Every (lam, eta, seed) combination is one vmapped lane of the same compiled iteration,
+Every (lam, seed) combination is one vmapped lane of the same compiled iteration,
 so a sweep costs one compile; on a GPU the lanes run side by side. Prints the mean and
-max |error| per iteration for each combination and writes benchmarks/../runs/sweep.json.
+max |error| per iteration for each combination and writes --out (runs/sweep.json).
 """
 
 from __future__ import annotations
@@ -29,23 +29,20 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--iterations", type=int, default=20)
     p.add_argument("--lams", default="1,100")
-    p.add_argument("--etas", default="100,1000")
     p.add_argument("--seeds", type=int, default=2)
     p.add_argument("--out", default="runs/sweep.json")
     a = p.parse_args()
     lams = [float(v) for v in a.lams.split(",")]
-    etas = [float(v) for v in a.etas.split(",")]
-    combos = list(itertools.product(lams, etas, range(a.seeds)))
+    combos = list(itertools.product(lams, range(a.seeds)))
     rig = make_rig(RigConfig(), TaskConfig())
     tc = rig.task_cfg
-    cfg = GPSConfig(eta_max=1e7)
+    cfg = GPSConfig()
     init, iteration, _ = make_gps(cfg, lambda pol, c, f, k: rollout(rig, pol, c, f, k), tc.fills,
                                   T=tc.horizon, dt=tc.dt)
-    keys = jnp.stack([jax.random.PRNGKey(s) for _, _, s in combos])
+    keys = jnp.stack([jax.random.PRNGKey(s) for _, s in combos])
     L = jnp.array([c[0] for c in combos])
-    E = jnp.array([c[1] for c in combos])
     t0 = time.time()
-    st = jax.jit(jax.vmap(init))(keys, L, E)
+    st = jax.jit(jax.vmap(init))(keys, L)
     it = jax.jit(jax.vmap(iteration))
     jax.block_until_ready(st)
     print(f"init {time.time() - t0:.1f}s", flush=True)
@@ -56,8 +53,8 @@ def main():
         e = np.asarray(m["errors_g"])
         hist.append(e.tolist())
         print(f"iter {i + 1} {time.time() - t0:.1f}s " + " ".join(
-            f"[{l:g},{et:g},{s}]{np.abs(e[j]).mean():.0f}/{np.abs(e[j]).max():.0f}"
-            for j, (l, et, s) in enumerate(combos)), flush=True)
+            f"[{l:g},{s}]{np.abs(e[j]).mean():.0f}/{np.abs(e[j]).max():.0f}"
+            for j, (l, s) in enumerate(combos)), flush=True)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps({"combos": combos, "errors": hist}))
 

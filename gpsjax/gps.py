@@ -36,15 +36,14 @@ import optax
 from flax import struct
 
 from gpsjax import history
-from gpsjax.control.controller import (LinearGaussianController, Trajectory, controller_as_policy,
-                                      controller_mean)
-from gpsjax.control.cost import PouringCost, make_pouring_cost, policy_deviation_cost, total_cost
+from gpsjax.control.controller import LinearGaussianController, Trajectory, controller_mean
+from gpsjax.control.cost import PouringCost, make_pouring_cost, total_cost
 from gpsjax.control.ilqg import ILQGConfig, ilqg_step
 from gpsjax.control.pid import PID
 from gpsjax.dynamics import (DynamicsConfig, LinearGaussianDynamics, fit_dynamics_all,
                              fit_dynamics_from_gmm, fit_prior_gmm)
 from gpsjax.policy import PolicyFitConfig, PolicyParams, fit_policy_to_controllers, init_opt_state
-from gpsjax.policy import init_policy, policy_apply
+from gpsjax.policy import init_policy, policy_apply, regress_policy
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +51,12 @@ class GPSConfig:
     """The algorithm's settings (the task and the rig are configured apart).
 
     inner_steps: iLQG step + policy fit pairs per iteration (the paper: 10).
-    lam: weight of the policy-deviation term lam ||u - pi(x)||^2 (rad/s)^-2.
+    lam, lam_min, lam_max, lam_factor: the weight of the policy-deviation term
+        lam_c ||u - pi(x)||^2 (rad/s)^-2, per condition. It is also the trust
+        region: iLQG starts from the policy's own rollout and the model was fitted
+        around it, so lam_c bounds how far one step may leave the data. lam_c
+        shrinks by lam_factor after an iteration whose rollout cost fell and grows
+        by lam_factor^2 after one whose cost rose.
     initial_rollouts: noisy PID rollouts per condition that seed the data.
     pid_noise: their exploration noise (rad/s).
     samples_per_iteration: noisy policy rollouts per condition and iteration,
@@ -64,26 +68,20 @@ class GPSConfig:
         linear model is only valid near the trajectory it linearizes; old rollouts
         of other controllers visit other states at the same t and would blur it
         (cbfinn/gps fits the current samples with the prior over a buffer, too).
-    eta_init, eta_min, eta_max, eta_factor: the trust region. iLQG also pays
-        eta_c ||u - u_prev(x)||^2 for leaving condition c's previous controller,
-        so that one step cannot run far outside the data the model was fitted
-        to; eta_c shrinks by eta_factor after an iteration whose rollout cost
-        fell and grows by eta_factor^2 after one whose cost rose.
     """
 
     history: int = 4
     inner_steps: int = 10
-    lam: float = 1.0
+    lam: float = 100.0
+    lam_min: float = 1.0
+    lam_max: float = 1e6
+    lam_factor: float = 2.0
     initial_rollouts: int = 5
     pid_noise: float = 0.1
     samples_per_iteration: int = 4
     explore_std: float = 0.05
     max_rollouts: int = 30
     fit_recent: int = 5
-    eta_init: float = 10.0
-    eta_min: float = 0.1
-    eta_max: float = 1e4
-    eta_factor: float = 2.0
     cost: PouringCost = PouringCost()
     dynamics: DynamicsConfig = DynamicsConfig()
     ilqg: ILQGConfig = ILQGConfig()
@@ -97,15 +95,15 @@ class GPSConfig:
         v = self.samples_per_iteration
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
             raise ValueError(f"samples_per_iteration={v!r}: must be an integer >= 0")
-        for name in ("lam", "pid_noise", "explore_std", "eta_init", "eta_min", "eta_max"):
+        for name in ("lam", "pid_noise", "explore_std", "lam_min", "lam_max"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
                 raise ValueError(f"{name}={v!r}: must be a finite number >= 0")
-        if not self.eta_factor >= 1.0:
-            raise ValueError(f"eta_factor={self.eta_factor!r}: must be >= 1")
-        if not self.eta_min <= self.eta_init <= self.eta_max:
-            raise ValueError(f"eta_init={self.eta_init!r}: must lie in [eta_min, eta_max] = "
-                             f"[{self.eta_min}, {self.eta_max}]")
+        if not self.lam_factor >= 1.0:
+            raise ValueError(f"lam_factor={self.lam_factor!r}: must be >= 1")
+        if not self.lam_min <= self.lam <= self.lam_max:
+            raise ValueError(f"lam={self.lam!r}: must lie in [lam_min, lam_max] = "
+                             f"[{self.lam_min}, {self.lam_max}]")
         if self.max_rollouts < self.initial_rollouts + 1:
             raise ValueError(f"max_rollouts={self.max_rollouts!r}: must hold the initial data "
                              f"(initial_rollouts + 1 = {self.initial_rollouts + 1})")
@@ -119,9 +117,8 @@ class GPSState:
     kept; valid: [N, M] which slots hold one; count: rollouts written per condition
     (the next goes to slot count % M). nominal: the last evaluation rollouts
     (X [N, T+1, dx], U [N, T, du]), where iLQG starts. dynamics, trajectory,
-    controller: the last fit and iLQG result, with a leading [N]. eta: [N] the
-    trust-region weights; lam: the policy term's weight (a traced scalar, so a
-    sweep over it is one program); last_cost: [N] the pouring cost of the last evaluation
+    controller: the last fit and iLQG result, with a leading [N]. lam: [N] the
+    policy term's weights (traced, so a sweep over its start is one program); last_cost: [N] the pouring cost of the last evaluation
     rollouts. params, opt_state: the policy and its optimizer. key; iteration.
     """
 
@@ -133,7 +130,6 @@ class GPSState:
     dynamics: LinearGaussianDynamics
     trajectory: Trajectory
     controller: LinearGaussianController
-    eta: jax.Array
     lam: jax.Array
     last_cost: jax.Array
     params: PolicyParams
@@ -241,9 +237,13 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
             Xe, Ue = jnp.concatenate([Xe, Xs], 1), jnp.concatenate([Ue, Us], 1)
         return Xe, Ue, err[:, 0]
 
-    def init(key, lam=None, eta=None) -> GPSState:
-        """The initial state; lam, eta override config.lam, config.eta_init (may be traced)."""
-        k_pid, k_eval, k_pol, k_dyn, key = jax.random.split(key, 5)
+    def init(key, lam=None) -> GPSState:
+        """The initial state; lam overrides config.lam (may be traced).
+
+        The policy starts as a clone of the PID rollouts (regression on their states
+        and commands), so the policy term means something from the first step.
+        """
+        k_pid, k_eval, k_pol, k_dyn, k_clone, key = jax.random.split(key, 6)
         pid = PID(dt=dt, noise_std=config.pid_noise, max_velocity=max_velocity)
         X, U, _ = roll(pid, pid.init(), fills, jax.random.split(k_pid, (N, config.initial_rollouts)))
         clean = dataclasses.replace(pid, noise_std=0.0)
@@ -254,6 +254,10 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         bU = jnp.zeros((N, M, T, du))
         bX, bU, valid, count = _insert(bX, bU, jnp.zeros((N, M), bool), jnp.zeros((N,), jnp.int32), X, U)
         params = init_policy(k_pol, X[:, :, :-1], U)
+        opt_state = init_opt_state(params, config.policy_fit)
+        dx_ = X.shape[-1]
+        params, opt_state, _ = regress_policy(params, opt_state, X[:, :, :-1].reshape(-1, dx_),
+                                              U.reshape(-1, du), k_clone, config.policy_fit)
         nominal = Trajectory(X=Xe[:, 0], U=Ue[:, 0])
         dynamics = fit_local_dynamics(bX, bU, valid, count, k_dyn, config)
         zeros_ctrl = LinearGaussianController(
@@ -262,10 +266,9 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         pid_cost = jax.vmap(lambda X, U: total_cost(cost, X, U))(Xe[:, 0], Ue[:, 0])
         return GPSState(X=bX, U=bU, valid=valid, count=count, nominal=nominal, dynamics=dynamics,
                         trajectory=nominal, controller=zeros_ctrl,
-                        eta=jnp.full((N,), config.eta_init if eta is None else eta, jnp.float64),
-                        lam=jnp.asarray(config.lam if lam is None else lam, jnp.float64),
+                        lam=jnp.full((N,), config.lam if lam is None else lam, jnp.float64),
                         last_cost=pid_cost, params=params,
-                        opt_state=init_opt_state(params, config.policy_fit), key=key,
+                        opt_state=opt_state, key=key,
                         iteration=jnp.zeros((), jnp.int32))
 
     def inner_loop(state: GPSState, dynamics, key):
@@ -274,15 +277,9 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         def inner(carry, inp):
             traj, params, opt_state = carry
             j, k = inp
-            # before the first policy fit the network is untrained: no pull toward it
-            lam = jnp.where((state.iteration == 0) & (j == 0), 0.0, state.lam)
             pi = lambda x, t: policy_apply(params, x)
-
-            def step(d, tr, prev, eta):
-                trusted = policy_deviation_cost(cost, controller_as_policy(prev), eta, T)
-                return ilqg_step(d, trusted, tr, pi, lam, config.ilqg)
-
-            traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.controller, state.eta)
+            step = lambda d, tr, lam: ilqg_step(d, cost, tr, pi, lam, config.ilqg)
+            traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam)
             params, opt_state, fit = fit_policy_to_controllers(params, opt_state, traj, ctrl, k,
                                                                config.policy_fit)
             return (traj, params, opt_state), (ctrl, info, fit)
@@ -304,11 +301,11 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         Xn, Un, errors = policy_rollouts(params, k_roll)
         bX, bU, valid, count = _insert(state.X, state.U, state.valid, state.count, Xn, Un)
         eval_cost = jax.vmap(lambda X, U: total_cost(cost, X, U))(Xn[:, 0], Un[:, 0])
-        eta = jnp.clip(jnp.where(eval_cost < state.last_cost, state.eta / config.eta_factor,
-                                 state.eta * config.eta_factor**2), config.eta_min, config.eta_max)
+        lam = jnp.clip(jnp.where(eval_cost < state.last_cost, state.lam / config.lam_factor,
+                                 state.lam * config.lam_factor**2), config.lam_min, config.lam_max)
         new = state.replace(X=bX, U=bU, valid=valid, count=count,
                             nominal=Trajectory(X=Xn[:, 0], U=Un[:, 0]), dynamics=dynamics,
-                            trajectory=traj, controller=ctrl, eta=eta, last_cost=eval_cost,
+                            trajectory=traj, controller=ctrl, lam=lam, last_cost=eval_cost,
                             params=params, opt_state=opt_state,
                             key=key, iteration=state.iteration + 1)
         metrics = {
@@ -318,7 +315,7 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
             "ilqg_cost_after": infos["cost_after"][-1],  # [N], last inner step
             "ilqg_status": jnp.max(infos["status"], axis=0),  # [N] worst status over inner steps
             "policy_loss": fits["final_loss"][-1],
-            "eta": eta,  # [N] trust-region weights for the next iteration
+            "lam": lam,  # [N] policy-term weights for the next iteration
         }
         return new, metrics
 
