@@ -1,0 +1,95 @@
+"""Write RESULTS.md from the runs' results.json and the baselines.
+
+    python experiments/make_results.py [--main runs/pour] [--ablation runs/ablation_n1] [--baseline-seed 0]
+
+The numbers come from these commands (each writes its --out directory):
+
+    python experiments/pour.py --out runs/pour                      # the main job (make pour)
+    python experiments/pour.py --history 1 --out runs/ablation_n1   # the history ablation
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import gpsjax  # noqa: F401
+import jax
+import numpy as np
+
+from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.control.pid import PID, OnsetPour
+from gpsjax.evaluate import run_controller
+from gpsjax.experiment import summarize
+from gpsjax.rig.rig import make_rig
+
+PAPER = {"converged": "33 (from then on)", "std": "23", "final": "within 10 g (all 10)", "gen": "not measured"}
+
+
+def _fmt(v):
+    if v is None:
+        return "never"
+    if isinstance(v, list):
+        return ", ".join(_fmt(x) for x in v)
+    return f"{v:.1f}" if isinstance(v, float) else str(v)
+
+
+def run_rows(name: str, res: dict) -> list[str]:
+    s = summarize(res)
+    g = res.get("generalization") or {}
+    gen = (f"{g['mean_abs_error_g']:.1f} / {g['max_abs_error_g']:.1f}"
+           if g.get("mean_abs_error_g") is not None else "-")
+    seeds = res["config"]["experiment"]["seeds"]
+    return [f"| {name} (seed {res['config']['experiment']['seed']}, {seeds} seed(s), "
+            f"{len(res['iterations'])} iterations) | {_fmt(s['converged_stays_iteration'])} | "
+            f"{_fmt(s['std_below_tol_stays_iteration'])} | {_fmt(s['final_mean_abs_error_g'])} / "
+            f"{_fmt(s['final_max_abs_error_g'])} | {gen} | {res['timing']['compile_s']:.0f} + "
+            f"{res['timing']['run_s']:.0f} s on {res['device']} |"]
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--main", default="runs/pour")
+    p.add_argument("--ablation", default="runs/ablation_n1")
+    p.add_argument("--baseline-seed", type=int, default=0)
+    a = p.parse_args()
+    lines = ["# Results", "",
+             "Made by `python experiments/make_results.py` from the runs below; rerun it after rerunning them.",
+             "Errors are true grams poured (bowl + in flight at the end) minus the 100 g target.", "",
+             "| run | all 10 within ±10 g from iteration | std < 10 g from iteration | final mean / max abs error (g) "
+             "| generalization, 50 new fills: mean / max abs (g) | compile + run |",
+             "|---|---|---|---|---|---|",
+             f"| paper (real Baxter, n = 4) | {PAPER['converged']} | {PAPER['std']} | {PAPER['final']} | "
+             f"{PAPER['gen']} | |"]
+    runs = {"GPS, n = 4 (`python experiments/pour.py --out runs/pour`)": a.main,
+            "GPS, n = 1 (`python experiments/pour.py --history 1 --out runs/ablation_n1`)": a.ablation}
+    for name, d in runs.items():
+        f = Path(d) / "results.json"
+        if f.exists():
+            lines += run_rows(name, json.loads(f.read_text()))
+        else:
+            lines.append(f"| {name} | not run | | | | |")
+    lines += ["", "## Baselines", "",
+              f"`python experiments/baselines.py --seed {a.baseline_seed}` (no exploration noise):", "",
+              "| controller | final mean / max abs error (g) | errors per condition (g) |", "|---|---|---|"]
+    rig_cfg, task_cfg = RigConfig(), TaskConfig()
+    rig = make_rig(rig_cfg, task_cfg)
+    for name, ctrl in [("PID on the delayed reading (GPS's initial controller)",
+                        PID(dt=task_cfg.dt, max_velocity=rig_cfg.max_velocity)),
+                       ("Onset pour (hand-tuned, knows the cup's geometry)",
+                        OnsetPour.for_configs(rig_cfg, task_cfg))]:
+        e = np.asarray(run_controller(rig, ctrl, task_cfg.fills, jax.random.PRNGKey(a.baseline_seed)).error)
+        lines.append(f"| {name} | {np.abs(e).mean():.1f} / {np.abs(e).max():.1f} | "
+                     + " ".join(f"{x:+.1f}" for x in e) + " |")
+    lines.append("")
+    for d in (a.main, a.ablation):
+        for fig in ("fig3a_errors.png", "fig3b_mean_std.png"):
+            if (Path(d) / fig).exists():
+                lines.append(f"![{d}/{fig}]({d}/{fig})")
+    Path("RESULTS.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
