@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from pathlib import Path
 
 import gpsjax  # noqa: F401
@@ -82,11 +83,17 @@ def main():
         e = np.asarray(run_controller(rig, ctrl, task_cfg.fills, jax.random.PRNGKey(a.baseline_seed)).error)
         lines.append(f"| {name} | {np.abs(e).mean():.1f} / {np.abs(e).max():.1f} | "
                      + " ".join(f"{x:+.1f}" for x in e) + " |")
-    lines.append("")
+    lines += ["", "## Figures", "",
+              "The paper's Figure 3, drawn by the runs above and copied to docs/figures/ by this script.", ""]
+    figdir = Path("docs/figures")
     for d in (a.main, a.ablation):
         for fig in ("fig3a_errors.png", "fig3b_mean_std.png"):
-            if (Path(d) / fig).exists():
-                lines.append(f"![{d}/{fig}]({d}/{fig})")
+            src = Path(d) / fig
+            if src.exists():
+                figdir.mkdir(parents=True, exist_ok=True)
+                dst = figdir / f"{Path(d).name}_{fig}"
+                shutil.copyfile(src, dst)
+                lines.append(f"![{dst}]({dst})")
     Path("RESULTS.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
