@@ -268,11 +268,12 @@ def iteration_row(i: int, metrics: dict, wall_s: float) -> dict:
         "std_error_g": float(np.std(e)),
         "cost": float(np.mean(metrics["cost"])),
         "wall_s": float(wall_s),
+        # every other metric of the iteration, as its mean over seeds and conditions
+        # (ilqg_status: the worst)
         "diagnostics": {
-            "ilqg_cost_before": float(np.mean(metrics["ilqg_cost_before"])),
-            "ilqg_cost_after": float(np.mean(metrics["ilqg_cost_after"])),
-            "ilqg_status_max": int(np.max(metrics["ilqg_status"])),
-            "policy_loss": float(np.mean(metrics["policy_loss"])),
+            (k + "_max" if k == "ilqg_status" else k):
+                (int(np.max(v)) if k == "ilqg_status" else float(np.mean(v)))
+            for k, v in sorted(metrics.items()) if k not in ("errors_g", "cost")
         },
     }
 
@@ -338,8 +339,11 @@ def versions() -> dict:
 
 
 def device() -> str:
+    """The device the programs run on, e.g. "cpu (1 device)", "NVIDIA H100 ... (gpu, 1 device)"."""
     d = jax.devices()
-    return f"{d[0].device_kind} ({d[0].platform}, {len(d)} device{'s' if len(d) > 1 else ''})"
+    kind, plat = d[0].device_kind, d[0].platform
+    where = "" if kind.lower() == plat else f"{plat}, "
+    return f"{kind} ({where}{len(d)} device{'s' if len(d) > 1 else ''})"
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -505,6 +509,9 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
 
     bar = tqdm(total=iterations, initial=start, desc="GPS", unit="it", disable=not progress,
                dynamic_ncols=True)
+    if progress:
+        bar.write(f"compiled in {compile_s:.1f} s" + (" (cached in this process)" if not compile_s else "")
+                  + (f"; resuming after iteration {start}" if start else ""))
     try:
         for i in range(start + 1, iterations + 1):
             t0 = time.perf_counter()

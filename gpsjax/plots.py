@@ -6,7 +6,8 @@ display nor changes a notebook's backend; ``path`` saves it as a PNG
 (atomically: a temporary file, then os.replace).
 
 - :func:`plot_errors`: Figure 3(a), the signed error of every condition per
-  iteration with the +-10 g band (with K seeds: every seed's lines, lighter);
+  iteration with the +-10 g band (with K seeds: the mean over seeds, and the
+  min-max over seeds shaded);
 - :func:`plot_mean_std`: Figure 3(b), the mean +- std of the errors per
   iteration (with K seeds: over seeds and conditions);
 - :func:`plot_history_ablation`: mean |error| per iteration of several runs,
@@ -57,24 +58,26 @@ def _band(ax, tol: float) -> None:
 def plot_errors(results: dict, path=None, tolerance: float = TOLERANCE_G) -> Figure:
     """Figure 3(a): error (g, poured - target) of each condition per iteration.
 
-    One line per condition (and per seed), labelled by its fill; ax.lines[k * N + c]
-    holds seed k's condition c.
+    One line per condition, labelled by its fill: ax.lines[c] holds condition c's errors;
+    with K seeds its mean over the seeds, and the min-max over the seeds is shaded.
     """
     its, e = _errors(results)
     K, N = e.shape[1], e.shape[2]
     fills = results.get("fills_g") or [None] * N
     fig = Figure(figsize=(7, 4.2))
     ax = fig.add_subplot()
-    colors = [f"C{c % 10}" for c in range(N)]
-    for k in range(K):
+    for c in range(N):
+        label = f"{fills[c]:.0f} g" if fills[c] is not None else f"condition {c}"
+        ax.plot(its, e[:, :, c].mean(axis=1), color=f"C{c % 10}", lw=1.2,
+                marker="." if len(its) < 60 else None, label=label)
+    if K > 1:
         for c in range(N):
-            label = (f"{fills[c]:.0f} g" if fills[c] is not None else f"condition {c}") if k == 0 else None
-            ax.plot(its, e[:, k, c], color=colors[c], lw=1.2 if K == 1 else 0.7,
-                    alpha=1.0 if K == 1 else 0.5, marker="." if K == 1 else None, label=label)
+            ax.fill_between(its, e[:, :, c].min(axis=1), e[:, :, c].max(axis=1), color=f"C{c % 10}",
+                            alpha=0.15, lw=0)
     _band(ax, tolerance)
     ax.set_xlabel("iteration")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_ylabel("error (g)")
+    ax.set_ylabel("error (g)" if K == 1 else "error (g), mean and min-max over seeds")
     ax.set_title("Error of each condition" + (f" ({K} seeds)" if K > 1 else ""))
     if N <= 12:
         ax.legend(title="initial fill", fontsize=7, title_fontsize=7, ncol=2, loc="best")

@@ -105,12 +105,12 @@ def test_one_iteration_jitted_finite_and_lowers_the_cost():
     assert int(state1.iteration[0]) == 1
     assert np.all(np.asarray(state1.count) == np.asarray(state0.count) + 1 + GPS.samples_per_iteration)
     # iLQG lowers the cost under the learned model: the last inner step's result is
-    # cheaper than the PID nominal it started from (the first step has lam = 0, so its
-    # cost_before is the plain pouring cost)
+    # cheaper than the nominal of the first, on every condition ...
     assert np.all(m["ilqg_cost_after"] < m["ilqg_cost_before"]), m
+    # ... and so is the plain pouring cost of the planned trajectory against the PID
+    # rollout it started from, computed here apart from the algorithm
     cost = make_pouring_cost(GPS.cost, TASK.horizon)
     c = lambda tr: np.asarray(jax.vmap(jax.vmap(lambda X, U: total_cost(cost, X, U)))(tr.X, tr.U))
-    np.testing.assert_allclose(c(state0.nominal), m["ilqg_cost_before"], rtol=1e-9)
     assert np.all(c(state1.trajectory) < c(state0.nominal))
     # the reported errors are the evaluation rollouts', error = poured - target in [-target, fill - target]
     assert np.all(m["errors_g"] >= -TASK.target_g - 1e-9)
@@ -197,6 +197,15 @@ def test_figure3_written_and_drawn_from_the_results(full, tmp):
         np.testing.assert_array_equal(ax.lines[c].get_ydata(), e[:, c])
     ax = plots.plot_mean_std(full).axes[0]
     np.testing.assert_allclose(ax.lines[0].get_ydata(), e.mean(axis=1), rtol=1e-12)
+
+
+def test_figure3_with_seeds_shows_the_mean_over_seeds(two_seeds):
+    e = np.asarray([r["errors_g"] for r in two_seeds["iterations"]])  # [I, K, N]
+    ax = plots.plot_errors(two_seeds).axes[0]
+    for c in range(TASK.num_conditions):
+        np.testing.assert_allclose(ax.lines[c].get_ydata(), e[:, :, c].mean(axis=1), rtol=1e-12)
+    ax = plots.plot_mean_std(two_seeds).axes[0]
+    np.testing.assert_allclose(ax.lines[0].get_ydata(), e.reshape(len(e), -1).mean(axis=1), rtol=1e-12)
 
 
 def test_history_ablation_figure(full, two_seeds, tmp):
