@@ -335,7 +335,23 @@ def versions() -> dict:
             out[key] = metadata.version(dist)
         except metadata.PackageNotFoundError:
             out[key] = gpsjax.__version__ if key == "gpsjax" else None
+    out["gpsjax_git"] = _git_commit()
     return out
+
+
+def _git_commit() -> Optional[str]:
+    """The source tree's commit (+ "-dirty" with uncommitted changes), or None outside git."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=root, capture_output=True,
+                              text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "gpsjax"],
+                               cwd=root, capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("-dirty" if dirty else "")
 
 
 def device() -> str:
