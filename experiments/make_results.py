@@ -42,8 +42,12 @@ def run_rows(name: str, res: dict) -> list[str]:
     gen = (f"{g['mean_abs_error_g']:.1f} / {g['max_abs_error_g']:.1f}"
            if g.get("mean_abs_error_g") is not None else "-")
     seeds = res["config"]["experiment"]["seeds"]
+    means = [r["mean_abs_error_g"] for r in res["iterations"]]
+    best = int(np.argmin(means))
     return [f"| {name} (seed {res['config']['experiment']['seed']}, {seeds} seed(s), "
             f"{len(res['iterations'])} iterations) | {_fmt(s['converged_stays_iteration'])} | "
+            f"{means[best]:.1f} at {res['iterations'][best]['iteration']} "
+            f"(max {res['iterations'][best]['max_abs_error_g']:.1f}) | "
             f"{_fmt(s['std_below_tol_stays_iteration'])} | {_fmt(s['final_mean_abs_error_g'])} / "
             f"{_fmt(s['final_max_abs_error_g'])} | {gen} | {res['timing']['compile_s']:.0f} + "
             f"{res['timing']['run_s']:.0f} s on {res['device']} |"]
@@ -58,10 +62,10 @@ def main():
     lines = ["# Results", "",
              "Made by `python experiments/make_results.py` from the runs below; rerun it after rerunning them.",
              "Errors are true grams poured (bowl + in flight at the end) minus the 100 g target.", "",
-             "| run | all 10 within ±10 g from iteration | std < 10 g from iteration | final mean / max abs error (g) "
+             "| run | all 10 within ±10 g from iteration | best mean abs error (g) at iteration | std < 10 g from iteration | final mean / max abs error (g) "
              "| generalization, 50 new fills: mean / max abs (g) | compile + run |",
-             "|---|---|---|---|---|---|",
-             f"| paper (real Baxter, n = 4) | {PAPER['converged']} | {PAPER['std']} | {PAPER['final']} | "
+             "|---|---|---|---|---|---|---|",
+             f"| paper (real Baxter, n = 4) | {PAPER['converged']} | | {PAPER['std']} | {PAPER['final']} | "
              f"{PAPER['gen']} | |"]
     runs = {"GPS, n = 4 (`python experiments/pour.py --out runs/pour`)": a.main,
             "GPS, n = 1 (`python experiments/pour.py --history 1 --out runs/ablation_n1`)": a.ablation}
@@ -70,7 +74,15 @@ def main():
         if f.exists():
             lines += run_rows(name, json.loads(f.read_text()))
         else:
-            lines.append(f"| {name} | not run | | | | |")
+            lines.append(f"| {name} | not run | | | | | |")
+    main_res = Path(a.main) / "results.json"
+    if main_res.exists():
+        sc = summarize(json.loads(main_res.read_text()))["seeds_converged_by"]
+        lines += ["", f"**Target** (issue 6): all 10 conditions within ±10 g by iteration 33 for at "
+                  f"least 4 of 5 seeds. The main run: {sc['seeds']} of {sc['of']} seed(s) converged by "
+                  f"iteration {sc['iteration']}, so the paper's result is **not reproduced yet**. "
+                  "Both runs improve on the PID start for about 20 iterations (n = 1 reaches a mean "
+                  "of a few grams), then diverge: see the figures and the notes on issue 6."]
     lines += ["", "## Baselines", "",
               f"`python experiments/baselines.py --seed {a.baseline_seed}` (no exploration noise):", "",
               "| controller | final mean / max abs error (g) | errors per condition (g) |", "|---|---|---|"]
@@ -86,6 +98,15 @@ def main():
     lines += ["", "## Figures", "",
               "The paper's Figure 3, drawn by the runs above and copied to docs/figures/ by this script.", ""]
     figdir = Path("docs/figures")
+    loaded = {f"n = {json.loads((Path(d) / 'results.json').read_text())['config']['task']['history']}":
+              json.loads((Path(d) / "results.json").read_text())
+              for d in (a.main, a.ablation) if (Path(d) / "results.json").exists()}
+    if loaded:
+        from gpsjax import plots
+
+        figdir.mkdir(parents=True, exist_ok=True)
+        plots.plot_history_ablation(loaded, path=figdir / "history_ablation.png")
+        lines.append(f"![{figdir}/history_ablation.png]({figdir}/history_ablation.png)")
     for d in (a.main, a.ablation):
         for fig in ("fig3a_errors.png", "fig3b_mean_std.png"):
             src = Path(d) / fig
