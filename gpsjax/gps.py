@@ -138,30 +138,29 @@ class GPSState:
     iteration: jax.Array
 
 
-def rig_policy(params: PolicyParams, n: int, noise_std=0.0):
-    """The policy as the rig runs it: the carry is the history [n, 4] of observations.
+def history_policy(action, n: int, noise_std=0.0):
+    """A rig policy from action(x: [4 n], t) -> u: [du] on the augmented state.
 
-    At t = 0 the history is padded with copies of s_0 (gpsjax.history).
+    The carry is the history [n, 4] of observations, padded at t = 0 with copies of
+    s_0 (gpsjax.history); noise_std adds Gaussian exploration noise to u.
     """
 
     def policy(hist, s, t, key):
         hist = jnp.where(t == 0, history.init_history(s, n), history.push(hist, s))
-        u = policy_apply(params, history.flatten(hist))
-        u = u + noise_std * jax.random.normal(key, u.shape, u.dtype)
-        return hist, u
-
-    return policy
-
-
-def controller_rig_policy(ctrl: LinearGaussianController, n: int, noise_std=0.0):
-    """One condition's linear-Gaussian controller (mean + optional noise) in the rig's form."""
-
-    def policy(hist, s, t, key):
-        hist = jnp.where(t == 0, history.init_history(s, n), history.push(hist, s))
-        u = controller_mean(ctrl, history.flatten(hist), t)
+        u = action(history.flatten(hist), t)
         return hist, u + noise_std * jax.random.normal(key, u.shape, u.dtype)
 
     return policy
+
+
+def rig_policy(params: PolicyParams, n: int, noise_std=0.0):
+    """The network policy as the rig runs it."""
+    return history_policy(lambda x, t: policy_apply(params, x), n, noise_std)
+
+
+def controller_rig_policy(ctrl: LinearGaussianController, n: int, noise_std=0.0):
+    """One condition's linear-Gaussian controller (its mean) as the rig runs it."""
+    return history_policy(lambda x, t: controller_mean(ctrl, x, t), n, noise_std)
 
 
 def _insert(state_X, state_U, valid, count, X_new, U_new):
