@@ -31,13 +31,13 @@ def _policy(carry, s, t, key):
     return carry, jnp.reshape(0.004 * s[1] - 0.3 * (t > 20), (1,))
 
 
-def mjx_row(batch: int) -> dict:
+def mjx_row(batch: int, repeats: int = 3) -> dict:
     rig_cfg, task_cfg = RigConfig(), TaskConfig()
     rig = make_rig(rig_cfg, task_cfg)
     fills = jnp.linspace(task_cfg.fill_min_g, task_cfg.fill_max_g, batch)
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
     fn = jax.jit(jax.vmap(lambda f, k: rollout(rig, _policy, 0.0, f, k).error))
-    compile_s, run_s = time_call(fn, fills, keys, repeats=3)
+    compile_s, run_s = time_call(fn, fills, keys, repeats=repeats)
     steps = task_cfg.horizon * round(task_cfg.dt / rig_cfg.physics_dt)
     return {"implementation": "MJX rollout (jit+vmap)", "batch": batch, "compile_s": compile_s,
             "run_s": run_s, "rollouts_per_s": batch / run_s, "physics_steps_per_s": batch * steps / run_s}
@@ -60,13 +60,13 @@ def mujoco_row(n_rollouts: int = 3) -> dict:
             "run_s": run_s, "rollouts_per_s": 1 / run_s, "physics_steps_per_s": steps / run_s}
 
 
-def run(batches=(10, 1024, 16384)) -> list[dict]:
+def run(batches=(10, 1024, 16384), repeats: int = 3) -> list[dict]:
     rows = []
     if jax.devices()[0].platform == "cpu":
         rows.append(mujoco_row())
         print(rows[-1], flush=True)
     for b in batches:
-        rows.append(mjx_row(b))
+        rows.append(mjx_row(b, repeats))
         print(rows[-1], flush=True)
     return rows
 
@@ -75,9 +75,10 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batches", default="10,1024,16384", help="comma-separated batch sizes")
     p.add_argument("--quick", action="store_true", help="batches 10 and 64 only")
+    p.add_argument("--repeats", type=int, default=3, help="timed calls after the first (median)")
     a = p.parse_args()
     batches = (10, 64) if a.quick else tuple(int(b) for b in a.batches.split(","))
-    rows = run(batches)
+    rows = run(batches, a.repeats)
     plat = jax.devices()[0].platform
     md = write("rig", rows, COLUMNS, f"Rig rollouts (T = 50 steps of 0.5 s, 2,500 physics steps), {plat}",
                suffix="" if plat == "cpu" else f"_{plat}")
