@@ -36,7 +36,7 @@ from gpsjax.gps import GPSConfig  # noqa: E402
 from gpsjax.policy import PolicyFitConfig  # noqa: E402
 
 TINY = (RigConfig(), TaskConfig(horizon=10, num_conditions=3, history=2),
-        GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, max_rollouts=8,
+        GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, policy_rollouts=2, max_rollouts=8,
                   policy_fit=PolicyFitConfig(num_steps=20, samples_per_point=5),
                   dynamics=DynamicsConfig(em_iters=10, num_components=2, kmeans_iters=3)))
 DEFAULT = (RigConfig(), TaskConfig(), GPSConfig())

@@ -51,7 +51,7 @@ def problem(quick: bool):
     """(init, iteration, description) of the benchmarked GPS problem."""
     if quick:
         task = TaskConfig(horizon=10, num_conditions=3, history=2)
-        cfg = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1,
+        cfg = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, policy_rollouts=2,
                         max_rollouts=5, dynamics=DynamicsConfig(num_components=2, em_iters=10),
                         policy_fit=PolicyFitConfig(num_steps=20))
     else:

@@ -242,7 +242,7 @@ def build_programs(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
     k = jax.eval_shape(lambda: jax.random.PRNGKey(0))
     keys = jax.ShapeDtypeStruct((seeds,) + k.shape, k.dtype)
 
-    def gps_init(key):  # the key only: lam and eta keep their defaults
+    def gps_init(key):  # the key only: lam and eta start at their config values
         return init(key)
 
     vinit = jax.vmap(gps_init)

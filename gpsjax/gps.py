@@ -36,12 +36,13 @@ from flax import struct
 
 from gpsjax import history
 from gpsjax.control.controller import LinearGaussianController, Trajectory, controller_mean
-from gpsjax.control.cost import PouringCost, make_pouring_cost, total_cost
+from gpsjax.control.cost import PouringCost, make_pouring_cost, policy_deviation_cost, total_cost
 from gpsjax.control.ilqg import ILQGConfig, ilqg_step
 from gpsjax.control.pid import PID
 from gpsjax.dynamics import (DynamicsConfig, LinearGaussianDynamics, fit_dynamics_all,
                              fit_dynamics_from_gmm, fit_prior_gmm)
-from gpsjax.policy import PolicyFitConfig, PolicyParams, fit_policy_to_controllers, init_opt_state
+from gpsjax.policy import PolicyFitConfig, PolicyParams, fit_policy, fit_policy_to_controllers
+from gpsjax.policy import init_opt_state
 from gpsjax.policy import init_policy, policy_apply, regress_policy
 
 
@@ -50,12 +51,25 @@ class GPSConfig:
     """The algorithm's settings (the task and the rig are configured apart).
 
     inner_steps: iLQG step + policy fit pairs per iteration (the paper: 10).
-    lam, lam_min, lam_max, lam_factor: the weight of the policy-deviation term
-        lam_c ||u - pi(x)||^2 (rad/s)^-2, per condition. It is also the trust
-        region: iLQG starts from the policy's own rollout and the model was fitted
-        around it, so lam_c bounds how far one step may leave the data. lam_c
-        shrinks by lam_factor after an iteration whose rollout cost fell and grows
-        by lam_factor^2 after one whose cost rose.
+    lam: the weight of the paper's policy term lam ||u - pi(x)||^2 (rad/s)^-2, which
+        pulls every iLQG step toward the policy as the inner loop refits it.
+    eta, eta_min, eta_max, eta_factor: the trust region, per condition: the weight of
+        eta_c ||u - pi_old(x)||^2, where pi_old is the policy that collected the
+        data (frozen for the iteration). For policies with one shared covariance
+        this is the KL divergence to the old policy, MDGPS's step constraint. The
+        lam term alone does not bound a step: pi moves with the trajectory over the
+        inner steps, so the pair can walk far from where the model was fitted.
+        eta_c shrinks by eta_factor after an accepted iteration in which condition c's
+        rollout cost fell and grows by eta_factor otherwise (symmetric: near the optimum the
+        comparisons are coin flips, and an asymmetric rule ratchets eta_c to its cap,
+        where learning stops). Old and new policy are
+        rolled out with the same rig keys (the same scale delay and noise), so the
+        comparison measures the policies, not the draw of the delay.
+    reject_worse: keep the old policy when the new one's summed cost over all
+        conditions (same rig keys) is higher; the step is retried next iteration
+        with the larger eta_c and the new rollouts as extra data. Without it one bad
+        step can tip every condition into never pouring, where the local models
+        see no flow and give no way back.
     initial_rollouts: noisy PID rollouts per condition that seed the data.
     pid_noise: their exploration noise (rad/s).
     samples_per_iteration: noisy policy rollouts per condition and iteration,
@@ -72,15 +86,18 @@ class GPSConfig:
     history: int = 4
     inner_steps: int = 10
     lam: float = 100.0
-    lam_min: float = 1.0
-    lam_max: float = 1e6
-    lam_factor: float = 2.0
+    eta: float = 100.0
+    eta_min: float = 1.0
+    eta_max: float = 1e4
+    eta_factor: float = 2.0
+    reject_worse: bool = True
     initial_rollouts: int = 5
     pid_noise: float = 0.1
     samples_per_iteration: int = 4
     explore_std: float = 0.05
     max_rollouts: int = 30
     fit_recent: int = 5
+    policy_rollouts: int = 5
     cost: PouringCost = PouringCost()
     dynamics: DynamicsConfig = DynamicsConfig()
     ilqg: ILQGConfig = ILQGConfig()
@@ -94,15 +111,21 @@ class GPSConfig:
         v = self.samples_per_iteration
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
             raise ValueError(f"samples_per_iteration={v!r}: must be an integer >= 0")
-        for name in ("lam", "pid_noise", "explore_std", "lam_min", "lam_max"):
+        for name in ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
                 raise ValueError(f"{name}={v!r}: must be a finite number >= 0")
-        if not self.lam_factor >= 1.0:
-            raise ValueError(f"lam_factor={self.lam_factor!r}: must be >= 1")
-        if not self.lam_min <= self.lam <= self.lam_max:
-            raise ValueError(f"lam={self.lam!r}: must lie in [lam_min, lam_max] = "
-                             f"[{self.lam_min}, {self.lam_max}]")
+        if not self.eta_factor >= 1.0:
+            raise ValueError(f"eta_factor={self.eta_factor!r}: must be >= 1")
+        if not self.eta_min <= self.eta <= self.eta_max:
+            raise ValueError(f"eta={self.eta!r}: must lie in [eta_min, eta_max] = "
+                             f"[{self.eta_min}, {self.eta_max}]")
+        v = self.policy_rollouts
+        top = min(self.fit_recent, self.initial_rollouts + 1)
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= top:
+            raise ValueError(f"policy_rollouts={v!r}: must be an integer in [0, {top}] "
+                             f"(at most fit_recent and the initial rollouts + 1, so that every "
+                             f"one is a real rollout from the first iteration on)")
         if self.max_rollouts < self.initial_rollouts + 1:
             raise ValueError(f"max_rollouts={self.max_rollouts!r}: must hold the initial data "
                              f"(initial_rollouts + 1 = {self.initial_rollouts + 1})")
@@ -117,8 +140,9 @@ class GPSState:
     (the next goes to slot count % M). nominal: the last evaluation rollouts
     (X [N, T+1, dx], U [N, T, du]), where iLQG starts. dynamics, trajectory,
     controller: the last fit and iLQG result, with a leading [N]. lam: [N] the
-    policy term's weights (traced, so a sweep over its start is one program); last_cost: [N] the pouring cost of the last evaluation
-    rollouts. params, opt_state: the policy and its optimizer. key; iteration.
+    policy term's weights and eta: [N] the trust-region weights (both traced, so a
+    sweep over them is one program); last_cost: [N] the pouring cost of the last
+    evaluation rollouts. params, opt_state: the policy and its optimizer. key; iteration.
     """
 
     X: jax.Array
@@ -130,6 +154,7 @@ class GPSState:
     trajectory: Trajectory
     controller: LinearGaussianController
     lam: jax.Array
+    eta: jax.Array
     last_cost: jax.Array
     params: PolicyParams
     opt_state: Any
@@ -179,6 +204,33 @@ def recent_mask(valid, count, recent: int):
     return valid & (age < recent)
 
 
+def newest_rollouts(X, count, R: int):
+    """X: [N, M, ...], count: [N] -> [N, R, ...]: each condition's R newest rollouts."""
+    M = X.shape[1]
+    slots = (count[:, None] - 1 - jnp.arange(R)[None, :]) % M  # [N, R]
+    return X[jnp.arange(X.shape[0])[:, None], slots]
+
+
+def controller_training_points(traj: Trajectory, ctrl: LinearGaussianController, X_visited,
+                               max_velocity: float):
+    """The policy's regression centres: the iLQG points and the visited states.
+
+    traj: X [N, T+1, dx], U [N, T, du]; ctrl: K [N, T, du, dx], inv_cov [N, T, du, du];
+    X_visited: [N, R, T, dx]. Returns (X_c [N (1+R), T, dx], U_c [N (1+R), T, du],
+    K_c [N (1+R), T, du, dx], P_c [N (1+R), T, du, du]) with the labels
+    U_c = u_hat + K (x - x_hat) clipped to +-max_velocity (the rig executes no more).
+    """
+    x_hat = traj.X[:, None, :-1]
+    Xc = jnp.concatenate([x_hat, X_visited], axis=1)  # [N, 1+R, T, dx]
+    Uc = traj.U[:, None] + jnp.einsum("ntux,nrtx->nrtu", ctrl.K, Xc - x_hat)
+    Uc = jnp.clip(Uc, -max_velocity, max_velocity)
+    R1 = Xc.shape[1]
+    rep = lambda a: jnp.broadcast_to(a[:, None], (a.shape[0], R1) + a.shape[1:]).reshape(
+        (-1,) + a.shape[1:])
+    flat = lambda a: a.reshape((-1,) + a.shape[2:])
+    return flat(Xc), flat(Uc), rep(ctrl.K), rep(ctrl.inv_cov)
+
+
 def fit_local_dynamics(X, U, valid, count, key, config: "GPSConfig") -> LinearGaussianDynamics:
     """Every condition's dynamics: NIW on the newest `fit_recent` rollouts, GMM prior on all kept.
 
@@ -224,19 +276,23 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         X = jax.vmap(jax.vmap(lambda S: history.augment(S, n)))(r.S)
         return X, r.U, r.error
 
+    def eval_rollouts(params, key):
+        """The noise-free rollout on every condition -> X: [N, 1, T+1, dx], U, errors: [N, 1]."""
+        return roll(rig_policy(params, n), jnp.zeros((n, 4)), fills, jax.random.split(key, (N, 1)))
+
     def policy_rollouts(params, key):
         """The evaluation rollout + samples_per_iteration noisy ones on every condition."""
         k_eval, k_noisy = jax.random.split(key)
         s0 = jnp.zeros((n, 4))
-        Xe, Ue, err = roll(rig_policy(params, n), s0, fills, jax.random.split(k_eval, (N, 1)))
+        Xe, Ue, err = eval_rollouts(params, k_eval)
         if config.samples_per_iteration:
             Xs, Us, _ = roll(rig_policy(params, n, config.explore_std), s0, fills,
                              jax.random.split(k_noisy, (N, config.samples_per_iteration)))
             Xe, Ue = jnp.concatenate([Xe, Xs], 1), jnp.concatenate([Ue, Us], 1)
         return Xe, Ue, err[:, 0]
 
-    def init(key, lam=None) -> GPSState:
-        """The initial state; lam overrides config.lam (may be traced).
+    def init(key, lam=None, eta=None) -> GPSState:
+        """The initial state; lam and eta override config.lam and config.eta (may be traced).
 
         The policy starts as a clone of the PID rollouts (regression on their states
         and commands), so the policy term means something from the first step.
@@ -265,21 +321,36 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         return GPSState(X=bX, U=bU, valid=valid, count=count, nominal=nominal, dynamics=dynamics,
                         trajectory=nominal, controller=zeros_ctrl,
                         lam=jnp.full((N,), config.lam if lam is None else lam, jnp.float64),
+                        eta=jnp.full((N,), config.eta if eta is None else eta, jnp.float64),
                         last_cost=pid_cost, params=params,
                         opt_state=opt_state, key=key,
                         iteration=jnp.zeros((), jnp.int32))
 
     def inner_loop(state: GPSState, dynamics, key):
         """inner_steps x (iLQG step on every condition, one policy fit)."""
+        R = config.policy_rollouts
+        X_visited = newest_rollouts(state.X, state.count, R)[:, :, :-1] if R else None
+
+        def fit_pi(params, opt_state, traj, ctrl, k):
+            if not R:
+                return fit_policy_to_controllers(params, opt_state, traj, ctrl, k, config.policy_fit)
+            Xc, Uc, Kc, Pc = controller_training_points(traj, ctrl, X_visited, max_velocity)
+            P = Pc if config.policy_fit.use_precision else None
+            return fit_policy(params, opt_state, Xc, Uc, Kc, k, config.policy_fit, P)
+
+        pi_old = lambda x, t: policy_apply(state.params, x)
 
         def inner(carry, inp):
             traj, params, opt_state = carry
             j, k = inp
             pi = lambda x, t: policy_apply(params, x)
-            step = lambda d, tr, lam: ilqg_step(d, cost, tr, pi, lam, config.ilqg)
-            traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam)
-            params, opt_state, fit = fit_policy_to_controllers(params, opt_state, traj, ctrl, k,
-                                                               config.policy_fit)
+
+            def step(d, tr, lam, eta):
+                anchored = policy_deviation_cost(cost, pi_old, eta, T)
+                return ilqg_step(d, anchored, tr, pi, lam, config.ilqg)
+
+            traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam, state.eta)
+            params, opt_state, fit = fit_pi(params, opt_state, traj, ctrl, k)
             return (traj, params, opt_state), (ctrl, info, fit)
 
         (traj, params, opt_state), (ctrls, infos, fits) = jax.lax.scan(
@@ -297,23 +368,38 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         traj, ctrl, params, opt_state, infos, fits = inner_loop(state, dynamics, k_fit)
 
         Xn, Un, errors = policy_rollouts(params, k_roll)
-        bX, bU, valid, count = _insert(state.X, state.U, state.valid, state.count, Xn, Un)
-        eval_cost = jax.vmap(lambda X, U: total_cost(cost, X, U))(Xn[:, 0], Un[:, 0])
-        lam = jnp.clip(jnp.where(eval_cost < state.last_cost, state.lam / config.lam_factor,
-                                 state.lam * config.lam_factor**2), config.lam_min, config.lam_max)
+        # the old policy under the same rig keys as the new one's evaluation rollout
+        Xo, Uo, err_o = eval_rollouts(state.params, jax.random.split(k_roll)[0])
+        rollout_cost = jax.vmap(jax.vmap(lambda X, U: total_cost(cost, X, U)))
+        new_cost, old_cost = rollout_cost(Xn[:, :1], Un[:, :1])[:, 0], rollout_cost(Xo, Uo)[:, 0]
+        accept = (jnp.sum(new_cost) <= jnp.sum(old_cost)) | (not config.reject_worse)
+        # a rejected step failed as a whole: every condition's next step is smaller
+        better = (new_cost < old_cost) & accept
+        eta = jnp.clip(jnp.where(better, state.eta / config.eta_factor, state.eta * config.eta_factor),
+                       config.eta_min, config.eta_max)
+        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(accept, x, y), a, b)
+        params, opt_state = pick((params, opt_state), (state.params, state.opt_state))
+        nominal = pick(Trajectory(X=Xn[:, 0], U=Un[:, 0]), Trajectory(X=Xo[:, 0], U=Uo[:, 0]))
+        errors = jnp.where(accept, errors, err_o[:, 0])
+        held_cost = jnp.where(accept, new_cost, old_cost)
+        # newest last: the new policy's rollouts are what fit_recent sees first
+        bX, bU, valid, count = _insert(state.X, state.U, state.valid, state.count,
+                                       jnp.concatenate([Xo, Xn], 1), jnp.concatenate([Uo, Un], 1))
         new = state.replace(X=bX, U=bU, valid=valid, count=count,
-                            nominal=Trajectory(X=Xn[:, 0], U=Un[:, 0]), dynamics=dynamics,
-                            trajectory=traj, controller=ctrl, lam=lam, last_cost=eval_cost,
+                            nominal=nominal, dynamics=dynamics,
+                            trajectory=traj, controller=ctrl, eta=eta, last_cost=held_cost,
                             params=params, opt_state=opt_state,
                             key=key, iteration=state.iteration + 1)
         metrics = {
-            "errors_g": errors,  # [N] true grams poured - target, noise-free policy rollouts
-            "cost": jnp.mean(eval_cost),  # the pouring cost of those rollouts
+            "errors_g": errors,  # [N] true grams poured - target, noise-free rollouts of the held policy
+            "cost": jnp.mean(held_cost),  # the pouring cost of those rollouts
+            "cost_old": jnp.mean(old_cost),  # the old policy's, same rig keys
+            "accepted": accept,  # [] whether the new policy replaced the old one
             "ilqg_cost_before": infos["cost_before"][0],  # [N], under the model, first inner step
             "ilqg_cost_after": infos["cost_after"][-1],  # [N], last inner step
             "ilqg_status": jnp.max(infos["status"], axis=0),  # [N] worst status over inner steps
             "policy_loss": fits["final_loss"][-1],
-            "lam": lam,  # [N] policy-term weights for the next iteration
+            "eta": eta,  # [N] trust-region weights for the next iteration
         }
         return new, metrics
 

@@ -26,18 +26,20 @@ from gpsjax import plots
 from gpsjax.config import RigConfig, TaskConfig
 from gpsjax.control.cost import make_pouring_cost, total_cost
 from gpsjax.dynamics import DynamicsConfig
+from gpsjax import gps
 from gpsjax.gps import GPSConfig
 from gpsjax.policy import PolicyFitConfig
 
 RIG = RigConfig()
 TASK = TaskConfig(horizon=10, num_conditions=3, fill_min_g=200.0, fill_max_g=400.0, history=2)
 GPS = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, max_rollouts=8,
+                policy_rollouts=2,
                 policy_fit=PolicyFitConfig(num_steps=20, samples_per_point=5),
                 dynamics=DynamicsConfig(em_iters=10, num_components=2, kmeans_iters=3))
 # The same configuration on the command line.
 TINY_ARGS = ["--horizon", "10", "--conditions", "3", "--history", "2", "--inner-steps", "2",
              "--set", "gps.initial_rollouts=2", "--set", "gps.samples_per_iteration=1",
-             "--set", "gps.max_rollouts=8", "--set", "gps.policy_fit.num_steps=20",
+             "--set", "gps.max_rollouts=8", "--set", "gps.policy_rollouts=2", "--set", "gps.policy_fit.num_steps=20",
              "--set", "gps.policy_fit.samples_per_point=5", "--set", "gps.dynamics.em_iters=10",
              "--set", "gps.dynamics.num_components=2", "--set", "gps.dynamics.kmeans_iters=3",
              "--no-progress"]
@@ -103,7 +105,11 @@ def test_one_iteration_jitted_finite_and_lowers_the_cost():
     for k, v in m.items():
         assert np.all(np.isfinite(v)), k
     assert int(state1.iteration[0]) == 1
-    assert np.all(np.asarray(state1.count) == np.asarray(state0.count) + 1 + GPS.samples_per_iteration)
+    # the old policy's evaluation rollout, the new one's and its noisy samples
+    assert np.all(np.asarray(state1.count) == np.asarray(state0.count) + 2 + GPS.samples_per_iteration)
+    if not m["accepted"][0]:  # a rejected step leaves the policy as it was
+        chex_equal = jax.tree.map(lambda a, b: np.array_equal(a, b), state1.params, state0.params)
+        assert all(jax.tree.leaves(chex_equal))
     # iLQG lowers the cost under the learned model: the last inner step's result is
     # cheaper than the nominal of the first, on every condition ...
     assert np.all(m["ilqg_cost_after"] < m["ilqg_cost_before"]), m
@@ -115,6 +121,61 @@ def test_one_iteration_jitted_finite_and_lowers_the_cost():
     # the reported errors are the evaluation rollouts', error = poured - target in [-target, fill - target]
     assert np.all(m["errors_g"] >= -TASK.target_g - 1e-9)
     assert np.all(m["errors_g"] <= TASK.fills - TASK.target_g + 1e-9)
+
+
+def test_reject_worse_keeps_the_cheaper_policy(full, two_seeds):
+    """Accepted steps never raise the cost over the old policy's (same rig keys); a
+    rejected step reports the old policy's cost."""
+    rows = full["iterations"] + two_seeds["iterations"]
+    seen = set()
+    for row in rows:
+        d = row["diagnostics"]
+        if d["accepted"] == 1.0:
+            assert row["cost"] <= d["cost_old"] * (1 + 1e-12), row
+        elif d["accepted"] == 0.0:
+            assert row["cost"] == pytest.approx(d["cost_old"], rel=1e-12), row
+        seen.add(d["accepted"])
+    assert seen, rows
+
+
+def test_newest_rollouts_and_training_points_against_loops():
+    """gps.newest_rollouts and gps.controller_training_points against plain loops."""
+    from gpsjax.control.controller import LinearGaussianController, Trajectory
+    rng = np.random.default_rng()
+    N, M, T, dx, du, R, vmax = 3, 7, 5, 4, 1, 3, 1.0
+    X = rng.normal(size=(N, M, T + 1, dx))
+    count = rng.integers(R, 3 * M, size=N)
+    got = np.asarray(gps.newest_rollouts(jnp.asarray(X), jnp.asarray(count), R))
+    for i in range(N):
+        for r in range(R):
+            np.testing.assert_array_equal(got[i, r], X[i, (count[i] - 1 - r) % M])
+    traj = Trajectory(X=jnp.asarray(rng.normal(size=(N, T + 1, dx))), U=jnp.asarray(rng.normal(size=(N, T, du))))
+    K = rng.normal(size=(N, T, du, dx))
+    P = rng.normal(size=(N, T, du, du))
+    ctrl = LinearGaussianController(K=jnp.asarray(K), k=traj.U, cov=jnp.asarray(P), chol_cov=jnp.asarray(P),
+                                    inv_cov=jnp.asarray(P))
+    Xv = rng.normal(size=(N, R, T, dx))
+    Xc, Uc, Kc, Pc = map(np.asarray, gps.controller_training_points(traj, ctrl, jnp.asarray(Xv), vmax))
+    assert Xc.shape == (N * (R + 1), T, dx) and Kc.shape == (N * (R + 1), T, du, dx)
+    for i in range(N):
+        for r in range(R + 1):
+            j = i * (R + 1) + r
+            x = np.asarray(traj.X[i, :-1]) if r == 0 else Xv[i, r - 1]
+            np.testing.assert_allclose(Xc[j], x)
+            for t in range(T):
+                u = np.asarray(traj.U[i, t]) + K[i, t] @ (x[t] - np.asarray(traj.X[i, t]))
+                np.testing.assert_allclose(Uc[j, t], np.clip(u, -vmax, vmax), rtol=1e-12, atol=1e-12)
+                np.testing.assert_array_equal(Kc[j, t], K[i, t])
+                np.testing.assert_array_equal(Pc[j, t], P[i, t])
+
+
+def test_gps_config_names_bad_values():
+    with pytest.raises(ValueError, match="policy_rollouts=9"):
+        GPSConfig(policy_rollouts=9)
+    with pytest.raises(ValueError, match="eta=0.5"):
+        GPSConfig(eta=0.5, eta_min=1.0)
+    with pytest.raises(ValueError, match="eta_factor"):
+        GPSConfig(eta_factor=0.5)
 
 
 # ----------------------------------------------------------------------------- results.json

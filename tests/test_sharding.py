@@ -75,7 +75,7 @@ def tiny_gps():
     from gpsjax.gps import GPSConfig, make_gps
     from gpsjax.policy import PolicyFitConfig
 
-    cfg = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1,
+    cfg = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, policy_rollouts=2,
                     max_rollouts=5, dynamics=DynamicsConfig(num_components=2, em_iters=10),
                     policy_fit=PolicyFitConfig(num_steps=20))
     init, iteration, _ = make_gps(cfg, toy_rollout, np.linspace(200.0, 400.0, 3), T=10, dt=0.5)
