@@ -4,8 +4,8 @@
 
 The numbers come from these commands (each writes its --out directory):
 
-    python experiments/pour.py --out runs/pour                      # the main job (make pour)
-    python experiments/pour.py --history 1 --out runs/ablation_n1   # the history ablation
+    python experiments/pour.py --seeds 5 --out runs/pour                      # the main job, 5 seeds
+    python experiments/pour.py --seeds 5 --history 1 --out runs/ablation_n1   # the history ablation
 """
 
 from __future__ import annotations
@@ -45,7 +45,8 @@ def run_rows(name: str, res: dict) -> list[str]:
     means = [r["mean_abs_error_g"] for r in res["iterations"]]
     best = int(np.argmin(means))
     return [f"| {name} (seed {res['config']['experiment']['seed']}, {seeds} seed(s), "
-            f"{len(res['iterations'])} iterations) | {_fmt(s['converged_stays_iteration'])} | "
+            f"{len(res['iterations'])} iterations) | {_fmt(s['converged_iteration'])} | "
+            f"{_fmt(s['converged_stays_iteration'])} | "
             f"{means[best]:.1f} at {res['iterations'][best]['iteration']} "
             f"(max {res['iterations'][best]['max_abs_error_g']:.1f}) | "
             f"{_fmt(s['std_below_tol_stays_iteration'])} | {_fmt(s['final_mean_abs_error_g'])} / "
@@ -62,27 +63,43 @@ def main():
     lines = ["# Results", "",
              "Made by `python experiments/make_results.py` from the runs below; rerun it after rerunning them.",
              "Errors are true grams poured (bowl + in flight at the end) minus the 100 g target.", "",
-             "| run | all 10 within ±10 g from iteration | best mean abs error (g) at iteration | std < 10 g from iteration | final mean / max abs error (g) "
+             "Lists are per seed. Every iteration's error is that of one noise-free rollout per condition, "
+             "with the scale's delay drawn afresh: a policy that is within 10 g on one draw may miss "
+             "on the next, so \"stays within\" is much stricter than \"first within\".", "",
+             "| run | all 10 within ±10 g first at iteration | all 10 within ±10 g from iteration on "
+             "| best mean abs error (g) at iteration | std < 10 g from iteration | final mean / max abs error (g) "
              "| generalization, 50 new fills: mean / max abs (g) | compile + run |",
-             "|---|---|---|---|---|---|---|",
-             f"| paper (real Baxter, n = 4) | {PAPER['converged']} | | {PAPER['std']} | {PAPER['final']} | "
+             "|---|---|---|---|---|---|---|---|",
+             f"| paper (real Baxter, n = 4) | {PAPER['converged']} | | | {PAPER['std']} | {PAPER['final']} | "
              f"{PAPER['gen']} | |"]
-    runs = {"GPS, n = 4 (`python experiments/pour.py --out runs/pour`)": a.main,
-            "GPS, n = 1 (`python experiments/pour.py --history 1 --out runs/ablation_n1`)": a.ablation}
+    runs = {"GPS, n = 4 (`python experiments/pour.py --seeds 5 --out runs/pour`)": a.main,
+            "GPS, n = 1 (`python experiments/pour.py --seeds 5 --history 1 --out runs/ablation_n1`)": a.ablation}
     for name, d in runs.items():
         f = Path(d) / "results.json"
         if f.exists():
             lines += run_rows(name, json.loads(f.read_text()))
         else:
-            lines.append(f"| {name} | not run | | | | | |")
+            lines.append(f"| {name} | not run | | | | | | |")
     main_res = Path(a.main) / "results.json"
     if main_res.exists():
         sc = summarize(json.loads(main_res.read_text()))["seeds_converged_by"]
+        met = sc["of"] >= 5 and sc["seeds"] >= 4
         lines += ["", f"**Target** (issue 6): all 10 conditions within ±10 g by iteration 33 for at "
-                  f"least 4 of 5 seeds. The main run: {sc['seeds']} of {sc['of']} seed(s) converged by "
-                  f"iteration {sc['iteration']}, so the paper's result is **not reproduced yet**. "
-                  "Both runs improve on the PID start for about 20 iterations (n = 1 reaches a mean "
-                  "of a few grams), then diverge: see the figures and the notes on issue 6."]
+                  f"least 4 of 5 seeds. The main run: {sc['seeds']} of {sc['of']} seed(s) had all 10 "
+                  f"within ±10 g by iteration {sc['iteration']}: "
+                  + ("**met**." if met else "**not met**."),
+                  "", "Read with care:",
+                  "- The held policy's errors still move with the drawn scale delay, so the "
+                  "conditions rarely *stay* within 10 g; the generalization column shows the same "
+                  "spread on 50 new fills.",
+                  "- In this simulation n = 1 converged earlier than n = 4, the opposite of the "
+                  "paper's ablation. Not explained yet; one candidate is that the 16-D local models "
+                  "(n = 4) are fitted from 5 rollouts per timestep and lean much harder on the prior "
+                  "than the 4-D ones.",
+                  "- The runs above were made on one GPU (the device column); the same commands run on "
+                  "the CPU (about 25 min for 5 seeds on 2 cores) but need not give the same numbers: "
+                  "a run branches on cost comparisons (a step kept or rejected), and another device's "
+                  "float reductions can tip one."]
     lines += ["", "## Baselines", "",
               f"`python experiments/baselines.py --seed {a.baseline_seed}` (no exploration noise):", "",
               "| controller | final mean / max abs error (g) | errors per condition (g) |", "|---|---|---|"]
