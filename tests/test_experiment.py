@@ -38,8 +38,8 @@ GPS = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iterat
                 dynamics=DynamicsConfig(em_iters=10, num_components=2, kmeans_iters=3))
 # The same configuration on the command line.
 TINY_ARGS = ["--horizon", "10", "--conditions", "3", "--history", "2", "--inner-steps", "2",
-             "--set", "gps.initial_rollouts=2", "--set", "gps.samples_per_iteration=1",
-             "--set", "gps.max_rollouts=8", "--set", "gps.policy_rollouts=2", "--set", "gps.policy_fit.num_steps=20",
+             "--set", "gps.policy_rollouts=2", "--set", "gps.initial_rollouts=2", "--set", "gps.samples_per_iteration=1",
+             "--set", "gps.max_rollouts=8", "--set", "gps.policy_fit.num_steps=20",
              "--set", "gps.policy_fit.samples_per_point=5", "--set", "gps.dynamics.em_iters=10",
              "--set", "gps.dynamics.num_components=2", "--set", "gps.dynamics.kmeans_iters=3",
              "--no-progress"]
