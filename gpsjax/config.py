@@ -23,6 +23,23 @@ def _check(cond: bool, name: str, value, why: str) -> None:
         raise ValueError(f"{name}={value!r}: {why}")
 
 
+def check_ints(cfg, names, lo: int = 1) -> None:
+    """Every field in names of cfg is an integer >= lo (ValueError naming field and value)."""
+    for name in names:
+        v = getattr(cfg, name)
+        _check(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo,
+               name, v, f"must be an integer >= {lo}")
+
+
+def check_numbers(cfg, names, positive: bool = True) -> None:
+    """Every field in names of cfg is a finite number, > 0 (positive) or >= 0."""
+    for name in names:
+        v = getattr(cfg, name)
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        _check(ok and (v > 0 if positive else v >= 0), name, v,
+               "must be a finite positive number" if positive else "must be a finite non-negative number")
+
+
 def _is_multiple(a: float, b: float) -> bool:
     """True when a / b is (numerically) a positive integer."""
     r = a / b
@@ -57,19 +74,13 @@ class RigConfig:
     scale_noise_g: float = 0.2
 
     def __post_init__(self):
-        for name in (
+        check_numbers(self, (
             "cup_radius_cm", "cup_height_cm", "discharge_coeff", "gravity_cm_s2",
             "cup_mass_kg", "armature", "actuator_kv", "torque_limit", "max_velocity",
             "physics_dt", "scale_rate_hz", "scale_window_min_s", "scale_window_max_s",
             "scale_quantum_g",
-        ):
-            v = getattr(self, name)
-            _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, v,
-                   "must be a finite positive number")
-        for name in ("head_threshold_cm", "drop_height_cm", "scale_noise_g"):
-            v = getattr(self, name)
-            _check(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, v,
-                   "must be a finite non-negative number")
+        ))
+        check_numbers(self, ("head_threshold_cm", "drop_height_cm", "scale_noise_g"), positive=False)
         _check(self.discharge_coeff <= 1.0, "discharge_coeff", self.discharge_coeff,
                "a discharge coefficient above 1 is unphysical")
         _check(0.0 <= self.joint_min < self.joint_max <= math.pi + 1e-9, "joint_max",
@@ -123,14 +134,8 @@ class TaskConfig:
     history: int = 4  # n: current state + n - 1 previous
 
     def __post_init__(self):
-        for name in ("horizon", "num_conditions", "history"):
-            v = getattr(self, name)
-            _check(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1,
-                   name, v, "must be an integer >= 1")
-        for name in ("rate_hz", "fill_min_g", "fill_max_g", "target_g"):
-            v = getattr(self, name)
-            _check(isinstance(v, (int, float)) and math.isfinite(v) and v > 0, name, v,
-                   "must be a finite positive number")
+        check_ints(self, ("horizon", "num_conditions", "history"))
+        check_numbers(self, ("rate_hz", "fill_min_g", "fill_max_g", "target_g"))
         _check(self.fill_min_g <= self.fill_max_g, "fill_min_g", self.fill_min_g,
                f"must not exceed fill_max_g={self.fill_max_g}")
         _check(self.target_g < self.fill_min_g, "target_g", self.target_g,

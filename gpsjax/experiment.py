@@ -94,33 +94,45 @@ def config_to_json(cfg) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
-def _replace_path(cfg, path: list[str], value):
-    """dataclasses.replace along a dotted path; value coerced to the field's current type."""
+def _set_path(changes: dict, cfg, path: list[str], value, item: str) -> None:
+    """Record value at the dotted path in the nested dict `changes`, checking the path
+    against cfg's fields and coercing value to the field's current type."""
     name = path[0]
     fields = {f.name for f in dataclasses.fields(cfg)}
     if name not in fields:
-        raise ValueError(f"{type(cfg).__name__} has no field {name!r} (fields: {', '.join(sorted(fields))})")
+        raise ValueError(f"--set {item!r}: {type(cfg).__name__} has no field {name!r} "
+                         f"(fields: {', '.join(sorted(fields))})")
     cur = getattr(cfg, name)
     if len(path) > 1:
         if not dataclasses.is_dataclass(cur):
-            raise ValueError(f"{type(cfg).__name__}.{name} is not a config section")
-        return dataclasses.replace(cfg, **{name: _replace_path(cur, path[1:], value)})
+            raise ValueError(f"--set {item!r}: {type(cfg).__name__}.{name} is not a config section")
+        _set_path(changes.setdefault(name, {}), cur, path[1:], value, item)
+        return
     if dataclasses.is_dataclass(cur):
-        raise ValueError(f"{type(cfg).__name__}.{name} is a section: set one of its fields")
+        raise ValueError(f"--set {item!r}: {type(cfg).__name__}.{name} is a section: set one of its fields")
     if isinstance(cur, tuple) and isinstance(value, list):
         value = tuple(value)
     elif isinstance(cur, float) and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
-    return dataclasses.replace(cfg, **{name: value})
+    changes[name] = value
+
+
+def _replaced(cfg, changes: dict):
+    """cfg with the nested changes applied, each config built (and validated) once."""
+    kw = {k: _replaced(getattr(cfg, k), v) if isinstance(v, dict) else v for k, v in changes.items()}
+    return dataclasses.replace(cfg, **kw) if kw else cfg
 
 
 def apply_overrides(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, overrides=()):
     """Apply ``section.field[.field]=VALUE`` strings (section: rig, task or gps; VALUE
     parsed as JSON, else taken as a string) -> (rig_cfg, task_cfg, gps_cfg).
 
-    Raises ValueError naming the bad override (the configs validate their values).
+    All overrides are applied before the configs validate, so fields that constrain each
+    other (gps.initial_rollouts and gps.policy_rollouts) can be changed in any order.
+    Raises ValueError naming the bad override, or the bad value the configs reject.
     """
     cfgs = {"rig": rig_cfg, "task": task_cfg, "gps": gps_cfg}
+    changes = {k: {} for k in cfgs}
     for item in overrides:
         if "=" not in item:
             raise ValueError(f"--set {item!r}: expected SECTION.FIELD=VALUE")
@@ -132,11 +144,15 @@ def apply_overrides(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
+        _set_path(changes[path[0]], cfgs[path[0]], path[1:], value, item)
+    out = {}
+    for k, cfg in cfgs.items():
         try:
-            cfgs[path[0]] = _replace_path(cfgs[path[0]], path[1:], value)
+            out[k] = _replaced(cfg, changes[k])
         except (ValueError, TypeError) as e:
-            raise ValueError(f"--set {item!r}: {e}") from None
-    return cfgs["rig"], cfgs["task"], cfgs["gps"]
+            given = " ".join(repr(i) for i in overrides if i.split("=", 1)[0].strip().startswith(k + "."))
+            raise ValueError(f"--set {given}: {e}") from None
+    return out["rig"], out["task"], out["gps"]
 
 
 def validate(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, *, iterations: int = 1,

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from gpsjax import history
+from gpsjax.config import check_ints, check_numbers
 from gpsjax.control.controller import LinearGaussianController, Trajectory, controller_mean
 from gpsjax.control.cost import PouringCost, make_pouring_cost, policy_deviation_cost, total_cost
 from gpsjax.control.ilqg import ILQGConfig, ilqg_step
@@ -104,17 +105,9 @@ class GPSConfig:
     policy_fit: PolicyFitConfig = PolicyFitConfig()
 
     def __post_init__(self):
-        for name in ("history", "inner_steps", "initial_rollouts", "max_rollouts", "fit_recent"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name}={v!r}: must be an integer >= 1")
-        v = self.samples_per_iteration
-        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-            raise ValueError(f"samples_per_iteration={v!r}: must be an integer >= 0")
-        for name in ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and v >= 0 and v == v and v != float("inf")):
-                raise ValueError(f"{name}={v!r}: must be a finite number >= 0")
+        check_ints(self, ("history", "inner_steps", "initial_rollouts", "max_rollouts", "fit_recent"))
+        check_ints(self, ("samples_per_iteration", "policy_rollouts"), lo=0)
+        check_numbers(self, ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max"), positive=False)
         if not self.eta_factor >= 1.0:
             raise ValueError(f"eta_factor={self.eta_factor!r}: must be >= 1")
         if not self.eta_min <= self.eta <= self.eta_max:
@@ -122,7 +115,7 @@ class GPSConfig:
                              f"[{self.eta_min}, {self.eta_max}]")
         v = self.policy_rollouts
         top = min(self.fit_recent, self.initial_rollouts + 1)
-        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= top:
+        if v > top:
             raise ValueError(f"policy_rollouts={v!r}: must be an integer in [0, {top}] "
                              f"(at most fit_recent and the initial rollouts + 1, so that every "
                              f"one is a real rollout from the first iteration on)")

@@ -375,6 +375,15 @@ def test_overrides_replace_nested_fields_and_name_bad_ones():
         ex.apply_overrides(RIG, TASK, GPS, ["gps.lam"])
     with pytest.raises(ValueError, match="history"):
         ex.validate(RIG, TASK, dataclasses.replace(GPS, history=3))
+    with pytest.raises(ValueError, match="no field 'nope'"):
+        ex.apply_overrides(RIG, TASK, GPS, ["gps.policy_fit.nope=1"])
+    # constrained pairs validate together, in either order
+    for order in (["gps.initial_rollouts=1", "gps.policy_rollouts=1"],
+                  ["gps.policy_rollouts=1", "gps.initial_rollouts=1"]):
+        _, _, g = ex.apply_overrides(RIG, TASK, GPSConfig(), order)
+        assert (g.initial_rollouts, g.policy_rollouts) == (1, 1)
+    with pytest.raises(ValueError, match="policy_rollouts=5"):
+        ex.apply_overrides(RIG, TASK, GPSConfig(), ["gps.initial_rollouts=1"])
 
 
 def test_eval_fills_uniform_fixed_and_not_training_conditions():
