@@ -21,10 +21,11 @@ def machine() -> str:
     return f"{dev.platform.upper()}: {dev.device_kind} (jax {jax.__version__})"
 
 
-def time_call(fn, *args, repeats: int = 5):
-    """(compile_s, run_s): the first call (compile + run) minus the median of later calls."""
+def timed(fn, *args, repeats: int = 5):
+    """(output, compile_s, run_s): run_s is the median of `repeats` calls after the first;
+    compile_s is the first call (compile + run) minus run_s."""
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
+    out = jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
     runs = []
     for _ in range(repeats):
@@ -32,7 +33,12 @@ def time_call(fn, *args, repeats: int = 5):
         jax.block_until_ready(fn(*args))
         runs.append(time.perf_counter() - t0)
     run = statistics.median(runs)
-    return max(first - run, 0.0), run
+    return out, max(first - run, 0.0), run
+
+
+def time_call(fn, *args, repeats: int = 5):
+    """(compile_s, run_s) of fn(*args), as in :func:`timed`."""
+    return timed(fn, *args, repeats=repeats)[1:]
 
 
 def markdown_table(rows: list[dict], columns: list[str]) -> str:

@@ -11,13 +11,9 @@ block_until_ready calls) are reported apart.
 
 from __future__ import annotations
 
-import json
-import os
-import platform
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -25,6 +21,7 @@ import gpsjax  # noqa: F401  (float64)
 import jax
 import jax.numpy as jnp
 
+from bench_common import timed, write
 from gpsjax.control.controller import Trajectory
 from gpsjax.control.cost import PouringCost, make_pouring_cost, quadratize
 from gpsjax.control.ilqg import ILQGConfig, backward_pass, forward_pass, ilqg_step
@@ -83,18 +80,6 @@ def numpy_backward_forward(F, f, x0, X, U, l, lx, lu, lxx, luu, lux):
     return K, k, Xn, Un
 
 
-def _time(fn, args, reps):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    runs = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        runs.append(time.perf_counter() - t0)
-    return out, first, statistics.median(runs)
-
-
 def run(quick: bool = False) -> list[dict]:
     reps = 5 if quick else 30
     dyn, traj, (W1, W2) = make_problem()
@@ -108,10 +93,10 @@ def run(quick: bool = False) -> list[dict]:
         bp = backward_pass(d, q)
         return bp.K, bp.k, forward_pass(d, tr, bp.K, bp.k, 1.0), bp.ok
 
-    (K, k, new, ok), first, med = _time(jax.jit(jax.vmap(bf)), (dyn, qc, traj), reps)
+    (K, k, new, ok), comp, med = timed(jax.jit(jax.vmap(bf)), dyn, qc, traj, repeats=reps)
     assert bool(jnp.all(ok))
-    rows.append(dict(name="jax backward+forward (jit, vmap over conditions)", shape=shape,
-                     compile_s=first - med, first_call_s=first, run_ms=1e3 * med))
+    rows.append(dict(case="jax backward+forward (jit, vmap over conditions)", shape=shape,
+                     compile_s=comp, run_ms=1e3 * med, note=""))
 
     npa = lambda a: np.asarray(a)
     args = [tuple(npa(a[i]) for a in (dyn.F, dyn.f, dyn.x0_mean, traj.X, traj.U, qc.l, qc.lx, qc.lu, qc.lxx, qc.luu, qc.lux))
@@ -126,44 +111,24 @@ def run(quick: bool = False) -> list[dict]:
             np.max(np.abs(r[2] - npa(new.X[i]))) / max(1.0, np.max(np.abs(r[2]))))
         for i, r in enumerate(ref)
     )
-    rows.append(dict(name="numpy backward+forward (loop over conditions)", shape=shape,
-                     compile_s=0.0, first_call_s=runs[0], run_ms=1e3 * statistics.median(runs),
-                     max_rel_diff_vs_jax=float(diff)))
+    rows.append(dict(case="numpy backward+forward (loop over conditions)", shape=shape,
+                     compile_s="-", run_ms=1e3 * statistics.median(runs),
+                     max_rel_diff_vs_jax=float(diff), note=f"max rel. diff vs JAX {diff:.1e}"))
 
     cfg = ILQGConfig()
     step = jax.jit(jax.vmap(lambda d, tr: ilqg_step(d, cost, tr, policy=pi, lam=1.0, config=cfg)))
-    (_, _, info), first, med = _time(step, (dyn, traj), reps)
+    (_, _, info), comp, med = timed(step, dyn, traj, repeats=reps)
     assert bool(jnp.all(info["ok"]))
-    rows.append(dict(name=f"jax ilqg_step (quadratize l*, backward, {len(cfg.alphas)}-alpha line search)",
-                     shape=shape, compile_s=first - med, first_call_s=first, run_ms=1e3 * med))
+    rows.append(dict(case=f"jax ilqg_step (quadratize l*, backward, {len(cfg.alphas)}-alpha line search)",
+                     shape=shape, compile_s=comp, run_ms=1e3 * med, note=""))
     return rows
 
 
-def machine() -> dict:
-    return dict(processor=platform.processor() or platform.machine(), cpu_count=os.cpu_count(),
-                devices=[str(d) for d in jax.devices()], jax=jax.__version__, python=platform.python_version())
-
-
 def main():
-    quick = "--quick" in sys.argv
-    rows = run(quick=quick)
-    m = machine()
-    hdr = "| case | shape | compile (s) | run (ms) | note |\n|---|---|---|---|---|\n"
-    lines = []
-    for r in rows:
-        note = f"max rel. diff vs JAX {r['max_rel_diff_vs_jax']:.1e}" if "max_rel_diff_vs_jax" in r else ""
-        comp = f"{r['compile_s']:.2f}" if r["compile_s"] else "-"
-        lines.append(f"| {r['name']} | {r['shape']} | {comp} | {r['run_ms']:.2f} | {note} |")
-    table = hdr + "\n".join(lines) + "\n"
-    print(table)
-    out = Path(__file__).resolve().parents[1] / "benchmarks"
-    out.mkdir(exist_ok=True)
-    (out / "ilqg.json").write_text(json.dumps(dict(machine=m, quick=quick, rows=rows), indent=2) + "\n")
-    desc = f"{m['processor']}, {m['cpu_count']} CPUs, devices {', '.join(m['devices'])}, jax {m['jax']}"
-    (out / "ilqg.md").write_text(
-        "### iLQG (one backward + forward pass)\n\n"
-        f"Machine: {desc}. float64. Compile = first call minus a run; run = median of repeated calls.\n\n" + table
-    )
+    rows = run(quick="--quick" in sys.argv)
+    print(write("ilqg", rows, ["case", "shape", "compile_s", "run_ms", "note"],
+                "iLQG (one backward + forward pass; float64; compile = first call minus a run, "
+                "run = median of repeated calls)"))
 
 
 if __name__ == "__main__":

@@ -12,19 +12,14 @@ the 10 warm-started fits of one GPS iteration.
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
-import platform
-import statistics
 import sys
-import time
-from pathlib import Path
 
 import numpy as np
 
 import gpsjax  # noqa: F401  (float64)
 import jax
 
+from bench_common import timed, write
 from gpsjax.policy import PolicyFitConfig, fit_policy, init_opt_state, init_policy, policy_apply
 
 N_COND, T, DX, DU = 10, 50, 16, 1
@@ -44,20 +39,8 @@ def make_problem(seed=0):
     return rng, X_hat, U_hat, K, prec, a, B
 
 
-def _time(fn, args, reps):
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    runs = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        runs.append(time.perf_counter() - t0)
-    return out, first, statistics.median(runs)
-
-
-def _row(name, shape, first, run, **extra):
-    return dict(name=name, shape=shape, compile_s=max(first - run, 0.0), first_call_s=first, run_ms=1e3 * run, **extra)
+def _row(case, shape, compile_s, run_s, note=""):
+    return dict(case=case, shape=shape, compile_s=compile_s, run_ms=1e3 * run_s, note=note)
 
 
 def held_out_error(rng, params, X_hat, a, B, scale):
@@ -88,7 +71,7 @@ def run(quick: bool = False) -> list[dict]:
         fit = jax.jit(fit_policy, static_argnames="config")
         opt = init_opt_state(params, cfg)
         args = (params, opt, X_hat, U_hat, K, key, cfg, P)
-        _, first, t = _time(lambda *a_: fit(*a_), args, reps)
+        _, comp, t = timed(fit, *args, repeats=reps)
         note = f"{cfg.num_steps} steps, {1e6 * t / cfg.num_steps:.0f} us/step"
         # one GPS iteration's policy work: 10 warm-started fits on fresh samples
         p, s = params, opt
@@ -96,44 +79,28 @@ def run(quick: bool = False) -> list[dict]:
             p, s, m = fit(p, s, X_hat, U_hat, K, jax.random.key(100 + i), cfg, P)
         err = held_out_error(rng, p, X_hat, a, B, cfg.sample_scale * np.asarray(params.x_std))
         note += f"; after 10 warm-started fits: held-out rel. error {err:.2%}"
-        rows.append(_row(name, shape, first, t, note=note))
+        rows.append(_row(name, shape, comp, t, note))
 
     n_seeds = 4
     keys = jax.random.split(jax.random.key(2), n_seeds)
     seeds = jax.vmap(lambda k: init_policy(k, X_hat, U_hat))(keys)
     opts = jax.vmap(lambda p: init_opt_state(p, base))(seeds)
     vfit = jax.jit(jax.vmap(fit_policy, in_axes=(0, 0, None, None, None, 0, None)), static_argnums=6)
-    _, first, t = _time(lambda *a_: vfit(*a_), (seeds, opts, X_hat, U_hat, K, keys, base), reps)
-    rows.append(_row(f"fit_policy vmapped over {n_seeds} seeds", shape, first, t, note=f"{base.num_steps} steps"))
+    _, comp, t = timed(vfit, seeds, opts, X_hat, U_hat, K, keys, base, repeats=reps)
+    rows.append(_row(f"fit_policy vmapped over {n_seeds} seeds", shape, comp, t, f"{base.num_steps} steps"))
 
     apply = jax.jit(jax.vmap(policy_apply, (None, 0)))
     x = X_hat.reshape(-1, DX)
-    _, first, t = _time(apply, (params, x), 10 * reps)
-    rows.append(_row("policy_apply (jit, vmap over states)", f"{x.shape[0]} states, dx={DX}", first, t, note=""))
+    _, comp, t = timed(apply, params, x, repeats=10 * reps)
+    rows.append(_row("policy_apply (jit, vmap over states)", f"{x.shape[0]} states, dx={DX}", comp, t))
     return rows
 
 
-def machine() -> dict:
-    return dict(processor=platform.processor() or platform.machine(), cpu_count=os.cpu_count(),
-                devices=[str(d) for d in jax.devices()], jax=jax.__version__, python=platform.python_version())
-
-
 def main():
-    quick = "--quick" in sys.argv
-    rows = run(quick=quick)
-    m = machine()
-    hdr = "| case | shape | compile (s) | run (ms) | note |\n|---|---|---|---|---|\n"
-    lines = [f"| {r['name']} | {r['shape']} | {r['compile_s']:.2f} | {r['run_ms']:.2f} | {r['note']} |" for r in rows]
-    table = hdr + "\n".join(lines) + "\n"
-    print(table)
-    out = Path(__file__).resolve().parents[1] / "benchmarks"
-    out.mkdir(exist_ok=True)
-    (out / "policy.json").write_text(json.dumps(dict(machine=m, quick=quick, rows=rows), indent=2) + "\n")
-    desc = f"{m['processor']}, {m['cpu_count']} CPUs, devices {', '.join(m['devices'])}, jax {m['jax']}"
-    (out / "policy.md").write_text(
-        "### Policy fit (gated ReLU, Adam)\n\n"
-        f"Machine: {desc}. float64. Compile = first call minus a run; run = median of repeated calls.\n\n" + table
-    )
+    rows = run(quick="--quick" in sys.argv)
+    print(write("policy", rows, ["case", "shape", "compile_s", "run_ms", "note"],
+                "Policy fit (gated ReLU, Adam; float64; compile = first call minus a run, "
+                "run = median of repeated calls)"))
 
 
 if __name__ == "__main__":

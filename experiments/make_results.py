@@ -99,7 +99,10 @@ def main():
                   "- The runs above were made on one GPU (the device column); the same commands run on "
                   "the CPU (about 25 min for 5 seeds on 2 cores) but need not give the same numbers: "
                   "a run branches on cost comparisons (a step kept or rejected), and another device's "
-                  "float reductions can tip one."]
+                  "float reductions can tip one. For the same reason a later commit that changes "
+                  "the numbers only by rounding (each results.json names its commit in "
+                  "versions.gpsjax_git) can give a run other numbers; rerun the commands to refresh "
+                  "the table."]
     lines += ["", "## Baselines", "",
               f"`python experiments/baselines.py --seed {a.baseline_seed}` (no exploration noise):", "",
               "| controller | final mean / max abs error (g) | errors per condition (g) |", "|---|---|---|"]

@@ -5,15 +5,18 @@ One iteration (the paper's section 3.2), for all conditions at once:
 1. fit the time-varying linear-Gaussian dynamics of every condition from its
    rollouts so far (NIW posterior per timestep, GMM prior);
 2. ``inner_steps`` times: one iLQG step on every condition with the cost
-   ``l(x, u) + lam ||u - pi(x)||^2``, then one fit of the policy pi to all
-   conditions' trajectories and gains;
-3. roll the policy out on the rig from every condition's start (one
-   noise-free evaluation rollout, whose error is the iteration's result, and
-   ``samples_per_iteration`` rollouts with exploration noise); add them all to
-   the data.
+   ``l(x, u) + lam ||u - pi(x)||^2 + eta_c ||u - pi_old(x)||^2`` (pi_old: the
+   policy that collected the data; eta_c a per-condition trust region), then one
+   fit of the policy pi to all conditions' controllers, at their trajectory points
+   and at the states the newest rollouts visited;
+3. roll the new policy out on the rig from every condition's start (one
+   noise-free evaluation rollout and ``samples_per_iteration`` with exploration
+   noise) and the old one noise-free under the same rig keys; keep the new
+   policy only if its summed cost is not higher (``reject_worse``), adapt eta_c,
+   and add all the rollouts to the data.
 
-``make_gps(config, rollout_fn, fills)`` returns ``(init, iteration)``, pure
-functions of a key and of a `GPSState`: ``jax.jit(iteration)`` is the one
+``make_gps(config, rollout_fn, fills)`` returns ``(init, iteration, evaluate)``,
+pure functions of a key and of a `GPSState`: ``jax.jit(iteration)`` is the one
 compiled program per GPS iteration, and ``jax.vmap`` of both runs many seeds
 in one program (purejaxrl's pattern).
 
@@ -21,7 +24,8 @@ The rig comes in only through ``rollout_fn(policy, carry0, fill, key) ->
 rollout`` with ``rollout.S: [T+1, 4]`` (observations), ``rollout.U: [T, du]``
 and ``rollout.error`` (true grams poured minus the target, used for reporting
 only, never by the learner), where ``policy(carry, s, t, key) -> (carry, u)``.
-`gpsjax.rig.rig.rollout` is one; a real robot can stand in behind
+It is vmapped over lanes whose policies have traced parameters and noise
+scales. `gpsjax.rig.rig.rollout` is one; a real robot can stand in behind
 ``jax.pure_callback`` without touching the algorithm.
 """
 
@@ -224,6 +228,21 @@ def controller_training_points(traj: Trajectory, ctrl: LinearGaussianController,
     return flat(Xc), flat(Uc), rep(ctrl.K), rep(ctrl.inv_cov)
 
 
+def fit_policy_step(params: PolicyParams, opt_state, traj: Trajectory, ctrl: LinearGaussianController,
+                    X_visited, key, config: PolicyFitConfig, max_velocity: float):
+    """The inner loop's policy fit: regress pi onto the controllers at their training points.
+
+    traj: X [N, T+1, dx], U [N, T, du]; ctrl: K [N, T, du, dx], inv_cov [N, T, du, du];
+    X_visited: [N, R, T, dx] (the newest rollouts' states, see controller_training_points)
+    or None for the paper's set (the iLQG points and samples around them only).
+    -> (params, opt_state, metrics) as :func:`gpsjax.policy.fit_policy`.
+    """
+    if X_visited is None:
+        return fit_policy_to_controllers(params, opt_state, traj, ctrl, key, config)
+    Xc, Uc, Kc, Pc = controller_training_points(traj, ctrl, X_visited, max_velocity)
+    return fit_policy(params, opt_state, Xc, Uc, Kc, key, config, Pc if config.use_precision else None)
+
+
 def fit_local_dynamics(X, U, valid, count, key, config: "GPSConfig") -> LinearGaussianDynamics:
     """Every condition's dynamics: NIW on the newest `fit_recent` rollouts, GMM prior on all kept.
 
@@ -262,27 +281,43 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         over = jax.nn.relu(jnp.abs(u) - max_velocity)
         return pour_cost(x, u, t) + jnp.where(t < T, 100.0 * jnp.sum(over**2), 0.0)
 
-    def roll(policy, carry0, fills_, keys):
-        """Rollouts of one policy on fills_: [N] with keys: [N, S] -> fields [N, S, ...]."""
-        per = lambda f, ks: jax.vmap(lambda k: rollout_fn(policy, carry0, f, k))(ks)
-        r = jax.vmap(per)(fills_, keys)
+    def roll(policy_of, lanes, carry0, fills_, keys):
+        """One rollout per (condition, lane), all in one vmapped program.
+
+        fills_: [N]; lanes: a pytree with leading axis [L], lane l running the policy
+        policy_of(lanes[l]) from carry0; keys: [N, L] -> X: [N, L, T+1, dx], U: [N, L, T, du],
+        errors: [N, L]. One trace of the rig for every lane: the rig's step is most of
+        the compiled program, so rollouts of several policies share one batch.
+        """
+        one = lambda lane, f, k: rollout_fn(policy_of(lane), carry0, f, k)
+        r = jax.vmap(lambda f, ks: jax.vmap(lambda lane, k: one(lane, f, k))(lanes, ks))(fills_, keys)
         X = jax.vmap(jax.vmap(lambda S: history.augment(S, n)))(r.S)
         return X, r.U, r.error
 
-    def eval_rollouts(params, key):
-        """The noise-free rollout on every condition -> X: [N, 1, T+1, dx], U, errors: [N, 1]."""
-        return roll(rig_policy(params, n), jnp.zeros((n, 4)), fills, jax.random.split(key, (N, 1)))
+    s0 = jnp.zeros((n, 4))
+    S_noisy = config.samples_per_iteration
 
-    def policy_rollouts(params, key):
-        """The evaluation rollout + samples_per_iteration noisy ones on every condition."""
+    def policy_rollouts(params, key, old_params=None):
+        """The noise-free rollout + samples_per_iteration noisy ones of params on every
+        condition -> X: [N, 1+S, T+1, dx], U: [N, 1+S, T, du], errors: [N] (noise-free).
+
+        With old_params, also old_params' noise-free rollout under the same rig keys as
+        params' (common random numbers, to compare the two), returned as a second
+        (X [N, 1, T+1, dx], U, errors [N]); all 2 + S lanes in one batch.
+        """
         k_eval, k_noisy = jax.random.split(key)
-        s0 = jnp.zeros((n, 4))
-        Xe, Ue, err = eval_rollouts(params, k_eval)
-        if config.samples_per_iteration:
-            Xs, Us, _ = roll(rig_policy(params, n, config.explore_std), s0, fills,
-                             jax.random.split(k_noisy, (N, config.samples_per_iteration)))
-            Xe, Ue = jnp.concatenate([Xe, Xs], 1), jnp.concatenate([Ue, Us], 1)
-        return Xe, Ue, err[:, 0]
+        ke = jax.random.split(k_eval, (N, 1))
+        kn = jax.random.split(k_noisy, (N, S_noisy))
+        pols = [params] * (1 + S_noisy) + ([] if old_params is None else [old_params])
+        lanes = (jax.tree.map(lambda *a: jnp.stack(a), *pols),
+                 jnp.asarray([0.0] + [config.explore_std] * S_noisy
+                             + ([] if old_params is None else [0.0])))
+        keys = jnp.concatenate([ke, kn] + ([] if old_params is None else [ke]), axis=1)
+        X, U, err = roll(lambda lane: rig_policy(lane[0], n, lane[1]), lanes, s0, fills, keys)
+        new = (X[:, :1 + S_noisy], U[:, :1 + S_noisy], err[:, 0])
+        if old_params is None:
+            return new
+        return new, (X[:, -1:], U[:, -1:], err[:, -1])
 
     def init(key, lam=None, eta=None) -> GPSState:
         """The initial state; lam and eta override config.lam and config.eta (may be traced).
@@ -291,11 +326,12 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         and commands), so the policy term means something from the first step.
         """
         k_pid, k_eval, k_pol, k_dyn, k_clone, key = jax.random.split(key, 6)
-        pid = PID(dt=dt, noise_std=config.pid_noise, max_velocity=max_velocity)
-        X, U, _ = roll(pid, pid.init(), fills, jax.random.split(k_pid, (N, config.initial_rollouts)))
-        clean = dataclasses.replace(pid, noise_std=0.0)
-        Xe, Ue, _ = roll(clean, clean.init(), fills, jax.random.split(k_eval, (N, 1)))
-        X, U = jnp.concatenate([Xe, X], 1), jnp.concatenate([Ue, U], 1)
+        pid = PID(dt=dt, max_velocity=max_velocity)
+        # the noise-free PID rollout first (the nominal trajectory), then the noisy ones
+        R0 = config.initial_rollouts
+        noise = jnp.asarray([0.0] + [config.pid_noise] * R0)
+        keys = jnp.concatenate([jax.random.split(k_eval, (N, 1)), jax.random.split(k_pid, (N, R0))], 1)
+        X, U, _ = roll(lambda sd: dataclasses.replace(pid, noise_std=sd), noise, pid.init(), fills, keys)
         dx = X.shape[-1]
         bX = jnp.zeros((N, M, T + 1, dx))
         bU = jnp.zeros((N, M, T, du))
@@ -305,12 +341,12 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         dx_ = X.shape[-1]
         params, opt_state, _ = regress_policy(params, opt_state, X[:, :, :-1].reshape(-1, dx_),
                                               U.reshape(-1, du), k_clone, config.policy_fit)
-        nominal = Trajectory(X=Xe[:, 0], U=Ue[:, 0])
+        nominal = Trajectory(X=X[:, 0], U=U[:, 0])
         dynamics = fit_local_dynamics(bX, bU, valid, count, k_dyn, config)
         zeros_ctrl = LinearGaussianController(
-            K=jnp.zeros((N, T, du, dx)), k=Ue[:, 0], cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)),
+            K=jnp.zeros((N, T, du, dx)), k=U[:, 0], cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)),
             chol_cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)), inv_cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)))
-        pid_cost = jax.vmap(lambda X, U: total_cost(cost, X, U))(Xe[:, 0], Ue[:, 0])
+        pid_cost = jax.vmap(lambda X, U: total_cost(cost, X, U))(X[:, 0], U[:, 0])
         return GPSState(X=bX, U=bU, valid=valid, count=count, nominal=nominal, dynamics=dynamics,
                         trajectory=nominal, controller=zeros_ctrl,
                         lam=jnp.full((N,), config.lam if lam is None else lam, jnp.float64),
@@ -324,13 +360,6 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         R = config.policy_rollouts
         X_visited = newest_rollouts(state.X, state.count, R)[:, :, :-1] if R else None
 
-        def fit_pi(params, opt_state, traj, ctrl, k):
-            if not R:
-                return fit_policy_to_controllers(params, opt_state, traj, ctrl, k, config.policy_fit)
-            Xc, Uc, Kc, Pc = controller_training_points(traj, ctrl, X_visited, max_velocity)
-            P = Pc if config.policy_fit.use_precision else None
-            return fit_policy(params, opt_state, Xc, Uc, Kc, k, config.policy_fit, P)
-
         pi_old = lambda x, t: policy_apply(state.params, x)
 
         def inner(carry, inp):
@@ -343,7 +372,8 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
                 return ilqg_step(d, anchored, tr, pi, lam, config.ilqg)
 
             traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam, state.eta)
-            params, opt_state, fit = fit_pi(params, opt_state, traj, ctrl, k)
+            params, opt_state, fit = fit_policy_step(params, opt_state, traj, ctrl, X_visited, k,
+                                                     config.policy_fit, max_velocity)
             return (traj, params, opt_state), (ctrl, info, fit)
 
         (traj, params, opt_state), (ctrls, infos, fits) = jax.lax.scan(
@@ -360,9 +390,7 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         dynamics = fit(state, k_dyn)
         traj, ctrl, params, opt_state, infos, fits = inner_loop(state, dynamics, k_fit)
 
-        Xn, Un, errors = policy_rollouts(params, k_roll)
-        # the old policy under the same rig keys as the new one's evaluation rollout
-        Xo, Uo, err_o = eval_rollouts(state.params, jax.random.split(k_roll)[0])
+        (Xn, Un, errors), (Xo, Uo, err_o) = policy_rollouts(params, k_roll, state.params)
         rollout_cost = jax.vmap(jax.vmap(lambda X, U: total_cost(cost, X, U)))
         new_cost, old_cost = rollout_cost(Xn[:, :1], Un[:, :1])[:, 0], rollout_cost(Xo, Uo)[:, 0]
         accept = (jnp.sum(new_cost) <= jnp.sum(old_cost)) | (not config.reject_worse)
@@ -373,7 +401,7 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(accept, x, y), a, b)
         params, opt_state = pick((params, opt_state), (state.params, state.opt_state))
         nominal = pick(Trajectory(X=Xn[:, 0], U=Un[:, 0]), Trajectory(X=Xo[:, 0], U=Uo[:, 0]))
-        errors = jnp.where(accept, errors, err_o[:, 0])
+        errors = jnp.where(accept, errors, err_o)
         held_cost = jnp.where(accept, new_cost, old_cost)
         # newest last: the new policy's rollouts are what fit_recent sees first
         bX, bU, valid, count = _insert(state.X, state.U, state.valid, state.count,
@@ -399,7 +427,7 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
     def evaluate(params, eval_fills, key):
         """Noise-free policy rollouts on eval_fills: [E] -> errors: [E] (g)."""
         eval_fills = jnp.asarray(eval_fills, jnp.float64)
-        _, _, err = roll(rig_policy(params, n), jnp.zeros((n, 4)), eval_fills,
+        _, _, err = roll(lambda sd: rig_policy(params, n, sd), jnp.zeros(1), s0, eval_fills,
                          jax.random.split(key, (eval_fills.shape[0], 1)))
         return err[:, 0]
 
@@ -409,8 +437,9 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
 class GPSFunctions(NamedTuple):
     """What make_gps_parts builds. The last three are the iteration's parts, apart for
     benchmarks and notebooks: fit(state, key) -> dynamics; inner_loop(state, dynamics, key)
-    -> (trajectory, controller, params, opt_state, infos, fits); policy_rollouts(params, key)
-    -> (X: [N, 1+S, T+1, dx], U, errors: [N])."""
+    -> (trajectory, controller, params, opt_state, infos, fits); policy_rollouts(params, key,
+    old_params=None) -> (X: [N, 1+S, T+1, dx], U, errors: [N]) (and the old policy's
+    noise-free rollouts under the same keys, when old_params is given)."""
 
     init: Callable
     iteration: Callable

@@ -38,7 +38,8 @@ class PID:
         for name in ("dt", "max_velocity"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)!r}: must be positive")
-        if not self.noise_std >= 0:
+        # noise_std may be an array, traced (one PID per vmapped lane): checked when concrete
+        if not isinstance(self.noise_std, jax.core.Tracer) and not self.noise_std >= 0:
             raise ValueError(f"noise_std={self.noise_std!r}: must be non-negative")
 
     def init(self):

@@ -33,6 +33,7 @@ away from 0 (and held at 1 past 90 degrees, where the whole rim is the lip) and 
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -80,9 +81,11 @@ def head(theta, V, R, H):
         below = volume_below(theta, mid, R, H) < V
         return jnp.where(below, mid, lo), jnp.where(below, hi, mid)
 
-    # unrolled: this runs in every physics step, and on a GPU each iteration of a rolled
-    # loop costs a kernel launch
-    lo, hi = lax.fori_loop(0, _BISECTION_STEPS, bisect, (jnp.zeros_like(hi0), hi0), unroll=True)
+    # This runs in every physics step. Unrolled on accelerators, where each iteration of a
+    # rolled loop costs a kernel launch; rolled on the CPU, where unrolling made the rollout
+    # 1.5x slower to compile and to run (10 conditions x 6 rollouts; same numbers either way).
+    lo, hi = lax.fori_loop(0, _BISECTION_STEPS, bisect, (jnp.zeros_like(hi0), hi0),
+                           unroll=jax.default_backend() != "cpu")
     h = 0.5 * (lo + hi)
     return jnp.where(V > v_cap(theta, R, H), h, 0.0)
 
