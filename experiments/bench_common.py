@@ -6,6 +6,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -17,7 +18,10 @@ BENCH_DIR = Path(__file__).resolve().parent.parent / "benchmarks"
 def machine() -> str:
     dev = jax.devices()[0]
     if dev.platform == "cpu":
-        return f"CPU: {platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+        # the load says whether the cores were shared while this ran
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+        return (f"CPU: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+                f"1-min load average {load:.1f} when written, its own threads included (jax {jax.__version__})")
     return f"{dev.platform.upper()}: {dev.device_kind} (jax {jax.__version__})"
 
 
@@ -52,11 +56,17 @@ def markdown_table(rows: list[dict], columns: list[str]) -> str:
     return "\n".join(out)
 
 
-def write(name: str, rows: list[dict], columns: list[str], title: str, suffix: str = "") -> str:
-    """Write benchmarks/<name><suffix>.json and .md; return the Markdown."""
+def write(name: str, rows: list[dict], columns: list[str], title: str, suffix: str = "",
+          note: str = "") -> str:
+    """Write benchmarks/<name><suffix>.json and .md (with the command that made them and an
+    optional note under the table's title); return the Markdown."""
     BENCH_DIR.mkdir(exist_ok=True)
     m = machine()
-    (BENCH_DIR / f"{name}{suffix}.json").write_text(json.dumps({"machine": m, "rows": rows}, indent=2))
-    md = f"### {title}\n\nMachine: {m}.\n\n{markdown_table(rows, columns)}\n"
+    args = [a for i, a in enumerate(sys.argv[1:]) if a != "--note" and sys.argv[i] != "--note"]
+    cmd = "python " + " ".join(["experiments/" + Path(sys.argv[0]).name, *args])
+    (BENCH_DIR / f"{name}{suffix}.json").write_text(
+        json.dumps({"machine": m, "command": cmd, "note": note, "rows": rows}, indent=2))
+    note = f" {note}" if note else ""
+    md = f"### {title}\n\nMachine: {m}. `{cmd}`.{note}\n\n{markdown_table(rows, columns)}\n"
     (BENCH_DIR / f"{name}{suffix}.md").write_text(md)
     return md

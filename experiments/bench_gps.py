@@ -45,8 +45,10 @@ def run(seeds=(1,), parts=True) -> list[dict]:
         dyn = fit(state, key)
         c, r = time_call(jax.jit(g.inner_loop), state, dyn, key, repeats=3)
         rows.append({"part": "inner loop (10 x iLQG + policy fit)", "seeds": 1, "compile_s": c, "run_s": r})
-        c, r = time_call(jax.jit(g.policy_rollouts), state.params, key, repeats=3)
-        rows.append({"part": "policy rollouts (1 + 4 per condition)", "seeds": 1, "compile_s": c, "run_s": r})
+        both = jax.jit(lambda p, k: g.policy_rollouts(p, k, p))  # new and old policy, one batch
+        c, r = time_call(both, state.params, key, repeats=3)
+        rows.append({"part": "rollouts (new policy 1 + 4, old 1, per condition)", "seeds": 1,
+                     "compile_s": c, "run_s": r})
         for row in rows[-3:]:
             print(row, flush=True)
     return rows
@@ -60,7 +62,8 @@ def main():
     rows = run(tuple(int(s) for s in a.seeds.split(",")), parts=not a.no_parts)
     plat = jax.devices()[0].platform
     print(write("gps", rows, COLUMNS, f"One GPS iteration, 10 conditions, T = 50, n = 4 ({plat})",
-                suffix="" if plat == "cpu" else f"_{plat}"))
+                suffix="" if plat == "cpu" else f"_{plat}",
+                note="The parts are separate programs, so they need not add up to the whole."))
     print(machine())
 
 

@@ -76,12 +76,13 @@ def main():
     p.add_argument("--batches", default="10,1024,16384", help="comma-separated batch sizes")
     p.add_argument("--quick", action="store_true", help="batches 10 and 64 only")
     p.add_argument("--repeats", type=int, default=3, help="timed calls after the first (median)")
+    p.add_argument("--note", default="", help="a sentence for the table (how it was measured)")
     a = p.parse_args()
     batches = (10, 64) if a.quick else tuple(int(b) for b in a.batches.split(","))
     rows = run(batches, a.repeats)
     plat = jax.devices()[0].platform
     md = write("rig", rows, COLUMNS, f"Rig rollouts (T = 50 steps of 0.5 s, 2,500 physics steps), {plat}",
-               suffix="" if plat == "cpu" else f"_{plat}")
+               suffix="" if plat == "cpu" else f"_{plat}", note=a.note)
     print(md)
     print(machine())
 

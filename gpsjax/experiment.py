@@ -15,7 +15,8 @@ Command line: ``python experiments/pour.py --help`` (the typer app ``app``).
 Seeds. ``seeds=K, seed=s`` runs K independent GPS runs in one program,
 ``jax.jit(jax.vmap(iteration))``, whose keys are ``PRNGKey(s), ...,
 PRNGKey(s + K - 1)``: seed k of a K-seed run is the run with ``seed=s + k``.
-The single-seed run goes through the same vmapped code with K = 1.
+The single-seed run goes through the same vmapped code with K = 1. With several
+devices the seeds are split over them (``gpsjax.sharding``, ``devices``).
 
 Outputs in ``out``:
 
@@ -28,7 +29,8 @@ Outputs in ``out``:
                      "wall_s", "diagnostics": {...}}, ...],
      "converged_iteration": int | null (K = 1) or [K] of them,
      "summary": {...}, "generalization": {...} | null,
-     "timing": {"compile_s", "run_s"}, "device": str, "versions": {...}}
+     "timing": {"compile_s", "run_s"}, "device": str, "devices_used": int,
+     "versions": {...}}
 
   Iteration i is the noise-free policy rollout after i GPS iterations
   (numbered from 1; the initial PID controller has no row). errors_g are
@@ -73,6 +75,7 @@ import numpy as np
 import typer
 
 import gpsjax  # noqa: F401  (float64)
+from gpsjax import sharding as sh
 from gpsjax.config import RigConfig, TaskConfig, check_compatible
 from gpsjax.control.cost import make_pouring_cost
 from gpsjax.gps import GPSConfig, make_gps
@@ -216,7 +219,9 @@ class Programs:
     init(keys: [K, 2] of seed_keys) -> GPSState [K, ...]; iteration(state) -> (state,
     metrics [K, ...]); evaluate(E) -> the compiled (params [K, ...], fills: [E],
     keys: [K, 2]) -> errors [K, E], compiled on first use per E. state_shape: the
-    GPSState's ShapeDtypeStructs (to restore checkpoints); compile_s: init + iteration.
+    GPSState's ShapeDtypeStructs, with their shardings (to restore checkpoints);
+    compile_s: init + iteration. mesh: the seeds' `gpsjax.sharding` mesh, or None on
+    one device; call :meth:`place` on inputs made outside these programs (keys).
     """
 
     init: Any
@@ -224,7 +229,12 @@ class Programs:
     evaluate_fn: Any
     state_shape: Any
     compile_s: float
+    mesh: Any = None
     _evaluate: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
+
+    def place(self, tree):
+        """tree ([K, ...] leaves) laid out as the programs expect: over the mesh, if any."""
+        return tree if self.mesh is None else sh.shard_states(tree, self.mesh)
 
     def evaluate(self, E: int):
         """-> (compiled evaluation for E fills, its compile time (0 when cached))."""
@@ -232,41 +242,79 @@ class Programs:
             return self._evaluate[E], 0.0
         K = jax.tree.leaves(self.state_shape)[0].shape[0]
         key = self.state_shape.key
-        c, t = _compiled(jax.vmap(self.evaluate_fn, in_axes=(0, None, 0)), self.state_shape.params,
+        fn = jax.vmap(self.evaluate_fn, in_axes=(0, None, 0))
+        if self.mesh is None:
+            jitted = jax.jit(fn)
+        else:  # the fills whole on every device, params, keys and errors split by seed
+            split, whole = sh.seeds_sharding(self.mesh), sh.NamedSharding(self.mesh, sh.P())
+            jitted = jax.jit(fn, in_shardings=(split, whole, split), out_shardings=split)
+        c, t = _compiled(jitted, self.state_shape.params,
                          jax.ShapeDtypeStruct((E,), jnp.float64),
-                         jax.ShapeDtypeStruct((K,) + key.shape[1:], key.dtype))
+                         _sds((K,) + key.shape[1:], key.dtype, self.mesh))
         self._evaluate[E] = c
         return c, t
 
 
-def _compiled(fn, *args):
-    """AOT-compile fn for args (arrays or ShapeDtypeStructs) -> (compiled, seconds)."""
+def _sds(shape, dtype, mesh):
+    """A ShapeDtypeStruct, split over the mesh's seeds axis when there is a mesh."""
+    return jax.ShapeDtypeStruct(shape, dtype, sharding=None if mesh is None else sh.seeds_sharding(mesh))
+
+
+def _compiled(jitted, *args):
+    """AOT-compile the jitted function for args (arrays or ShapeDtypeStructs) -> (compiled, seconds)."""
     t0 = time.perf_counter()
-    c = jax.jit(fn).lower(*args).compile()
+    c = jitted.lower(*args).compile()
     return c, time.perf_counter() - t0
 
 
+def seed_devices(seeds: int, devices: Optional[int] = None) -> int:
+    """How many devices a run of `seeds` seeds spreads them over: `devices` (it must divide
+    seeds and be at most len(jax.devices())), or by default the most devices that divide
+    seeds (1 for a single seed). ValueError naming the bad value."""
+    available = len(jax.devices())
+    if devices is None:
+        return max(d for d in range(1, available + 1) if seeds % d == 0)
+    if isinstance(devices, bool) or not isinstance(devices, (int, np.integer)) or devices < 1:
+        raise ValueError(f"devices={devices!r}: must be an integer >= 1")
+    if devices > available:
+        raise ValueError(f"devices={devices}: JAX sees only {available} device(s) "
+                         f"({jax.devices()[0].platform})")
+    if seeds % devices:
+        raise ValueError(f"devices={devices}: must divide seeds={seeds} (each device runs "
+                         f"seeds / devices of them)")
+    return int(devices)
+
+
 @functools.lru_cache(maxsize=8)
-def build_programs(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, seeds: int) -> Programs:
-    """Compile init and iteration of make_gps, vmapped over `seeds`; cached by the (frozen,
-    hashable) configs so every run of a process with the same configs reuses them."""
+def build_programs(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, seeds: int,
+                   devices: int = 1) -> Programs:
+    """Compile init and iteration of make_gps, vmapped over `seeds`, on `devices` devices
+    (the seeds split over a `gpsjax.sharding` mesh of the first ones when more than 1);
+    cached by the (frozen, hashable) configs so every run of a process reuses them."""
     validate(rig_cfg, task_cfg, gps_cfg, seeds=seeds)
+    devices = seed_devices(seeds, devices)
+    mesh = sh.seed_mesh(jax.devices()[:devices]) if devices > 1 else None
     rig = make_rig(rig_cfg, task_cfg)
     init, iteration, evaluate = make_gps(
         gps_cfg, lambda p, c, f, k: rollout(rig, p, c, f, k), task_cfg.fills,
         T=task_cfg.horizon, dt=task_cfg.dt, max_velocity=rig_cfg.max_velocity, du=1)
     k = jax.eval_shape(lambda: jax.random.PRNGKey(0))
-    keys = jax.ShapeDtypeStruct((seeds,) + k.shape, k.dtype)
+    keys = _sds((seeds,) + k.shape, k.dtype, mesh)
 
     def gps_init(key):  # the key only: lam and eta start at their config values
         return init(key)
 
-    vinit = jax.vmap(gps_init)
+    if mesh is None:
+        vinit, viter = jax.jit(jax.vmap(gps_init)), jax.jit(jax.vmap(iteration))
+    else:  # shard_map: every device runs the vmapped program on its own seeds
+        vinit = sh.sharded_init(gps_init, mesh).jitted
+        viter = sh.sharded_iteration(iteration, mesh).jitted
     init_c, t_init = _compiled(vinit, keys)
-    state_shape = jax.eval_shape(vinit, keys)
-    iter_c, t_iter = _compiled(jax.vmap(iteration), state_shape)
+    state_shape = jax.tree.map(lambda a: _sds(a.shape, a.dtype, mesh),
+                               jax.eval_shape(jax.vmap(gps_init), keys))
+    iter_c, t_iter = _compiled(viter, state_shape)
     return Programs(init=init_c, iteration=iter_c, evaluate_fn=evaluate, state_shape=state_shape,
-                    compile_s=t_init + t_iter)
+                    compile_s=t_init + t_iter, mesh=mesh)
 
 
 # ----------------------------------------------------------------------------- results
@@ -481,7 +529,8 @@ def _diff(a, b, prefix=""):
 def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, *,
                    iterations: int = 40, seeds: int = 1, seed: int = 0, out="runs/pour",
                    resume: bool = False, overwrite: bool = False, eval_fills: int = 50,
-                   progress: bool = True, figures: bool = True, max_to_keep: int = 3) -> dict:
+                   progress: bool = True, figures: bool = True, max_to_keep: int = 3,
+                   devices: Optional[int] = None) -> dict:
     """Run GPS for `iterations` iterations on `seeds` seeds (seed, ..., seed + seeds - 1)
     and return the results dict (the content of out/results.json, see the module doc).
 
@@ -489,6 +538,8 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
     resume: continue from the latest checkpoint in out/checkpoints (from scratch if none);
     overwrite: delete out's checkpoints first (otherwise existing ones are refused).
     eval_fills: fills of the generalization test (0: none). figures: write Figure 3.
+    devices: how many devices the seeds are split over (see :func:`seed_devices`; default
+    the most that divide seeds); the results equal the one-device run's up to rounding.
     """
     validate(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds, seed=seed,
              eval_fills=eval_fills)
@@ -501,8 +552,9 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
                                seed=seed, eval_fills=eval_fills)
     start = None if overwrite else _check_resumable(out, config, iterations, resume)
 
+    devices = seed_devices(seeds, devices)
     misses = build_programs.cache_info().misses
-    progs = build_programs(rig_cfg, task_cfg, gps_cfg, seeds)
+    progs = build_programs(rig_cfg, task_cfg, gps_cfg, seeds, devices)
     compile_s = progs.compile_s if build_programs.cache_info().misses > misses else 0.0
     if eval_fills:
         evaluate, t_eval = progs.evaluate(eval_fills)
@@ -525,13 +577,14 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
         timing["compile_s"] += compile_s
     else:
         t0 = time.perf_counter()
-        state = jax.block_until_ready(progs.init(keys))
+        state = jax.block_until_ready(progs.init(progs.place(keys)))
         rows, timing = [], {"compile_s": compile_s, "run_s": time.perf_counter() - t0}
         start = 0
 
     results = {"config": config, "fills_g": task_cfg.fills.tolist(), "iterations": rows,
                "converged_iteration": None, "summary": None, "generalization": None,
-               "timing": timing, "device": device(), "versions": versions()}
+               "timing": timing, "device": device(), "devices_used": devices,
+               "versions": versions()}
 
     def refresh():
         results["summary"] = summarize(results)
@@ -548,7 +601,7 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
         for i in range(start + 1, iterations + 1):
             t0 = time.perf_counter()
             state, metrics = progs.iteration(state)
-            metrics = jax.device_get(metrics)
+            metrics = sh.gather(metrics)
             wall = time.perf_counter() - t0
             timing["run_s"] += wall
             rows.append(iteration_row(i, metrics, wall))
@@ -569,7 +622,8 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
         ekeys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(EVAL_KEY_SEED), seed + k)
                            for k in range(seeds)])
         t0 = time.perf_counter()
-        err = np.asarray(jax.device_get(evaluate(state.params, jnp.asarray(fills), ekeys)), np.float64)
+        err = np.asarray(sh.gather(evaluate(state.params, jnp.asarray(fills), progs.place(ekeys))),
+                         np.float64)
         timing["run_s"] += time.perf_counter() - t0
         results["generalization"] = {
             "fills_g": fills.tolist(),
@@ -602,6 +656,7 @@ _OPTION_OF = {
     "scale_window_min_s": "--scale-window-min", "scale_window_max_s": "--scale-window-max",
     "scale_noise_g": "--scale-noise", "inner_steps": "--inner-steps", "iterations": "--iterations",
     "seeds": "--seeds", "seed": "--seed", "eval_fills": "--eval-fills", "max_to_keep": "--max-to-keep",
+    "devices": "--devices",
 }
 
 
@@ -652,6 +707,9 @@ def main(
     max_to_keep: int = typer.Option(3, help="Checkpoints kept (the latest ones)."),
     inner_steps: Optional[int] = typer.Option(None, hidden=True, help="iLQG + policy-fit pairs per "
                                               "iteration (default: GPSConfig's)."),
+    devices: Optional[int] = typer.Option(None, help="Devices to split the seeds over (each runs "
+                                          "seeds / devices of them); must divide --seeds. Default: "
+                                          "the most of JAX's devices that divide --seeds."),
     overrides: Optional[list[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="Advanced: override any config field, "
                                         "SECTION.FIELD=VALUE with SECTION rig, task or gps (nested: "
                                         "gps.policy_fit.num_steps=50), VALUE as JSON. Repeatable; "
@@ -674,11 +732,13 @@ def main(
                  eval_fills=eval_fills)
         res = run_experiment(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds, seed=seed,
                              out=out, resume=resume, overwrite=overwrite, eval_fills=eval_fills,
-                             progress=progress, figures=figures, max_to_keep=max_to_keep)
+                             progress=progress, figures=figures, max_to_keep=max_to_keep,
+                             devices=devices)
     except ValueError as e:
         raise _bad(e) from None
     s, t = res["summary"], res["timing"]
-    typer.echo(f"compile {t['compile_s']:.1f} s, run {t['run_s']:.1f} s on {res['device']}")
+    typer.echo(f"compile {t['compile_s']:.1f} s, run {t['run_s']:.1f} s on {res['device']}"
+               + (f", seeds split over {res['devices_used']}" if res["devices_used"] > 1 else ""))
     if res["iterations"]:
         last = res["iterations"][-1]
         typer.echo(f"iteration {last['iteration']}: mean |error| {last['mean_abs_error_g']:.2f} g, "

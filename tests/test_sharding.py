@@ -4,10 +4,11 @@ The multi-device checks run in a subprocess (this file run as a script) with
 XLA_FLAGS=--xla_force_host_platform_device_count=4, which must be set before
 jax is imported; this process has one CPU device and checks the validation.
 
-The GPS run uses a stand-in rig (a few lines of jnp behind the same rollout_fn
-protocol) instead of the MJX rig: tracing and compiling MJX inside GPS costs
-minutes on two CPU cores, and the sharding does not see what the rig is.
-experiments/bench_sharding.py runs the real rig sharded.
+The 8-seed GPS run uses a stand-in rig (a few lines of jnp behind the same
+rollout_fn protocol), the sharding does not see what the rig is; the experiment
+runner's check (gpsjax.experiment with devices=4) runs the MJX rig on the tiny
+configuration of test_experiment. experiments/bench_sharding.py times the real
+rig sharded.
 """
 
 from __future__ import annotations
@@ -163,7 +164,41 @@ def child() -> dict:
                                     got_m),
         "errors_g_ref": np.asarray(ref_m[-1]["errors_g"]).tolist(),
     }
+    report["experiment"] = experiment_child()
     return report
+
+
+def experiment_child() -> dict:
+    """The experiment runner on the MJX rig (the test_experiment tiny config): 4 seeds split
+    over the 4 devices against the same run on one device, and a run resumed on 4 devices
+    from a checkpoint written on one."""
+    import tempfile
+
+    from gpsjax import experiment as ex
+    from test_experiment import GPS, RIG, TASK
+
+    kw = dict(seeds=NUM_DEVICES, seed=0, eval_fills=2, progress=False, figures=False)
+    out = Path(tempfile.mkdtemp())
+    runs = {name: ex.run_experiment(RIG, TASK, GPS, out=out / name, iterations=2, devices=d, **kw)
+            for name, d in (("one", 1), ("four", NUM_DEVICES))}
+    # checkpointed on one device, resumed on four
+    ex.run_experiment(RIG, TASK, GPS, out=out / "resumed", iterations=1, devices=1, **kw)
+    runs["resumed"] = ex.run_experiment(RIG, TASK, GPS, out=out / "resumed", iterations=2,
+                                        devices=NUM_DEVICES, resume=True, **kw)
+    progs = ex.build_programs(RIG, TASK, GPS, NUM_DEVICES, NUM_DEVICES)
+    state = progs.init(progs.place(ex.seed_keys(0, NUM_DEVICES)))
+    try:
+        ex.run_experiment(RIG, TASK, GPS, out=out / "bad", iterations=1, devices=3, **kw)
+        bad = None
+    except ValueError as e:
+        bad = str(e)
+    return {
+        "devices_used": {k: r["devices_used"] for k, r in runs.items()},
+        "errors_g": {k: ex.errors_array(r).tolist() for k, r in runs.items()},
+        "generalization": {k: r["generalization"]["errors_g"] for k, r in runs.items()},
+        "state_layout": layouts(state),
+        "three_devices": bad, "bad_dir_exists": (out / "bad").exists(),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -229,6 +264,27 @@ def test_gps_outputs_sharded_over_four_devices(report):
     _assert_seed_layout(report["gps"]["layout"])
 
 
+def test_experiment_seeds_split_over_devices_match_one_device(report):
+    r = report["experiment"]
+    assert r["devices_used"] == {"one": 1, "four": NUM_DEVICES, "resumed": NUM_DEVICES}
+    one, four, resumed = (np.asarray(r["errors_g"][k]) for k in ("one", "four", "resumed"))
+    assert one.shape == (2, NUM_DEVICES, 3) and np.all(np.isfinite(one))
+    # grams; the seeds differ by O(10 g), rounding by far less
+    np.testing.assert_allclose(four, one, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(resumed, four, rtol=0, atol=1e-6)
+    assert np.max(np.abs(np.roll(one, 1, axis=1) - one)) > 1e-3
+    np.testing.assert_allclose(r["generalization"]["four"], r["generalization"]["one"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(r["generalization"]["resumed"], r["generalization"]["four"], rtol=0, atol=1e-6)
+    for path, (ndev, spec, rows) in r["state_layout"].items():
+        assert (ndev, spec, rows) == (NUM_DEVICES, str(sh.P(sh.SEEDS)), [1]), path
+
+
+def test_experiment_devices_must_divide_seeds(report):
+    msg = report["experiment"]["three_devices"]
+    assert msg is not None and "devices=3" in msg and "seeds=4" in msg
+    assert not report["experiment"]["bad_dir_exists"]
+
+
 # ---- on this process's one device: validation and the single-device path ---------------
 
 def test_seed_mesh_default_spans_all_devices():
@@ -261,6 +317,16 @@ def test_bad_arguments_raise():
         sh.shard_states({"a": jnp.zeros(2)}, jax.sharding.Mesh(np.array([dev]), ("batch",)))
     with pytest.raises(ValueError, match=r"leading axes \[3, 4\]"):
         sh.shard_states({"a": jnp.zeros(4), "b": jnp.zeros((3, 2))}, mesh)
+
+
+def test_seed_devices_defaults_and_names_bad_values():
+    from gpsjax import experiment as ex
+
+    assert ex.seed_devices(3) == 1 and ex.seed_devices(8, 1) == 1  # this process: one device
+    with pytest.raises(ValueError, match="devices=2: JAX sees only 1"):
+        ex.seed_devices(4, 2)
+    with pytest.raises(ValueError, match="devices=0"):
+        ex.seed_devices(4, 0)
 
 
 def test_initialize_distributed_validates_and_skips_one_process():
