@@ -178,7 +178,10 @@ def test_mjx_step_matches_mujoco():
 
 
 def test_jit_equals_eager():
-    rig = make_rig(RIG.rig_cfg, dataclasses.replace(RIG.task_cfg, horizon=1))
+    # one control step; eager runs every physics substep op by op, so take 12x fewer (the
+    # same code: only the loop counts change)
+    rig = make_rig(dataclasses.replace(RIG.rig_cfg, physics_dt=0.025),
+                   dataclasses.replace(RIG.task_cfg, horizon=1))
     key = jax.random.PRNGKey(5)
     U = jnp.array([[0.9]])
     f = lambda: rollout(rig, open_loop, U, 390.0, key)
