@@ -62,7 +62,8 @@ def write(name: str, rows: list[dict], columns: list[str], title: str, suffix: s
     optional note under the table's title); return the Markdown."""
     BENCH_DIR.mkdir(exist_ok=True)
     m = machine()
-    args = [a for i, a in enumerate(sys.argv[1:]) if a != "--note" and sys.argv[i] != "--note"]
+    args = [a for i, a in enumerate(sys.argv[1:])
+            if a != "--note" and sys.argv[i] != "--note" and not a.startswith("--note=")]
     cmd = "python " + " ".join(["experiments/" + Path(sys.argv[0]).name, *args])
     (BENCH_DIR / f"{name}{suffix}.json").write_text(
         json.dumps({"machine": m, "command": cmd, "note": note, "rows": rows}, indent=2))

@@ -97,6 +97,10 @@ def config_to_json(cfg) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
+class _Section(dict):
+    """The changes to one nested config section (a plain dict is a JSON value)."""
+
+
 def _set_path(changes: dict, cfg, path: list[str], value, item: str) -> None:
     """Record value at the dotted path in the nested dict `changes`, checking the path
     against cfg's fields and coercing value to the field's current type."""
@@ -109,7 +113,7 @@ def _set_path(changes: dict, cfg, path: list[str], value, item: str) -> None:
     if len(path) > 1:
         if not dataclasses.is_dataclass(cur):
             raise ValueError(f"--set {item!r}: {type(cfg).__name__}.{name} is not a config section")
-        _set_path(changes.setdefault(name, {}), cur, path[1:], value, item)
+        _set_path(changes.setdefault(name, _Section()), cur, path[1:], value, item)
         return
     if dataclasses.is_dataclass(cur):
         raise ValueError(f"--set {item!r}: {type(cfg).__name__}.{name} is a section: set one of its fields")
@@ -122,7 +126,7 @@ def _set_path(changes: dict, cfg, path: list[str], value, item: str) -> None:
 
 def _replaced(cfg, changes: dict):
     """cfg with the nested changes applied, each config built (and validated) once."""
-    kw = {k: _replaced(getattr(cfg, k), v) if isinstance(v, dict) else v for k, v in changes.items()}
+    kw = {k: _replaced(getattr(cfg, k), v) if isinstance(v, _Section) else v for k, v in changes.items()}
     return dataclasses.replace(cfg, **kw) if kw else cfg
 
 
@@ -135,7 +139,7 @@ def apply_overrides(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig
     Raises ValueError naming the bad override, or the bad value the configs reject.
     """
     cfgs = {"rig": rig_cfg, "task": task_cfg, "gps": gps_cfg}
-    changes = {k: {} for k in cfgs}
+    changes = {k: _Section() for k in cfgs}
     for item in overrides:
         if "=" not in item:
             raise ValueError(f"--set {item!r}: expected SECTION.FIELD=VALUE")
@@ -285,14 +289,18 @@ def seed_devices(seeds: int, devices: Optional[int] = None) -> int:
     return int(devices)
 
 
-@functools.lru_cache(maxsize=8)
 def build_programs(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, seeds: int,
-                   devices: int = 1) -> Programs:
+                   devices: Optional[int] = None) -> Programs:
     """Compile init and iteration of make_gps, vmapped over `seeds`, on `devices` devices
-    (the seeds split over a `gpsjax.sharding` mesh of the first ones when more than 1);
-    cached by the (frozen, hashable) configs so every run of a process reuses them."""
+    (:func:`seed_devices`; the seeds split over a `gpsjax.sharding` mesh of the first ones
+    when more than 1); cached by the (frozen, hashable) configs, the seed count and the
+    device count, so every run of a process with them reuses the programs."""
     validate(rig_cfg, task_cfg, gps_cfg, seeds=seeds)
-    devices = seed_devices(seeds, devices)
+    return _build_programs(rig_cfg, task_cfg, gps_cfg, int(seeds), seed_devices(seeds, devices))
+
+
+@functools.lru_cache(maxsize=8)
+def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int) -> Programs:
     mesh = sh.seed_mesh(jax.devices()[:devices]) if devices > 1 else None
     rig = make_rig(rig_cfg, task_cfg)
     init, iteration, evaluate = make_gps(
@@ -553,9 +561,9 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
     start = None if overwrite else _check_resumable(out, config, iterations, resume)
 
     devices = seed_devices(seeds, devices)
-    misses = build_programs.cache_info().misses
+    misses = _build_programs.cache_info().misses
     progs = build_programs(rig_cfg, task_cfg, gps_cfg, seeds, devices)
-    compile_s = progs.compile_s if build_programs.cache_info().misses > misses else 0.0
+    compile_s = progs.compile_s if _build_programs.cache_info().misses > misses else 0.0
     if eval_fills:
         evaluate, t_eval = progs.evaluate(eval_fills)
         compile_s += t_eval

@@ -67,7 +67,11 @@ class GPSConfig:
         eta_c shrinks by eta_factor after an accepted iteration in which condition c's
         rollout cost fell and grows by eta_factor otherwise (symmetric: near the optimum the
         comparisons are coin flips, and an asymmetric rule ratchets eta_c to its cap,
-        where learning stops). Old and new policy are
+        where learning stops). Most iterations are still rejected (the policy fit's own
+        noise makes a tiny step worse about as often as better), so eta_c spends most
+        of a run at eta_max: its value sets the step size late in a run. 1e3 rather
+        than 1e4: with 5 seeds on the CPU, 4 rather than 3 had all 10 conditions
+        within 10 g by iteration 33 (RESULTS.md; one run each, a small sample). Old and new policy are
         rolled out with the same rig keys (the same scale delay and noise), so the
         comparison measures the policies, not the draw of the delay.
     reject_worse: keep the old policy when the new one's summed cost over all
@@ -93,7 +97,7 @@ class GPSConfig:
     lam: float = 100.0
     eta: float = 100.0
     eta_min: float = 1.0
-    eta_max: float = 1e4
+    eta_max: float = 1e3
     eta_factor: float = 2.0
     reject_worse: bool = True
     initial_rollouts: int = 5

@@ -375,6 +375,8 @@ def test_overrides_replace_nested_fields_and_name_bad_ones():
         ex.apply_overrides(RIG, TASK, GPS, ["gps.lam"])
     with pytest.raises(ValueError, match="history"):
         ex.validate(RIG, TASK, dataclasses.replace(GPS, history=3))
+    with pytest.raises(ValueError, match="lam=\\{'a': 1\\}"):  # a JSON object is a value, not a section
+        ex.apply_overrides(RIG, TASK, GPS, ['gps.lam={"a": 1}'])
     with pytest.raises(ValueError, match="no field 'nope'"):
         ex.apply_overrides(RIG, TASK, GPS, ["gps.policy_fit.nope=1"])
     # constrained pairs validate together, in either order

@@ -178,8 +178,8 @@ def test_mjx_step_matches_mujoco():
 
 
 def test_jit_equals_eager():
-    # one control step; eager runs every physics substep op by op, so take 12x fewer (the
-    # same code: only the loop counts change)
+    # one control step; eager runs every physics substep op by op, so take 12.5x fewer
+    # than the default (the same code: only the loop counts change)
     rig = make_rig(dataclasses.replace(RIG.rig_cfg, physics_dt=0.025),
                    dataclasses.replace(RIG.task_cfg, horizon=1))
     key = jax.random.PRNGKey(5)

@@ -182,11 +182,14 @@ def experiment_child() -> dict:
     runs = {name: ex.run_experiment(RIG, TASK, GPS, out=out / name, iterations=2, devices=d, **kw)
             for name, d in (("one", 1), ("four", NUM_DEVICES))}
     # checkpointed on one device, resumed on four
-    ex.run_experiment(RIG, TASK, GPS, out=out / "resumed", iterations=1, devices=1, **kw)
+    first = ex.run_experiment(RIG, TASK, GPS, out=out / "resumed", iterations=1, devices=1, **kw)
     runs["resumed"] = ex.run_experiment(RIG, TASK, GPS, out=out / "resumed", iterations=2,
                                         devices=NUM_DEVICES, resume=True, **kw)
     progs = ex.build_programs(RIG, TASK, GPS, NUM_DEVICES, NUM_DEVICES)
     state = progs.init(progs.place(ex.seed_keys(0, NUM_DEVICES)))
+    state1, metrics = progs.iteration(state)
+    evaluate, _ = progs.evaluate(2)
+    errors = evaluate(state1.params, jnp.asarray([250.0, 350.0]), progs.place(ex.seed_keys(0, NUM_DEVICES)))
     try:
         ex.run_experiment(RIG, TASK, GPS, out=out / "bad", iterations=1, devices=3, **kw)
         bad = None
@@ -196,7 +199,9 @@ def experiment_child() -> dict:
         "devices_used": {k: r["devices_used"] for k, r in runs.items()},
         "errors_g": {k: ex.errors_array(r).tolist() for k, r in runs.items()},
         "generalization": {k: r["generalization"]["errors_g"] for k, r in runs.items()},
-        "state_layout": layouts(state),
+        "state_layout": layouts((state, state1, metrics, errors)),
+        # the resumed run's first row is the checkpointed one, not recomputed
+        "resumed_first_row": runs["resumed"]["iterations"][0] == first["iterations"][0],
         "three_devices": bad, "bad_dir_exists": (out / "bad").exists(),
     }
 
@@ -275,7 +280,10 @@ def test_experiment_seeds_split_over_devices_match_one_device(report):
     assert np.max(np.abs(np.roll(one, 1, axis=1) - one)) > 1e-3
     np.testing.assert_allclose(r["generalization"]["four"], r["generalization"]["one"], rtol=0, atol=1e-6)
     np.testing.assert_allclose(r["generalization"]["resumed"], r["generalization"]["four"], rtol=0, atol=1e-6)
-    for path, (ndev, spec, rows) in r["state_layout"].items():
+    assert r["resumed_first_row"]
+    layout = r["state_layout"]  # init, iteration (state and metrics) and evaluation outputs
+    assert any(p.startswith("[3]") for p in layout) and any("errors_g" in p for p in layout)
+    for path, (ndev, spec, rows) in layout.items():
         assert (ndev, spec, rows) == (NUM_DEVICES, str(sh.P(sh.SEEDS)), [1]), path
 
 

@@ -19,6 +19,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gpsjax.rig import water
 
@@ -39,7 +40,7 @@ class PID:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)!r}: must be positive")
         # noise_std may be an array, traced (one PID per vmapped lane): checked when concrete
-        if not isinstance(self.noise_std, jax.core.Tracer) and not self.noise_std >= 0:
+        if not isinstance(self.noise_std, jax.core.Tracer) and not np.all(np.asarray(self.noise_std) >= 0):
             raise ValueError(f"noise_std={self.noise_std!r}: must be non-negative")
 
     def init(self):
