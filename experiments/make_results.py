@@ -1,6 +1,7 @@
 """Write RESULTS.md from the runs' results.json and the baselines.
 
     python experiments/make_results.py [--main runs/pour] [--ablation runs/ablation_n1] [--baseline-seed 0]
+        [--extra LABEL=DIR ...]
 
 The numbers come from these commands (each writes its --out directory):
 
@@ -51,7 +52,36 @@ def run_rows(name: str, res: dict) -> list[str]:
             f"(max {res['iterations'][best]['max_abs_error_g']:.1f}) | "
             f"{_fmt(s['std_below_tol_stays_iteration'])} | {_fmt(s['final_mean_abs_error_g'])} / "
             f"{_fmt(s['final_max_abs_error_g'])} | {gen} | {res['timing']['compile_s']:.0f} + "
-            f"{res['timing']['run_s']:.0f} s on {res['device']} |"]
+            f"{res['timing']['run_s']:.0f} s on {res['device']}, code at "
+            f"{res.get('versions', {}).get('gpsjax_git') or '?'} |"]
+
+
+# Rows of earlier runs of the same commands whose results.json were not kept (the runs/
+# folder is not in git), copied from RESULTS.md as make_results wrote it then (1b96b5a).
+RECORDED = [
+    "| GPS, n = 4, same command, recorded (seed 0, 5 seed(s), 40 iterations) | 24, 19, 29, 8, never | "
+    "never, 39, never, 38, never | 6.1 at 11 (max 29.6) | 38, 6, 5, 29, 40 | 5.9, 4.5, 8.4, 3.1, 9.8 / "
+    "22.8, 9.2, 15.0, 7.8, 16.3 | 6.0 / 27.9 | 117 + 342 s on NVIDIA H200 (gpu, 1 device), code at 81e3c98 |",
+    "| GPS, n = 1, same command, recorded (seed 0, 5 seed(s), 40 iterations) | 18, 3, 12, 9, 17 | "
+    "never, 8, never, never, 40 | 4.0 at 26 (max 15.5) | 10, 3, 9, 7, 13 | 5.9, 1.2, 5.4, 5.6, 2.7 / "
+    "13.7, 4.2, 11.6, 11.7, 6.1 | 4.8 / 17.1 | 109 + 331 s on NVIDIA H200 (gpu, 1 device), code at 81e3c98 |",
+]
+
+
+def ablation_line(main_dir, ablation_dir) -> str:
+    """The history ablation in words, from the two runs' seeds converged by iteration 33."""
+    got = {}
+    for n, d in (("4", main_dir), ("1", ablation_dir)):
+        f = Path(d) / "results.json"
+        if f.exists():
+            got[n] = summarize(json.loads(f.read_text()))["seeds_converged_by"]["seeds"]
+    if len(got) < 2:
+        return "- The history ablation has not been run."
+    order = ("n = 4 did better than n = 1, as in the paper" if got["4"] > got["1"] else
+             "n = 1 did as well as n = 4 or better, unlike the paper" )
+    return (f"- History ablation: {got['4']} (n = 4) against {got['1']} (n = 1) of 5 seeds by "
+            f"iteration 33, so in these runs {order}. The recorded GPU runs (81e3c98, eta_max = 1e4) "
+            "had it the other way round (4 against 5), so 5 seeds do not settle it.")
 
 
 def main():
@@ -59,6 +89,8 @@ def main():
     p.add_argument("--main", default="runs/pour")
     p.add_argument("--ablation", default="runs/ablation_n1")
     p.add_argument("--baseline-seed", type=int, default=0)
+    p.add_argument("--extra", action="append", default=[], metavar="LABEL=DIR",
+                   help="another run to tabulate under the main ones (repeatable)")
     a = p.parse_args()
     lines = ["# Results", "",
              "Made by `python experiments/make_results.py` from the runs below; rerun it after rerunning them.",
@@ -80,6 +112,10 @@ def main():
             lines += run_rows(name, json.loads(f.read_text()))
         else:
             lines.append(f"| {name} | not run | | | | | | |")
+    for item in a.extra:
+        label, _, d = item.rpartition("=")
+        lines += run_rows(label, json.loads((Path(d) / "results.json").read_text()))
+    lines += RECORDED
     main_res = Path(a.main) / "results.json"
     if main_res.exists():
         sc = summarize(json.loads(main_res.read_text()))["seeds_converged_by"]
@@ -87,22 +123,26 @@ def main():
         lines += ["", f"**Target** (issue 6): all 10 conditions within ±10 g by iteration 33 for at "
                   f"least 4 of 5 seeds. The main run: {sc['seeds']} of {sc['of']} seed(s) had all 10 "
                   f"within ±10 g by iteration {sc['iteration']}: "
-                  + ("**met**." if met else "**not met**."),
+                  + ("**met**." if met else "**not met**.")
+                  + " The recorded n = 4 run (GPU, 81e3c98): 4 of 5 by iteration 33.",
                   "", "Read with care:",
                   "- The held policy's errors still move with the drawn scale delay, so the "
                   "conditions rarely *stay* within 10 g; the generalization column shows the same "
                   "spread on 50 new fills.",
-                  "- In this simulation n = 1 converged earlier than n = 4, the opposite of the "
-                  "paper's ablation. Not explained yet; one candidate is that the 16-D local models "
-                  "(n = 4) are fitted from 5 rollouts per timestep and lean much harder on the prior "
-                  "than the 4-D ones.",
-                  "- The runs above were made on one GPU (the device column); the same commands run on "
-                  "the CPU (about 25 min for 5 seeds on 2 cores) but need not give the same numbers: "
-                  "a run branches on cost comparisons (a step kept or rejected), and another device's "
-                  "float reductions can tip one. For the same reason a later commit that changes "
-                  "the numbers only by rounding (each results.json names its commit in "
-                  "versions.gpsjax_git) can give a run other numbers; rerun the commands to refresh "
-                  "the table."]
+                  ablation_line(a.main, a.ablation),
+                  "- The last column names the device and the code of each run. The same command "
+                  "on another device or at another commit need not give the same numbers even where "
+                  "the code changed them only by rounding: a run branches on cost comparisons (a step "
+                  "kept or rejected), and a rounding difference can tip one. The two n = 4 runs with "
+                  "eta_max = 1e4 (CPU at 0f50da5, GPU at 81e3c98) are such a pair (the code between "
+                  "them batched the rollouts, same numbers to 1e-13 on a short run): read their "
+                  "spread (3 against 4 seeds) as the run-to-run spread of the method, of which 5 seeds "
+                  "are a small sample. \"-dirty\": uncommitted changes in gpsjax/ when the run started "
+                  "(here the cache-key and --set fixes of d51973c, which do not touch the numbers).",
+                  "- The default eta_max = 1e3 was chosen from one 5-seed CPU run each: eta_max = 1e4 "
+                  "(3 of 5 seeds by iteration 33), 1e3 (4 of 5), and samples_per_iteration = 8 with "
+                  "eta_max = 1e4 (3 of 5 by iteration 30, when it was stopped). Most iterations are "
+                  "rejected, so eta sits at eta_max for most of a run and sets the late step size."]
     lines += ["", "## Baselines", "",
               f"`python experiments/baselines.py --seed {a.baseline_seed}` (no exploration noise):", "",
               "| controller | final mean / max abs error (g) | errors per condition (g) |", "|---|---|---|"]
