@@ -69,19 +69,25 @@ RECORDED = [
 
 
 def ablation_line(main_dir, ablation_dir) -> str:
-    """The history ablation in words, from the two runs' seeds converged by iteration 33."""
+    """The history ablation in words: seeds converged by iteration 33 and the final mean |error|."""
     got = {}
     for n, d in (("4", main_dir), ("1", ablation_dir)):
         f = Path(d) / "results.json"
         if f.exists():
-            got[n] = summarize(json.loads(f.read_text()))["seeds_converged_by"]["seeds"]
+            res = json.loads(f.read_text())
+            got[n] = (summarize(res)["seeds_converged_by"]["seeds"], res["iterations"][-1]["mean_abs_error_g"],
+                      np.asarray([r["mean_abs_error_g"] for r in res["iterations"]]))
     if len(got) < 2:
         return "- The history ablation has not been run."
-    order = ("n = 4 did better than n = 1, as in the paper" if got["4"] > got["1"] else
-             "n = 1 did as well as n = 4 or better, unlike the paper" )
-    return (f"- History ablation: {got['4']} (n = 4) against {got['1']} (n = 1) of 5 seeds by "
-            f"iteration 33, so in these runs {order}. The recorded GPU runs (81e3c98, eta_max = 1e4) "
-            "had it the other way round (4 against 5), so 5 seeds do not settle it.")
+    (c4, m4, s4), (c1, m1, s1) = got["4"], got["1"]
+    k = min(len(s4), len(s1))
+    lower = float(np.mean(s1[:k] < s4[:k]))
+    return (f"- History ablation: {c4} (n = 4) against {c1} (n = 1) of 5 seeds had all 10 within "
+            f"10 g by iteration 33; the final mean |error| is {m4:.1f} g (n = 4) against "
+            f"{m1:.1f} g (n = 1), and n = 1's mean is the lower one in {lower:.0%} of the iterations "
+            "(docs/figures/history_ablation.png). The recorded GPU runs (81e3c98, eta_max = 1e4) had n = 1 ahead on both "
+            "(5 against 4 seeds). The paper found n = 4 clearly better; in this simulation 5 seeds "
+            "do not settle it.")
 
 
 def main():
