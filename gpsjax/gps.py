@@ -46,9 +46,8 @@ from gpsjax.control.ilqg import ILQGConfig, ilqg_step
 from gpsjax.control.pid import PID
 from gpsjax.dynamics import (DynamicsConfig, LinearGaussianDynamics, fit_dynamics_all,
                              fit_dynamics_from_gmm, fit_prior_gmm)
-from gpsjax.policy import PolicyFitConfig, PolicyParams, fit_policy, fit_policy_to_controllers
-from gpsjax.policy import init_opt_state
-from gpsjax.policy import init_policy, policy_apply, regress_policy
+from gpsjax.policy import (PolicyFitConfig, PolicyParams, fit_policy, fit_policy_to_controllers,
+                           init_opt_state, init_policy, policy_apply, regress_policy)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,8 +141,8 @@ class GPSState:
     (X [N, T+1, dx], U [N, T, du]), where iLQG starts. dynamics, trajectory,
     controller: the last fit and iLQG result, with a leading [N]. lam: [N] the
     policy term's weights and eta: [N] the trust-region weights (both traced, so a
-    sweep over them is one program); last_cost: [N] the pouring cost of the last
-    evaluation rollouts. params, opt_state: the policy and its optimizer. key; iteration.
+    sweep over them is one program). params, opt_state: the policy and its optimizer.
+    key; iteration.
     """
 
     X: jax.Array
@@ -156,7 +155,6 @@ class GPSState:
     controller: LinearGaussianController
     lam: jax.Array
     eta: jax.Array
-    last_cost: jax.Array
     params: PolicyParams
     opt_state: Any
     key: jax.Array
@@ -312,12 +310,12 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         k_eval, k_noisy = jax.random.split(key)
         ke = jax.random.split(k_eval, (N, 1))
         kn = jax.random.split(k_noisy, (N, S_noisy))
-        pols = [params] * (1 + S_noisy) + ([] if old_params is None else [old_params])
-        lanes = (jax.tree.map(lambda *a: jnp.stack(a), *pols),
-                 jnp.asarray([0.0] + [config.explore_std] * S_noisy
-                             + ([] if old_params is None else [0.0])))
-        keys = jnp.concatenate([ke, kn] + ([] if old_params is None else [ke]), axis=1)
-        X, U, err = roll(lambda lane: rig_policy(lane[0], n, lane[1]), lanes, s0, fills, keys)
+        pols, noise, keys = [params] * (1 + S_noisy), [0.0] + [config.explore_std] * S_noisy, [ke, kn]
+        if old_params is not None:
+            pols, noise, keys = pols + [old_params], noise + [0.0], keys + [ke]
+        lanes = (jax.tree.map(lambda *a: jnp.stack(a), *pols), jnp.asarray(noise))
+        X, U, err = roll(lambda lane: rig_policy(lane[0], n, lane[1]), lanes, s0, fills,
+                         jnp.concatenate(keys, axis=1))
         new = (X[:, :1 + S_noisy], U[:, :1 + S_noisy], err[:, 0])
         if old_params is None:
             return new
@@ -350,12 +348,11 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         zeros_ctrl = LinearGaussianController(
             K=jnp.zeros((N, T, du, dx)), k=U[:, 0], cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)),
             chol_cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)), inv_cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)))
-        pid_cost = jax.vmap(lambda X, U: total_cost(cost, X, U))(X[:, 0], U[:, 0])
         return GPSState(X=bX, U=bU, valid=valid, count=count, nominal=nominal, dynamics=dynamics,
                         trajectory=nominal, controller=zeros_ctrl,
                         lam=jnp.full((N,), config.lam if lam is None else lam, jnp.float64),
                         eta=jnp.full((N,), config.eta if eta is None else eta, jnp.float64),
-                        last_cost=pid_cost, params=params,
+                        params=params,
                         opt_state=opt_state, key=key,
                         iteration=jnp.zeros((), jnp.int32))
 
@@ -412,7 +409,7 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
                                        jnp.concatenate([Xo, Xn], 1), jnp.concatenate([Uo, Un], 1))
         new = state.replace(X=bX, U=bU, valid=valid, count=count,
                             nominal=nominal, dynamics=dynamics,
-                            trajectory=traj, controller=ctrl, eta=eta, last_cost=held_cost,
+                            trajectory=traj, controller=ctrl, eta=eta,
                             params=params, opt_state=opt_state,
                             key=key, iteration=state.iteration + 1)
         metrics = {
