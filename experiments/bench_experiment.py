@@ -30,16 +30,10 @@ import numpy as np  # noqa: E402
 import gpsjax  # noqa: E402,F401
 from bench_common import write  # noqa: E402
 from gpsjax import experiment as ex  # noqa: E402
-from gpsjax.config import RigConfig, TaskConfig  # noqa: E402
-from gpsjax.dynamics import DynamicsConfig  # noqa: E402
-from gpsjax.gps import GPSConfig  # noqa: E402
-from gpsjax.policy import PolicyFitConfig  # noqa: E402
+from gpsjax.notebook_utils import gps_configs  # noqa: E402
 
-TINY = (RigConfig(), TaskConfig(horizon=10, num_conditions=3, history=2),
-        GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, policy_rollouts=2, max_rollouts=8,
-                  policy_fit=PolicyFitConfig(num_steps=20, samples_per_point=5),
-                  dynamics=DynamicsConfig(em_iters=10, num_components=2, kmeans_iters=3)))
-DEFAULT = (RigConfig(), TaskConfig(), GPSConfig())
+TINY = gps_configs(small=True)  # the test suite's and the notebooks' tiny configuration
+DEFAULT = gps_configs(small=False)
 EVAL = 50
 
 COLUMNS = ["config", "seeds", "compile_s", "eval_compile_s", "init_s", "iteration_s", "checkpoint_s",

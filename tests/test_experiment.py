@@ -22,20 +22,15 @@ import pytest
 from typer.testing import CliRunner
 
 from gpsjax import experiment as ex
+from gpsjax import notebook_utils as nbu
 from gpsjax import plots
-from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.config import TaskConfig
 from gpsjax.control.cost import make_pouring_cost, total_cost
-from gpsjax.dynamics import DynamicsConfig
 from gpsjax import gps
 from gpsjax.gps import GPSConfig
-from gpsjax.policy import PolicyFitConfig
 
-RIG = RigConfig()
-TASK = TaskConfig(horizon=10, num_conditions=3, fill_min_g=200.0, fill_max_g=400.0, history=2)
-GPS = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, max_rollouts=8,
-                policy_rollouts=2,
-                policy_fit=PolicyFitConfig(num_steps=20, samples_per_point=5),
-                dynamics=DynamicsConfig(em_iters=10, num_components=2, kmeans_iters=3))
+# The notebooks' small configuration (notebook_utils.gps_configs), so they share programs.
+RIG, TASK, GPS = nbu.gps_configs(small=True)
 # The same configuration on the command line.
 TINY_ARGS = ["--horizon", "10", "--conditions", "3", "--history", "2", "--inner-steps", "2",
              "--set", "gps.policy_rollouts=2", "--set", "gps.initial_rollouts=2", "--set", "gps.samples_per_iteration=1",
