@@ -68,13 +68,17 @@ RECORDED = [
 ]
 
 
-def ablation_line(main_dir, ablation_dir) -> str:
+def load(d) -> dict | None:
+    """The results.json in run directory d, or None when that run has not been made."""
+    f = Path(d) / "results.json"
+    return json.loads(f.read_text()) if f.exists() else None
+
+
+def ablation_line(main: dict | None, ablation: dict | None) -> str:
     """The history ablation in words: seeds converged by iteration 33 and the final mean |error|."""
     got = {}
-    for n, d in (("4", main_dir), ("1", ablation_dir)):
-        f = Path(d) / "results.json"
-        if f.exists():
-            res = json.loads(f.read_text())
+    for n, res in (("4", main), ("1", ablation)):
+        if res is not None:
             got[n] = (summarize(res)["seeds_converged_by"]["seeds"], res["iterations"][-1]["mean_abs_error_g"],
                       np.asarray([r["mean_abs_error_g"] for r in res["iterations"]]))
     if len(got) < 2:
@@ -112,19 +116,18 @@ def main():
              f"{PAPER['gen']} | |"]
     runs = {"GPS, n = 4 (`python experiments/pour.py --seeds 5 --out runs/pour`)": a.main,
             "GPS, n = 1 (`python experiments/pour.py --seeds 5 --history 1 --out runs/ablation_n1`)": a.ablation}
+    results = {d: load(d) for d in (a.main, a.ablation)}
     for name, d in runs.items():
-        f = Path(d) / "results.json"
-        if f.exists():
-            lines += run_rows(name, json.loads(f.read_text()))
+        if results[d] is not None:
+            lines += run_rows(name, results[d])
         else:
             lines.append(f"| {name} | not run | | | | | | |")
     for item in a.extra:
         label, _, d = item.rpartition("=")
-        lines += run_rows(label, json.loads((Path(d) / "results.json").read_text()))
+        lines += run_rows(label, load(d))
     lines += RECORDED
-    main_res = Path(a.main) / "results.json"
-    if main_res.exists():
-        sc = summarize(json.loads(main_res.read_text()))["seeds_converged_by"]
+    if results[a.main] is not None:
+        sc = summarize(results[a.main])["seeds_converged_by"]
         met = sc["of"] >= 5 and sc["seeds"] >= 4
         lines += ["", f"**Target** (issue 6): all 10 conditions within ±10 g by iteration 33 for at "
                   f"least 4 of 5 seeds. The main run: {sc['seeds']} of {sc['of']} seed(s) had all 10 "
@@ -135,7 +138,7 @@ def main():
                   "- The held policy's errors still move with the drawn scale delay, so the "
                   "conditions rarely *stay* within 10 g; the generalization column shows the same "
                   "spread on 50 new fills.",
-                  ablation_line(a.main, a.ablation),
+                  ablation_line(results[a.main], results[a.ablation]),
                   "- The last column names the device and the code of each run. The same command "
                   "on another device or at another commit need not give the same numbers even where "
                   "the code changed them only by rounding: a run branches on cost comparisons (a step "
@@ -164,9 +167,7 @@ def main():
     lines += ["", "## Figures", "",
               "The paper's Figure 3, drawn by the runs above and copied to docs/figures/ by this script.", ""]
     figdir = Path("docs/figures")
-    loaded = {f"n = {json.loads((Path(d) / 'results.json').read_text())['config']['task']['history']}":
-              json.loads((Path(d) / "results.json").read_text())
-              for d in (a.main, a.ablation) if (Path(d) / "results.json").exists()}
+    loaded = {f"n = {r['config']['task']['history']}": r for r in results.values() if r is not None}
     if loaded:
         from gpsjax import plots
 
