@@ -244,3 +244,55 @@ def test_fill_above_capacity_raises():
         make_rig(RigConfig(cup_radius_cm=2.0), TaskConfig())
     with pytest.raises(ValueError, match="rate_hz"):
         make_rig(RigConfig(), TaskConfig(rate_hz=3.0))
+
+
+def _aggressive_controls(B, seed):
+    """Full-speed flips, tilt-and-return pours and random commands: [B, T, 1]."""
+    rng = np.random.default_rng(seed)
+    U = rng.uniform(-0.6, 1.0, (B, T, 1))
+    U[: B // 3] = np.sign(U[: B // 3])
+    k = B // 3
+    U[k:2 * k] = np.where(np.arange(T)[None, :, None] < rng.integers(2, 30, (k, 1, 1)), 1.0, -1.0)
+    return jnp.asarray(U), rng.uniform(50.0, 600.0, B)
+
+
+def test_one_newton_iteration_solves_the_wrist_constraints():
+    """The wrist's solver settings (1 Newton iteration, 1 line-search step) against
+    MuJoCo's defaults (100 / 50) on 2,500 random steps per lane, both joint limits hit."""
+    cfg = RIG.rig_cfg
+    B = 32
+    U, W = _aggressive_controls(B, 12)
+    U = jnp.repeat(U[..., 0], 50, axis=1)  # [B, 2500]
+    fast = wrist.mj_model(cfg)
+    assert (fast.opt.iterations, fast.opt.ls_iterations) == (wrist.SOLVER_ITERATIONS, wrist.SOLVER_LS_ITERATIONS)
+    default = wrist.mj_model(cfg)
+    default.opt.iterations, default.opt.ls_iterations = 100, 50
+
+    def traj(m):
+        model = mjx.put_model(m, impl="jax")
+        d0 = mjx.make_data(model)
+
+        def one(us, w):
+            return jax.lax.scan(lambda d, u: (wrist.step(model, d, u, w, cfg),) * 2, d0, us)[1].qpos[:, 0]
+
+        return np.asarray(jax.jit(jax.vmap(one))(U, W))
+
+    a, b = traj(fast), traj(default)
+    assert (b < 1e-3).mean() > 0.02 and (b > math.pi - 1e-3).mean() > 0.001  # both limits bind
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+
+
+def test_fast_head_rollouts_equal_bisection_rollouts(monkeypatch):
+    """Whole rollouts with the Newton head against the same rollouts with the bisection
+    head (the reference), same keys, aggressive commands: poured to 1e-6 g every step."""
+    B = 48
+    U, fills = _aggressive_controls(B, 13)
+    keys = jax.random.split(jax.random.PRNGKey(14), B)
+    roll = lambda: jax.jit(jax.vmap(lambda u, f, k: rollout(RIG, open_loop, u, f, k)))(U, fills, keys)
+    fast = roll()
+    monkeypatch.setattr(water, "head", lambda th, V, R, H, guess=None: water.head_bisection(th, V, R, H))
+    ref = roll()
+    assert float(jnp.max(ref.poured)) > 400.0  # the cups pour hard
+    np.testing.assert_allclose(np.diff(np.asarray(fast.poured), axis=1),
+                               np.diff(np.asarray(ref.poured), axis=1), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(fast.angle), np.asarray(ref.angle), rtol=0, atol=1e-8)

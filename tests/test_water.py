@@ -111,3 +111,41 @@ def test_outflow_finite_and_bounded_everywhere():
     out = jax.vmap(lambda t: jax.vmap(lambda v: water.outflow(t, v, 0.01, R, H, CD, G))(V))(th)
     out = np.asarray(out)
     assert np.all(np.isfinite(out)) and np.all(out >= 0) and np.all(out <= np.asarray(V)[None] + 1e-12)
+
+
+def test_surface_area_is_dV_dh():
+    """The closed-form surface area against a centred difference of V(theta, h)."""
+    rng = np.random.default_rng(11)
+    th = rng.uniform(0.05, 3.1, 400)
+    h = rng.uniform(0.01, 6.0, 400)
+    e = 1e-5
+    area = np.asarray(jax.vmap(lambda t, x: water.surface_area(t, x, R, H))(th, h))
+    vb = jax.vmap(lambda t, x: water.volume_below(t, x, R, H))
+    fd = (np.asarray(vb(th, h + e)) - np.asarray(vb(th, h - e))) / (2 * e)
+    np.testing.assert_allclose(area, fd, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("regime,theta,volume", [
+    ("upright", (0.0, 0.3), (1.0, 603.0)),
+    ("tilted", (0.3, 1.5), (1.0, 603.0)),
+    ("level", (1.5, 1.65), (1.0, 603.0)),
+    ("past 90 degrees", (1.65, 3.1), (1.0, 603.0)),
+    ("nearly empty, level", (1.5, 1.65), (1e-3, 1.0)),
+    ("nearly empty, past 90 degrees", (1.65, 3.1), (1e-3, 1.0)),
+])
+def test_fast_head_matches_bisection(regime, theta, volume):
+    """The Newton head equals the bisection to its precision (~3e-9 cm on a 14 cm
+    bracket), cold and warm-started from the head of a state 10 ms earlier (up to 0.01
+    rad less tilt, up to 2 % more water), on random states of every regime."""
+    rng = np.random.default_rng(abs(hash(regime)) % 2**32)
+    n = 3000
+    th = rng.uniform(*theta, n)
+    V = rng.uniform(*volume, n)
+    bis = jax.jit(jax.vmap(lambda t, v: water.head_bisection(t, v, R, H)))
+    ref = np.asarray(bis(th, V))
+    guess = bis(np.maximum(th - rng.uniform(0, 0.01, n), 0.0), V * (1 + rng.uniform(0, 0.02, n)))
+    warm = np.asarray(jax.jit(jax.vmap(lambda t, v, g: water.head(t, v, R, H, g)))(th, V, guess))
+    cold = np.asarray(jax.jit(jax.vmap(lambda t, v: water.head(t, v, R, H)))(th, V))
+    assert (ref > 0).mean() > 0.04  # the regime has flowing states
+    np.testing.assert_allclose(warm, ref, rtol=0, atol=5e-9)
+    np.testing.assert_allclose(cold, ref, rtol=0, atol=5e-9)

@@ -43,6 +43,7 @@ class Rig:
 class RigState:
     data: Any  # mjx.Data of the wrist
     cup_g: jax.Array  # water in the cup
+    head_cm: jax.Array  # the water's head over the lip in the last physics step (Newton's next guess)
     fall: jax.Array  # [fall_steps] grams in flight, the next to land first
     bowl_g: jax.Array  # water that has landed
     fir: jax.Array  # [window_max_samples] internal scale samples, newest first
@@ -71,6 +72,7 @@ def reset(rig: Rig, fill, key) -> RigState:
     return RigState(
         data=data,
         cup_g=fill,
+        head_cm=zero,
         fall=jnp.zeros((cfg.fall_steps,), jnp.float64),
         bowl_g=zero,
         fir=jnp.zeros((cfg.window_max_samples,), jnp.float64),
@@ -86,12 +88,13 @@ def reset(rig: Rig, fill, key) -> RigState:
 def _physics_step(rig: Rig, state: RigState, u) -> RigState:
     cfg = rig.rig_cfg
     data = wrist.step(rig.model, state.data, u, state.cup_g, cfg)
-    poured = water.outflow(
+    poured, h = water.outflow_and_head(
         data.qpos[0], state.cup_g, cfg.physics_dt, cfg.cup_radius_cm, cfg.cup_height_cm,
-        cfg.discharge_coeff, cfg.gravity_cm_s2, cfg.head_threshold_cm,
+        cfg.discharge_coeff, cfg.gravity_cm_s2, cfg.head_threshold_cm, guess=state.head_cm,
     )
     fall, landed = scale.fall_push(state.fall, poured)
-    return state.replace(data=data, cup_g=state.cup_g - poured, fall=fall, bowl_g=state.bowl_g + landed)
+    return state.replace(data=data, cup_g=state.cup_g - poured, head_cm=h, fall=fall,
+                         bowl_g=state.bowl_g + landed)
 
 
 def _scale_sample(rig: Rig, state: RigState, u) -> RigState:

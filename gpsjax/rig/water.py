@@ -23,7 +23,8 @@ two-case formula and is 0 from theta = pi/2 on.
 
 Head. DESIGN.md's h = (V - V_cap) / A_s with A_s = pi R^2 / cos(theta) starves
 the flow past about 80 degrees (A_s blows up). Here h is instead the exact
-root of V(theta, h) = V, found by bisection (V is increasing in h), so an
+root of V(theta, h) = V (V is increasing in h), found by safeguarded Newton
+steps on dV/dh = the surface's area (bisection is kept as the reference), so an
 inverted cup drains as fast as its head says.
 
 Outflow. The small-head weir over a circular lip (DESIGN.md):
@@ -39,6 +40,7 @@ from jax import lax
 
 _EPS = 1e-7  # clamps |cos|, sin away from 0 so every rate stays finite
 _BISECTION_STEPS = 32  # halves a <= 30 cm bracket to below 1e-8 cm
+_MAX_STEPS = 48  # safeguarded Newton steps of the head, at most (bisection alone needs 32)
 _SIN_MIN = 0.05
 
 
@@ -70,10 +72,28 @@ def v_cap(theta, R, H):
     return jnp.where(theta <= _EPS, full, volume_below(theta, 0.0, R, H))
 
 
-def head(theta, V, R, H):
-    """Height (cm) of the water surface above the lowest lip point; 0 while V <= V_cap."""
+def surface_area(theta, h, R, H):
+    """dV/dh (cm^2): the area of the water surface h cm above the lowest lip point.
+
+    From V = m [G(a) - G(a2)] with G'(a) = -S(a) (the linear extension included) and
+    da/dh = da2/dh = -1/s: dV/dh = (S(a) - S(a2)) / |c|.
+    """
     s = jnp.maximum(jnp.sin(theta), _EPS)
-    hi0 = H * jnp.abs(jnp.cos(theta)) + 2.0 * R * s  # the whole cup lies below this plane
+    c = jnp.cos(theta)
+    ac = jnp.maximum(jnp.abs(c), _EPS)
+    a = R - (H * jnp.maximum(c, 0.0) + h) / s
+    S = lambda a: _S(jnp.clip(a, -R, R), R)
+    return (S(a) - S(a + H * ac / s)) / ac
+
+
+def _head_bracket(theta, R, H):
+    """The whole cup lies below the plane this high above the lowest lip point."""
+    return H * jnp.abs(jnp.cos(theta)) + 2.0 * R * jnp.maximum(jnp.sin(theta), _EPS)
+
+
+def head_bisection(theta, V, R, H):
+    """The head by 32 bisection steps on [0, bracket]: the reference for :func:`head`."""
+    hi0 = _head_bracket(theta, R, H)
 
     def bisect(_, lo_hi):
         lo, hi = lo_hi
@@ -81,13 +101,52 @@ def head(theta, V, R, H):
         below = volume_below(theta, mid, R, H) < V
         return jnp.where(below, mid, lo), jnp.where(below, hi, mid)
 
-    # This runs in every physics step. Unrolled on accelerators, where each iteration of a
-    # rolled loop costs a kernel launch; rolled on the CPU, where unrolling made the rollout
-    # 1.5x slower to compile and to run (10 conditions x 6 rollouts; same numbers either way).
-    lo, hi = lax.fori_loop(0, _BISECTION_STEPS, bisect, (jnp.zeros_like(hi0), hi0),
-                           unroll=jax.default_backend() != "cpu")
-    h = 0.5 * (lo + hi)
-    return jnp.where(V > v_cap(theta, R, H), h, 0.0)
+    lo, hi = lax.fori_loop(0, _BISECTION_STEPS, bisect, (jnp.zeros_like(hi0), hi0))
+    return jnp.where(V > v_cap(theta, R, H), 0.5 * (lo + hi), 0.0)
+
+
+def head(theta, V, R, H, guess=None):
+    """Height (cm) of the water surface above the lowest lip point; 0 while V <= V_cap.
+
+    The root of V(theta, h) = V by safeguarded Newton steps on
+    dV/dh = the surface's area (a step leaving the bracket [0, h_max] that the signs so
+    far allow is replaced by a bisection of it). The rig passes the previous physics
+    step's head as `guess`: in 10 ms the head moves little, and Newton from there
+    converges quadratically. Without a guess (or from a guess of 0, below onset) it
+    starts from the tangent at the lip, h_0 = (V - V_cap) / A(0) (past 90 degrees,
+    where A(0) = 0, from a level cup's sliver). tests/test_water.py
+    bounds the difference from :func:`head_bisection` in every regime.
+    """
+    hi0 = _head_bracket(theta, R, H)
+    cap = v_cap(theta, R, H)
+    A0 = surface_area(theta, 0.0, R, H)
+    # past 90 degrees A(0) = 0: a cup that held its water until then is nearly empty, and
+    # the sliver along the lowest line of a level cylinder, V = (4/3) sqrt(2R) H h^(3/2),
+    # is the better first guess
+    sliver = (0.75 * V / (jnp.sqrt(2.0 * R) * H)) ** (2.0 / 3.0)
+    tangent = jnp.clip(jnp.where(A0 > _EPS, (V - cap) / jnp.maximum(A0, _EPS), sliver), 0.0, hi0)
+    h0 = tangent if guess is None else jnp.where(guess > 0, jnp.clip(guess, 0.0, hi0), tangent)
+    tol = 1e-9 * hi0
+
+    def newton(c):
+        h, lo, hi, _, k = c
+        f = volume_below(theta, h, R, H) - V
+        lo, hi = jnp.where(f < 0, h, lo), jnp.where(f < 0, hi, h)
+        A = surface_area(theta, h, R, H)
+        step = h - f / jnp.where(A > _EPS, A, 1.0)
+        # XLA may evaluate f twice with different rounding (fusions, FMA): at the root the
+        # sign that moved the bracket and the step can disagree by an ulp. Steps within
+        # tol of the bracket are Newton steps, so a converged h stays where it is.
+        inside = (A > _EPS) & (step >= lo - tol) & (step <= hi + tol)
+        new = jnp.where(inside, jnp.clip(step, lo, hi), 0.5 * (lo + hi))
+        return new, lo, hi, jnp.abs(new - h), k + 1
+
+    # until a step moves h by less than tol (after a Newton step the error is then far
+    # below it; after a bisection step the bracket bounds it), at most _MAX_STEPS. vmapped,
+    # the loop runs until its slowest lane has converged: two or three steps in a pour.
+    go = lambda c: (c[3] > tol) & (c[4] < _MAX_STEPS)
+    h = lax.while_loop(go, newton, (h0, jnp.zeros_like(hi0), hi0, hi0, 0))[0]
+    return jnp.where(V > cap, h, 0.0)
 
 
 def weir_flow(theta, h, R, Cd, g, threshold=0.0):
@@ -99,10 +158,16 @@ def weir_flow(theta, h, R, Cd, g, threshold=0.0):
     return Cd * (jnp.pi / 4.0) * jnp.sqrt(2.0 * g) * jnp.sqrt(2.0 * R / s) * he**2
 
 
+def outflow_and_head(theta, V, dt, R, H, Cd, g, threshold=0.0, guess=None):
+    """(grams leaving the cup during one physics step of length dt, never more than V;
+    the head, cm). guess: a nearby head (the previous step's), see :func:`head`."""
+    h = head(theta, V, R, H, guess)
+    return jnp.clip(weir_flow(theta, h, R, Cd, g, threshold) * dt, 0.0, V), h
+
+
 def outflow(theta, V, dt, R, H, Cd, g, threshold=0.0):
     """Water leaving the cup during one physics step of length dt (never more than V)."""
-    q = weir_flow(theta, head(theta, V, R, H), R, Cd, g, threshold)
-    return jnp.clip(q * dt, 0.0, V)
+    return outflow_and_head(theta, V, dt, R, H, Cd, g, threshold)[0]
 
 
 def onset_angle(V, R, H):

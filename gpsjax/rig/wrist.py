@@ -6,6 +6,8 @@ body: it loads the joint as a generalized force (qfrc_applied) equal to the
 gravity torque of its mass about the hinge, so the commanded velocity is
 tracked through the actuator's finite gain and torque limit, not obeyed.
 
+Solver: one Newton iteration (see SOLVER_ITERATIONS).
+
 Integrator: semi-implicit Euler. With the default inertia (armature 0.25 kg m^2)
 and gain (kv = 5) the actuator's time constant is 50 ms, five physics steps, so
 the explicit treatment is stable; and it treats a force clipped at the torque
@@ -24,6 +26,13 @@ from mujoco import mjx
 from gpsjax.config import RigConfig
 
 _G_SI = 9.81
+# The constraint solver sees one hinge and its two limit rows: the problem is a 1-D convex
+# piecewise quadratic, which one Newton step with one line-search step solves (to 1e-9 rad
+# of MuJoCo's default 100 / 50 iterations over 2,500 random steps with both limits hit;
+# tests/test_rig.py pins it). MJX runs the solver's loops to their bounds on a batch, and
+# the defaults made the solver 90% of a physics step.
+SOLVER_ITERATIONS = 1
+SOLVER_LS_ITERATIONS = 1
 
 
 def mjcf(cfg: RigConfig) -> str:
@@ -33,7 +42,8 @@ def mjcf(cfg: RigConfig) -> str:
     return f"""
 <mujoco model="pouring_wrist">
   <compiler angle="radian"/>
-  <option timestep="{cfg.physics_dt}" integrator="Euler" gravity="0 0 -9.81"/>
+  <option timestep="{cfg.physics_dt}" integrator="Euler" gravity="0 0 -9.81"
+          iterations="{SOLVER_ITERATIONS}" ls_iterations="{SOLVER_LS_ITERATIONS}"/>
   <worldbody>
     <body name="cup" pos="0 0 0.4">
       <joint name="wrist" type="hinge" axis="0 1 0" limited="true"
