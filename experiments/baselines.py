@@ -1,6 +1,9 @@
 """Run the baseline controllers on the paper's 10 conditions and print their errors.
 
     python experiments/baselines.py [--seed 0] [--noise 0.0]
+
+For another rig, other fills or many delay draws, beside a trained policy:
+experiments/evaluate.py.
 """
 
 from __future__ import annotations
@@ -11,8 +14,7 @@ import gpsjax  # noqa: F401
 import jax
 
 from gpsjax.config import RigConfig, TaskConfig
-from gpsjax.control.pid import PID, OnsetPour
-from gpsjax.evaluate import error_table, run_controller, time_to_target
+from gpsjax.evaluate import baseline_controllers, error_table, run_controller, time_to_target
 from gpsjax.rig.rig import make_rig
 
 app = typer.Typer(add_completion=False)
@@ -27,11 +29,8 @@ def main(
     onset-pour baseline on the default task and print one table for each."""
     rig_cfg, task_cfg = RigConfig(), TaskConfig()
     rig = make_rig(rig_cfg, task_cfg)
-    ctrls = {
-        "PID on the delayed reading": PID(dt=task_cfg.dt, noise_std=noise,
-                                          max_velocity=rig_cfg.max_velocity),
-        "Onset pour (hand-tuned)": OnsetPour.for_configs(rig_cfg, task_cfg, noise_std=noise),
-    }
+    labels = {"PID": "PID on the delayed reading", "OnsetPour": "Onset pour (hand-tuned)"}
+    ctrls = {labels[k]: c for k, c in baseline_controllers(rig_cfg, task_cfg, noise).items()}
     key = jax.random.PRNGKey(seed)
     for name, ctrl in ctrls.items():
         r = run_controller(rig, ctrl, task_cfg.fills, key)

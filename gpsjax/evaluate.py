@@ -1,12 +1,17 @@
-"""Evaluate a controller on the rig's conditions: errors, time to target, a table."""
+"""Evaluate controllers on the rig: errors, time to target, tables; several controllers
+on the same fills and the same delay draws in one program (experiments/evaluate.py)."""
 
 from __future__ import annotations
+
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gpsjax.rig.rig import Rig, Rollout, rollout_conditions
+from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.control.pid import PID, OnsetPour
+from gpsjax.rig.rig import Rig, Rollout, rollout, rollout_conditions
 
 
 def broadcast_carry(carry, n: int):
@@ -41,3 +46,120 @@ def error_table(name: str, fills, errors, times) -> str:
     a = np.abs(errors)
     lines.append(f"| **mean / max abs** | | **{a.mean():.1f} / {a.max():.1f}** | |")
     return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- several controllers, many draws
+
+
+def baseline_controllers(rig_cfg: RigConfig, task_cfg: TaskConfig, noise_std: float = 0.0) -> dict:
+    """The two baselines of gpsjax.control.pid for a rig and task: {"PID": PID, "OnsetPour": OnsetPour}.
+
+    PID runs on the delayed reading at the task's rate; OnsetPour knows this rig's cup.
+    """
+    return {"PID": PID(dt=task_cfg.dt, noise_std=noise_std, max_velocity=rig_cfg.max_velocity),
+            "OnsetPour": OnsetPour.for_configs(rig_cfg, task_cfg, noise_std=noise_std)}
+
+
+def draw_keys(seed: int, draws: int, n_fills: int) -> jax.Array:
+    """Rig keys [draws, n_fills, 2]: draw d splits PRNGKey(seed + d) over the fills, as
+    :func:`run_controller` and `rollout_conditions` split their key, so draw 0 is
+    ``run_controller(rig, ctrl, fills, PRNGKey(seed))`` (experiments/baselines.py).
+
+    A rollout's key draws its scale delay (the FIR window) and noise: every controller
+    rolled out with the same keys meets the same delays.
+    """
+    if isinstance(draws, bool) or not isinstance(draws, (int, np.integer)) or draws < 1:
+        raise ValueError(f"draws={draws!r}: must be an integer >= 1")
+    return jnp.stack([jax.random.split(jax.random.PRNGKey(seed + d), n_fills) for d in range(draws)])
+
+
+def select_policy(ctrls: Sequence, index):
+    """One rig policy running ctrls[index] (index may be traced, e.g. vmapped).
+
+    The carry is the tuple of every controller's carry, and every controller is
+    stepped (all but the selected one's commands are dropped), so one trace of the
+    rig serves all of them. ctrls: objects with init() and
+    __call__(carry, s, t, key) -> (carry, u: [du]) (the baselines, gpsjax.trained).
+    """
+    def init():
+        return tuple(c.init() for c in ctrls)
+
+    def policy(carry, s, t, key):
+        outs = [c(ci, s, t, key) for c, ci in zip(ctrls, carry)]
+        return tuple(o[0] for o in outs), jnp.stack([o[1] for o in outs])[index]
+
+    return init, policy
+
+
+def rollout_controllers(rig: Rig, ctrls: Sequence, fills, keys) -> Rollout:
+    """Every controller on every (draw, fill), in one jitted program.
+
+    fills: [N] grams; keys: [D, N, 2] (:func:`draw_keys`; controller c's rollout
+    (d, i) uses keys[d, i], the same for every c) -> Rollout with leading axes
+    [C, D, N] (C = len(ctrls)). Compiled once per call.
+    """
+    fills = jnp.asarray(fills, jnp.float64)
+    keys = jnp.asarray(keys)
+    if keys.ndim != 3 or keys.shape[1] != fills.shape[0]:
+        raise ValueError(f"keys must be [D, N={fills.shape[0]}, 2], got {keys.shape}")
+    # the controllers' arrays (a trained policy's weights) go in as arguments, the rest
+    # (frozen configs such as the baselines) as constants: the compiled program depends
+    # on the controllers' kinds and shapes only, not on their weights
+    ctrls = tuple(ctrls)
+    leaves, treedef = jax.tree.flatten(ctrls)
+    is_array = [isinstance(leaf, (jax.Array, np.ndarray)) for leaf in leaves]
+
+    def run(arrays, index, fills, keys):
+        it = iter(arrays)
+        cs = jax.tree.unflatten(treedef, [next(it) if a else leaf for leaf, a in zip(leaves, is_array)])
+
+        def one(c, fill, key):
+            init, policy = select_policy(cs, c)
+            return rollout(rig, policy, init(), fill, key)
+
+        per_fill = jax.vmap(one, in_axes=(None, 0, 0))          # [N]
+        per_draw = jax.vmap(per_fill, in_axes=(None, None, 0))  # [D, N]
+        return jax.vmap(per_draw, in_axes=(0, None, None))(index, fills, keys)  # [C, D, N]
+
+    arrays = [leaf for leaf, a in zip(leaves, is_array) if a]
+    return jax.jit(run)(arrays, jnp.arange(len(ctrls)), fills, keys)
+
+
+def error_stats(errors, tolerance: float = 10.0) -> dict:
+    """Summary of signed errors (g, any shape): mean |e|, its 90th percentile, max |e|, the
+    fraction with |e| <= tolerance, and the mean signed error."""
+    a = np.abs(np.asarray(errors, np.float64))
+    return {"mean_abs_error_g": float(a.mean()), "p90_abs_error_g": float(np.percentile(a, 90)),
+            "max_abs_error_g": float(a.max()), "within_tolerance": float(np.mean(a <= tolerance)),
+            "mean_error_g": float(np.mean(errors))}
+
+
+def comparison_table(errors: dict, tolerance: float = 10.0) -> str:
+    """A markdown table, one row per controller. errors: {name: signed errors (g), any shape}."""
+    lines = [f"| controller | mean abs error (g) | 90th percentile (g) | max abs error (g) | "
+             f"within ±{tolerance:g} g |", "|---|---:|---:|---:|---:|"]
+    for name, e in errors.items():
+        s = error_stats(e, tolerance)
+        lines.append(f"| {name} | {s['mean_abs_error_g']:.1f} | {s['p90_abs_error_g']:.1f} | "
+                     f"{s['max_abs_error_g']:.1f} | {100 * s['within_tolerance']:.0f} % |")
+    return "\n".join(lines)
+
+
+def compare_controllers(rig: Rig, ctrls: dict, fills, draws: int, seed: int = 0,
+                        tolerance: float = 10.0) -> tuple[dict, Rollout]:
+    """Every controller of ctrls ({name: controller}) on fills: [N] under the same `draws`
+    delay draws (:func:`draw_keys` (seed, draws)) -> (summary, rollouts [C, D, N, ...]).
+
+    summary: {"fills_g": [N], "draws", "key_seed", "tolerance_g", "controllers": {name:
+    {"errors_g": [D][N], **error_stats, "per_fill": [N] of {"fill_g", **error_stats}}}}.
+    """
+    fills = np.asarray(fills, np.float64).reshape(-1)
+    r = rollout_controllers(rig, list(ctrls.values()), fills, draw_keys(seed, draws, len(fills)))
+    errors = np.asarray(r.error, np.float64)  # [C, D, N]
+    out = {}
+    for (name, _), e in zip(ctrls.items(), errors):
+        out[name] = {"errors_g": e.tolist(), **error_stats(e, tolerance),
+                     "per_fill": [{"fill_g": float(f), **error_stats(e[:, i], tolerance)}
+                                  for i, f in enumerate(fills)]}
+    return {"fills_g": fills.tolist(), "draws": int(draws), "key_seed": int(seed),
+            "tolerance_g": float(tolerance), "controllers": out}, r

@@ -11,7 +11,9 @@ display nor changes a notebook's backend; ``path`` saves it as a PNG
 - :func:`plot_mean_std`: Figure 3(b), the mean +- std of the errors per
   iteration (with K seeds: over seeds and conditions);
 - :func:`plot_history_ablation`: mean |error| per iteration of several runs,
-  labelled (e.g. n = 1 against n = 4), with the spread over seeds.
+  labelled (e.g. n = 1 against n = 4), with the spread over seeds;
+- :func:`plot_error_distribution`: an evaluation's (experiments/evaluate.py) errors per
+  fill and controller over the delay draws.
 """
 
 from __future__ import annotations
@@ -154,6 +156,39 @@ def plot_history_ablation(runs: Mapping[str, dict], path=None, log: bool = True,
     ax.set_ylabel("mean |error| (g)")
     ax.set_title("History length n")
     ax.legend(fontsize=8)
+    if path is not None:
+        _save(fig, path)
+    return fig
+
+
+def plot_error_distribution(evaluation: dict, path=None, tolerance: float = TOLERANCE_G) -> Figure:
+    """The error distribution per fill of every controller of an evaluation (the JSON of
+    experiments/evaluate.py: "fills_g": [N], "controllers": {name: {"errors_g": [D][N]}}).
+
+    One box per controller and fill over the D delay draws, the draws as dots beside it;
+    ax.collections[j] (after the band) holds controller j's dots.
+    """
+    fills = np.asarray(evaluation["fills_g"], np.float64)
+    ctrls = evaluation["controllers"]
+    N, C = len(fills), len(ctrls)
+    fig = Figure(figsize=(max(7.0, 0.9 * N * C / 2 + 3), 4.2))
+    ax = fig.add_subplot()
+    _band(ax, tolerance)
+    width = 0.8 / C
+    for j, (name, c) in enumerate(ctrls.items()):
+        e = np.asarray(c["errors_g"], np.float64).reshape(-1, N)  # [D, N]
+        pos = np.arange(N) + (j - (C - 1) / 2) * width
+        ax.boxplot(e, positions=pos, widths=0.8 * width, showfliers=False, manage_ticks=False,
+                   patch_artist=True, boxprops={"facecolor": f"C{j}", "alpha": 0.35},
+                   medianprops={"color": f"C{j}"})
+        ax.scatter(np.broadcast_to(pos, e.shape).ravel(), e.ravel(), s=6, color=f"C{j}", alpha=0.7,
+                   label=f"{name} (mean |e| {np.abs(e).mean():.1f} g)")
+    ax.set_xticks(np.arange(N), [f"{f:.0f}" for f in fills], fontsize=8 if N <= 12 else 6)
+    ax.set_xlabel("initial fill (g)")
+    ax.set_ylabel("error (g), poured - target")
+    D = np.asarray(next(iter(ctrls.values()))["errors_g"]).reshape(-1, N).shape[0]
+    ax.set_title(f"Error per fill over {D} delay draw{'s' if D > 1 else ''}")
+    ax.legend(fontsize=8, loc="best")
     if path is not None:
         _save(fig, path)
     return fig
