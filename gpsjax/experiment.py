@@ -712,6 +712,8 @@ def main(
     overwrite: bool = typer.Option(False, help="Delete the checkpoints in OUT and start afresh."),
     progress: bool = typer.Option(True, help="Show a progress bar (mean and max |error|)."),
     figures: bool = typer.Option(True, help="Draw Figure 3 into OUT at the end."),
+    animate: bool = typer.Option(False, help="Write OUT/pour.gif at the end: the final policy (seed "
+                                 "SEED) pouring three fills (gpsjax.animation.animate_run)."),
     max_to_keep: int = typer.Option(3, help="Checkpoints kept (the latest ones)."),
     inner_steps: Optional[int] = typer.Option(None, hidden=True, help="iLQG + policy-fit pairs per "
                                               "iteration (default: GPSConfig's)."),
@@ -757,6 +759,10 @@ def main(
         typer.echo(f"generalization on {len(g['fills_g'])} fills: mean |error| "
                    f"{g['mean_abs_error_g']:.2f} g, max {g['max_abs_error_g']:.2f} g")
     typer.echo(f"results in {out}")
+    if animate:
+        from gpsjax import animation
+
+        typer.echo("animation in {} ({})".format(*animation.animate_run(out, seed)))
 
 
 if __name__ == "__main__":
