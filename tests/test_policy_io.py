@@ -1,0 +1,389 @@
+"""A trained policy as a thing: load_policy, evaluate.py, the pour animation, the NumPy export.
+
+One tiny run (the configuration of tests/test_experiment.py, 2 iterations) is shared by
+the module; the rollouts of its policy and both baselines are made once, in one program
+of the same shape as the evaluate.py call below, so the file compiles few programs.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+import gpsjax
+from gpsjax import animation
+from gpsjax import evaluate as ev
+from gpsjax import experiment as ex
+from gpsjax import history
+from gpsjax import notebook_utils as nbu
+from gpsjax.policy import init_policy, policy_apply
+from gpsjax.policy import numpy_policy
+from gpsjax.rig.rig import make_rig
+from gpsjax.trained import IncompatibleCheckpoint, TrainedPolicy, load_policy, restore_state
+
+REPO = Path(__file__).resolve().parents[1]
+RIG, TASK, GPS = nbu.gps_configs(small=True)
+ITERATIONS, EVAL = 2, 4
+DRAWS = 2
+runner = CliRunner()
+
+
+def _script(name: str):
+    """experiments/<name>.py as a module (experiments/ is no package)."""
+    spec = importlib.util.spec_from_file_location(f"_exp_{name}", REPO / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A tiny run: 2 iterations, seed 0, checkpoints of both, 4 generalization fills."""
+    out = tmp_path_factory.mktemp("policy_io") / "run"
+    results = ex.run_experiment(RIG, TASK, GPS, iterations=ITERATIONS, seed=0, out=out,
+                                eval_fills=EVAL, progress=False, figures=False)
+    return out, results
+
+
+def _iteration_keys(run_dir, iteration: int, N: int):
+    """The rig keys [N, 2] of iteration i's evaluation rollouts, from checkpoint i - 1's key:
+    gps.iteration splits state.key into (dyn, fit, roll, next), policy_rollouts splits roll
+    into (eval, noisy) and eval over [N, 1] (as rollout_conditions splits it over N)."""
+    key = jnp.asarray(restore_state(run_dir, iteration - 1)["key"][0])
+    k_eval = jax.random.split(jax.random.split(key, 4)[2])[0]
+    return jax.random.split(k_eval, N)
+
+
+@pytest.fixture(scope="module")
+def recorded(run):
+    """The loaded policy, PID and OnsetPour on the 3 training fills (keys of the last
+    iteration's evaluation) + the 4 generalization fills (its keys): draw 0; draw 1 other keys."""
+    out, results = run
+    policy = load_policy(out)
+    N = TASK.num_conditions
+    gen = results["generalization"]
+    fills = np.concatenate([TASK.fills, gen["fills_g"]])
+    ekey = jax.random.fold_in(jax.random.PRNGKey(ex.EVAL_KEY_SEED), 0)
+    draw0 = jnp.concatenate([_iteration_keys(out, ITERATIONS, N), jax.random.split(ekey, EVAL)])
+    keys = jnp.stack([draw0, ev.draw_keys(99, 1, len(fills))[0]])
+    ctrls = [policy, *ev.baseline_controllers(policy.rig_cfg, policy.task_cfg).values()]
+    r = ev.rollout_controllers(make_rig(policy.rig_cfg, policy.task_cfg), ctrls, fills, keys)
+    return policy, fills, jax.tree.map(np.asarray, r)
+
+
+# ----------------------------------------------------------------------------- load_policy
+
+
+def test_load_policy_carries_its_config(run):
+    out, results = run
+    p = gpsjax.load_policy(out)
+    assert isinstance(p, TrainedPolicy)
+    assert (p.history, p.iteration, p.seed) == (TASK.history, ITERATIONS, 0)
+    assert p.rig_cfg == RIG and p.task_cfg == TASK
+    assert p.config == results["config"] and p.run_dir == out
+    assert p.params.dx == 4 * TASK.history and p.params.du == 1
+    p1 = load_policy(out, step=1)
+    assert p1.iteration == 1
+    raw = restore_state(out, 1)["params"]
+    np.testing.assert_array_equal(p1.params.x_mean, raw["x_mean"][0])
+    np.testing.assert_array_equal(p1.params.net["params"]["out"]["kernel"],
+                                  raw["net"]["params"]["out"]["kernel"][0])
+
+
+def test_load_policy_gives_the_errors_the_run_recorded(run, recorded):
+    """The loaded policy, rolled out with the run's keys, pours what results.json says:
+    the last iteration's errors and the generalization errors."""
+    _, results = run
+    _, _, r = recorded
+    N = TASK.num_conditions
+    err = r.error[0, 0]  # the policy, draw 0
+    # bitwise equal on the machine this was written on; batching may round differently elsewhere
+    np.testing.assert_allclose(err[:N], results["iterations"][-1]["errors_g"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(err[N:], results["generalization"]["errors_g"], rtol=0, atol=1e-9)
+    assert np.max(np.abs(err[:N] - err[N:N + 3])) > 1e-3  # not trivially equal numbers
+
+
+def test_controllers_meet_the_same_delay_draws(recorded):
+    """Every controller of one rollout_controllers call meets the same scale noise (its
+    reading at t = 0), and another draw meets another."""
+    _, _, r = recorded
+    remaining0 = r.S[:, :, :, 0, 1]  # [C, D, N]: target - the first noisy reading
+    for c in range(1, remaining0.shape[0]):
+        np.testing.assert_array_equal(remaining0[c], remaining0[0])
+    assert not np.array_equal(r.error[:, 0], r.error[:, 1])
+    np.testing.assert_array_equal(ev.draw_keys(3, 2, 5)[1], jax.random.split(jax.random.PRNGKey(4), 5))
+
+
+def test_select_policy_runs_the_chosen_controller(recorded):
+    policy = recorded[0]
+    ctrls = [policy, *ev.baseline_controllers(policy.rig_cfg, policy.task_cfg).values()]
+    s, key = jnp.array([0.3, 60.0, 2.0, 240.0]), jax.random.PRNGKey(1)
+    for i, c in enumerate(ctrls):
+        init, pol = ev.select_policy(ctrls, i)
+        carry, u = pol(init(), s, 0, key)
+        want_carry, want_u = c(c.init(), s, 0, key)
+        np.testing.assert_array_equal(u, want_u)
+        for a, b in zip(jax.tree.leaves(carry[i]), jax.tree.leaves(want_carry)):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_act_keeps_its_history_like_the_rig_policy(recorded):
+    """act() on the raw observations of a rollout gives that rollout's commands."""
+    policy, _, r = recorded
+    for n in range(2):
+        S, U = r.S[0, 0, n], r.U[0, 0, n]
+        policy.reset()
+        got = np.stack([policy.act(s) for s in S[:-1]])
+        np.testing.assert_allclose(got, U, rtol=0, atol=1e-12)
+        X = history.augment(jnp.asarray(S), policy.history)[:-1]
+        np.testing.assert_allclose(np.clip(policy.apply(X), -1, 1), U, rtol=0, atol=1e-12)
+    policy.reset()
+    assert policy.act(S[3]).shape == (1,)
+    assert np.array_equal(policy._actor.history, np.tile(S[3], (policy.history, 1)))
+    with pytest.raises(ValueError, match="shape \\(4,\\)"):
+        policy.act(np.zeros(5))
+
+
+def test_load_policy_errors_name_the_problem(run, tmp_path):
+    out, _ = run
+    with pytest.raises(FileNotFoundError, match="no run at"):
+        load_policy(tmp_path / "nope")
+    with pytest.raises(FileNotFoundError, match="not a run directory"):
+        load_policy(tmp_path)
+    with pytest.raises(ValueError, match="seed=1: .* has seed 0"):
+        load_policy(out, seed=1)
+    with pytest.raises(ValueError, match="step=7: .* iterations 1, 2"):
+        load_policy(out, step=7)
+    bad = tmp_path / "bad"
+    shutil.copytree(out / "checkpoints", bad / "checkpoints")
+    shutil.copy(out / "results.json", bad / "results.json")
+    cfg_file = bad / "checkpoints" / ex.CONFIG_FILE
+    cfg = json.loads(cfg_file.read_text())
+    # a config from a version whose rig has another field
+    cfg_file.write_text(json.dumps({**cfg, "rig": {**cfg["rig"], "cup_radius": 4.0}}))
+    with pytest.raises(IncompatibleCheckpoint, match="does not build.*made by gpsjax.*cup_radius"):
+        load_policy(bad)
+    # arrays of another shape than the config says (history 3: dx = 12, the checkpoint's 8)
+    cfg_file.write_text(json.dumps({**cfg, "task": {**cfg["task"], "history": 3}}))
+    with pytest.raises(IncompatibleCheckpoint, match="hidden.kernel has shape \\(1, 8, 8\\)"):
+        load_policy(bad)
+    # no policy where this version keeps it: a state without params
+    cfg_file.write_text(json.dumps(cfg))
+    shutil.rmtree(bad / "checkpoints" / "2" / "state")
+    with pytest.raises(IncompatibleCheckpoint, match="checkpoint 2 could not be read"):
+        load_policy(bad)
+    cfg_file.write_text("{not json")
+    with pytest.raises(IncompatibleCheckpoint, match="not a config"):
+        load_policy(bad)
+
+
+# ----------------------------------------------------------------------------- NumPy export
+
+
+def _random_params(rng, dx: int, hidden_bias: bool):
+    X, U = rng.normal(size=(50, dx)) * rng.uniform(0.1, 100, dx), rng.normal(size=(50, 1))
+    p = init_policy(jax.random.PRNGKey(int(rng.integers(1 << 30))), jnp.asarray(X), jnp.asarray(U),
+                    hidden_bias=hidden_bias)
+    # weights of order one, so that about half the hidden units are off on any input
+    net = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=a.shape)), p.net)
+    return p.replace(net=net), X
+
+
+@pytest.mark.parametrize("hidden_bias", [True, False])
+def test_numpy_forward_equals_policy_apply(hidden_bias):
+    rng = np.random.default_rng(11)
+    p, X = _random_params(rng, 8, hidden_bias)
+    policy = TrainedPolicy(params=p, history=2, iteration=0, seed=0, rig_cfg=RIG, task_cfg=TASK, config={})
+    w = policy.weights()
+    assert ("hidden_bias" in w) == hidden_bias
+    x = np.concatenate([X + rng.normal(size=X.shape) * 3 * X.std(0), rng.normal(size=(200, 8)) * 1e3])
+    want = np.asarray(policy_apply(p, jnp.asarray(x)))
+    got = numpy_policy.forward(w, x)
+    assert got.shape == want.shape == (len(x), 1)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * max(1.0, np.abs(want).max()))
+    np.testing.assert_allclose(numpy_policy.forward(w, x[0]), want[0], rtol=0, atol=1e-12)
+    hidden = (x - w["x_mean"]) / w["x_std"] @ w["hidden_kernel"] + w.get("hidden_bias", 0.0)
+    assert 0.2 < np.mean(hidden > 0) < 0.8  # the gates are mixed: the relu is exercised
+
+
+def test_npz_export_runs_without_jax(recorded, tmp_path):
+    """export_npz + numpy_policy, loaded by path in a Python without JAX, act as the policy."""
+    policy, _, r = recorded
+    path = policy.export_npz(tmp_path / "policy.npz")
+    S, U = r.S[0, 0, 1], r.U[0, 0, 1]
+    np.save(tmp_path / "S.npy", S)
+    code = f"""
+import importlib.util, json, sys
+import numpy as np
+spec = importlib.util.spec_from_file_location("numpy_policy", {str(REPO / 'gpsjax/policy/numpy_policy.py')!r})
+m = importlib.util.module_from_spec(spec); spec.loader.exec_module(m)
+p = m.NumpyPolicy.load({str(path)!r})
+S = np.load({str(tmp_path / 'S.npy')!r})
+u = np.stack([p.act(s) for s in S[:-1]])
+np.save({str(tmp_path / 'U.npy')!r}, u)
+assert "jax" not in sys.modules and "gpsjax" not in sys.modules, sorted(sys.modules)
+print(json.dumps({{"n": p.n, "max_velocity": p.max_velocity, "iteration": p.config["checkpoint"]["iteration"]}}))
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    meta = json.loads(proc.stdout)
+    assert meta == {"n": policy.history, "max_velocity": RIG.max_velocity, "iteration": policy.iteration}
+    np.testing.assert_allclose(np.load(tmp_path / "U.npy"), U, rtol=0, atol=1e-12)
+    with np.load(path) as f:
+        assert int(f["format_version"]) == numpy_policy.FORMAT_VERSION
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(ValueError, match="not a gpsjax policy export"):
+        numpy_policy.NumpyPolicy.load(tmp_path / "other.npz")
+
+
+# ----------------------------------------------------------------------------- evaluate.py
+
+
+@pytest.fixture(scope="module")
+def evaluated(run, recorded, tmp_path_factory):
+    """evaluate.py on the run, with the fills of `recorded` (the same program's shape)."""
+    out, _ = run
+    _, fills, _ = recorded
+    dest = tmp_path_factory.mktemp("evaluation")
+    args = [str(out), "--draws", str(DRAWS), "--fills", ",".join(repr(float(f)) for f in fills),
+            "--animate", "--render", "draw", "--out", str(dest)]
+    res = runner.invoke(_script("evaluate").app, args)
+    assert res.exit_code == 0, res.output
+    return res.output, dest, fills
+
+
+def test_evaluate_prints_the_table_and_writes_json(evaluated, recorded):
+    output, dest, fills = evaluated
+    assert "| controller | mean abs error (g) | 90th percentile (g) | max abs error (g) | within ±10 g |" in output
+    data = json.loads((dest / "evaluation.json").read_text())
+    assert list(data["controllers"]) == ["GPS policy", "PID", "OnsetPour"]
+    assert data["draws"] == DRAWS and data["fills_g"] == list(fills) and data["iteration"] == ITERATIONS
+    assert data["changed_from_training"] == [] and data["rig"] == ex.config_to_json(RIG)
+    for name, c in data["controllers"].items():
+        e = np.asarray(c["errors_g"])
+        assert e.shape == (DRAWS, len(fills))
+        a = np.abs(e)
+        row = (f"| {name} | {a.mean():.1f} | {np.percentile(a, 90):.1f} | {a.max():.1f} | "
+               f"{100 * np.mean(a <= 10):.0f} % |")
+        assert row in output, (row, output)
+        assert c["p90_abs_error_g"] == pytest.approx(np.percentile(a, 90), rel=1e-12)
+        assert c["within_tolerance"] == np.mean(a <= 10)
+        assert [f["mean_abs_error_g"] for f in c["per_fill"]] == pytest.approx(a.mean(axis=0), rel=1e-12)
+    # draw 1 of the policy: the keys PRNGKey(0 + 1) split over the fills, a fresh rollout
+    assert not np.allclose(data["controllers"]["GPS policy"]["errors_g"][0],
+                           data["controllers"]["GPS policy"]["errors_g"][1])
+    assert (dest / "error_distribution.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_evaluate_writes_the_animation_with_a_frame_per_step(evaluated):
+    _, dest, _ = evaluated
+    with Image.open(dest / "pour.gif") as im:
+        assert im.n_frames == TASK.horizon + 1
+        w, h = im.size
+        assert w > 600 and h > 400  # three columns
+
+
+def test_evaluate_on_another_rig_and_bad_values(run, tmp_path):
+    out, _ = run
+    app = _script("evaluate").app
+    bad = [
+        ([str(tmp_path / "nope")], ["RUN_DIR", "no run at"]),
+        ([str(tmp_path)], ["RUN_DIR", "not a run directory"]),
+        ([str(out), "--seed", "3"], ["--seed", "seed=3"]),
+        ([str(out), "--step", "9"], ["--step", "step=9"]),
+        ([str(out), "--draws", "0"], ["--draws"]),
+        ([str(out), "--fills", "250,abc"], ["--fills", "abc"]),
+        ([str(out), "--fills", "50,300"], ["--fills", "target"]),
+        ([str(out), "--fills", "300,900"], ["--fills", "capacity"]),
+        ([str(out), "--cup-radius", "-1"], ["--cup-radius", "-1"]),
+        ([str(out), "--target", "250"], ["--target", "250"]),
+        ([str(out), "--set", "task.history=3"], ["history=3", "n=2"]),
+        ([str(out), "--set", "gps.lam=1"], ["--set", "rig. and task."]),
+        ([str(out), "--render", "nope"], ["--render", "nope"]),
+    ]
+    for args, words in bad:
+        res = runner.invoke(app, [*args, "--out", str(tmp_path / "ev")], env={"COLUMNS": "200"})
+        assert res.exit_code != 0, (args, res.output)
+        for w in words:
+            assert w in res.output, (args, w, res.output)
+    assert not (tmp_path / "ev").exists()  # nothing written on a bad value
+
+
+# ----------------------------------------------------------------------------- the animation
+
+
+def _fake_rollouts(F: int, T: int):
+    rng = np.random.default_rng(5)
+    angle = np.linspace(0.0, 1.8, T + 1)[None].repeat(F, 0)
+    cup = np.linspace(300.0, 180.0, T + 1)[None].repeat(F, 0)
+    S = rng.normal(size=(F, T + 1, 4))
+    return {"S": S, "U": rng.uniform(-1, 1, (F, T, 1)), "poured": 300.0 - cup, "angle": angle, "cup_g": cup}
+
+
+def test_animation_frames_and_the_drawn_cup(tmp_path):
+    T = 6
+    r = _fake_rollouts(2, T)
+    path = animation.animate_pours(r, [250.0, 350.0], tmp_path / "a.gif", RIG, TASK)
+    with Image.open(path) as im:
+        assert im.n_frames == T + 1
+    frames = np.zeros((2, T + 1, 30, 40, 3), np.uint8)
+    frames[..., 0] = np.arange(T + 1)[None, :, None, None] * 30  # a different picture per frame
+    path = animation.animate_pours(r, [250.0, 350.0], tmp_path / "b.gif", RIG, TASK, frames=frames)
+    with Image.open(path) as im:
+        assert im.n_frames == T + 1
+    with pytest.raises(ValueError, match="frames"):
+        animation.animate_pours(r, [250.0, 350.0], tmp_path / "c.gif", RIG, TASK, frames=frames[:, :2])
+    with pytest.raises(ValueError, match=".gif or .mp4"):
+        animation.animate_pours(r, [250.0, 350.0], tmp_path / "c.png", RIG, TASK)
+    with pytest.raises(ValueError, match="render='x'"):
+        animation.cup_frames(RIG, r["angle"], "x")
+    # the section's geometry: hinge at mid-height, area = 2 R H, the water's share of it
+    R, H = RIG.cup_radius_cm, RIG.cup_height_cm
+    cup = animation.cup_section(0.7, R, H)
+    np.testing.assert_allclose(cup.mean(axis=0), 0.0, atol=1e-12)
+    assert animation.polygon_area(cup) == pytest.approx(2 * R * H)
+    cap = np.pi * R**2 * H
+    for angle, grams in ((0.0, 150.0), (0.5, 200.0), (1.0, 60.0)):
+        water = animation.water_section(angle, grams, R, H)
+        assert animation.polygon_area(water) == pytest.approx(grams / cap * 2 * R * H, rel=1e-9)
+        assert np.ptp(water[np.isclose(water[:, 1], water[:, 1].max()), 1]) < 1e-9  # a level surface
+    lip = animation.cup_section(1.0, R, H)[2]  # the lower lip corner, tilted to +x
+    full = animation.water_section(1.0, 0.9 * cap, R, H)
+    assert full[:, 1].max() == pytest.approx(lip[1], abs=1e-9)  # never above the lip
+    assert len(animation.water_section(np.pi, 300.0, R, H)) == 0  # upside down: empty
+
+
+def test_animate_run_from_the_run_dir(run, tmp_path):
+    out, _ = run
+    path, note = animation.animate_run(out, path=tmp_path / "pour.gif", render="draw")
+    assert note == "cup drawn (render='draw')"
+    with Image.open(path) as im:
+        assert im.n_frames == TASK.horizon + 1
+
+
+def test_pour_cli_animates_at_the_end(run, tmp_path, monkeypatch):
+    """--animate on the experiment's command line calls animation.animate_run on its out dir
+    (stubbed here: test_animate_run_from_the_run_dir runs the real one); off by default."""
+    from test_experiment import TINY_ARGS
+
+    calls = []
+    monkeypatch.setattr(animation, "animate_run",
+                        lambda out, seed: calls.append((out, seed)) or (out / "pour.gif", "stub"))
+    base = [*TINY_ARGS, "--iterations", "1", "--eval-fills", "0", "--no-figures"]
+    res = runner.invoke(ex.app, [*base, "--out", str(tmp_path / "a"), "--animate"])
+    assert res.exit_code == 0, res.output
+    assert calls == [(tmp_path / "a", 0)] and "pour.gif" in res.output
+    res = runner.invoke(ex.app, [*base, "--out", str(tmp_path / "b")])
+    assert res.exit_code == 0, res.output
+    assert len(calls) == 1
