@@ -234,3 +234,4 @@ def test_03_results(tmp_path, ablation):
         assert f"{r['iteration']:5d} {r['mean_abs_error_g']:8.2f} {r['max_abs_error_g']:8.2f}" in text
     assert ("history ablation skipped" in text) == (not ablation)
     assert nbu.notebook_images(nb) == 3 + ablation  # Figure 3 (a) and (b), generalization (+ the ablation)
+    assert "pour animation skipped" in text and "not a run directory" in text  # results.json alone
