@@ -116,7 +116,8 @@ def _animate(rollouts, summary, rig_cfg, task_cfg, policy, path: Path, render: s
     fills = np.asarray(summary["fills_g"])
     order = np.argsort(fills)
     pick = sorted({int(order[0]), int(order[len(order) // 2]), int(order[-1])}, key=lambda i: fills[i])
-    one = type(rollouts)(*(np.asarray(a)[0, 0, pick] for a in rollouts))  # the policy, draw 0: [F, ...]
+    c = list(summary["controllers"]).index(POLICY)
+    one = type(rollouts)(*(np.asarray(a)[c, 0, pick] for a in rollouts))  # the policy, draw 0: [F, ...]
     frames, note = cup_frames(rig_cfg, one.angle, render)
     animate_pours(one, fills[pick], path, rig_cfg, task_cfg, frames=frames,
                   title=f"GPS policy after iteration {policy.iteration} (seed {policy.seed}), draw 0")

@@ -188,13 +188,17 @@ def _made_by(run_dir: Path) -> str:
 
 def restore_state(run_dir, step: int) -> dict:
     """The raw GPS state of checkpoint `step`: a nested dict of arrays, leading seed axis [K, ...]
-    (no target tree: nothing is built or compiled). IncompatibleCheckpoint if orbax cannot read it."""
+    (no target tree: nothing is built or compiled; saved over several devices, it comes back on
+    this host's first device). IncompatibleCheckpoint if orbax cannot read it."""
     import orbax.checkpoint as ocp
 
     run_dir = Path(run_dir)
     mngr = _manager(run_dir / "checkpoints")
     try:
-        return mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+        # a run split over devices (gpsjax.sharding) restores on this host's first device
+        one = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        return mngr.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(fallback_sharding=one)))["state"]
     except Exception as e:  # orbax raises many kinds; all mean the same here
         raise IncompatibleCheckpoint(f"{run_dir}: checkpoint {step} could not be read"
                                      f"{_made_by(run_dir)}: {type(e).__name__}: {e}") from None

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -186,6 +187,45 @@ def test_load_policy_errors_name_the_problem(run, tmp_path):
     cfg_file.write_text("{not json")
     with pytest.raises(IncompatibleCheckpoint, match="not a config"):
         load_policy(bad)
+
+
+_SHARDED_COPY = """
+import json, sys
+from pathlib import Path
+import jax, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from gpsjax import experiment as ex
+from gpsjax.trained import restore_state
+src, dst, step = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
+assert len(jax.devices()) == 2, jax.devices()
+state = restore_state(src, step)
+mesh = Mesh(np.array(jax.devices()), ("seeds",))
+two = jax.tree.map(lambda a: jax.device_put(np.concatenate([np.asarray(a), 2 * np.asarray(a)]),
+                                            NamedSharding(mesh, P("seeds"))), state)
+cfg = json.loads((src / "checkpoints" / ex.CONFIG_FILE).read_text())
+cfg["experiment"]["seeds"], cfg["experiment"]["seed"] = 2, 5
+mngr = ex._manager(dst / "checkpoints", 3)
+ex.write_json(dst / "checkpoints" / ex.CONFIG_FILE, cfg)
+ex._save(mngr, step, two, {"rows": [], "timing": {}})
+mngr.wait_until_finished()
+mngr.close()
+"""
+
+
+def test_load_policy_of_a_run_split_over_devices(run, tmp_path):
+    """A 2-seed checkpoint saved over 2 devices (as a sharded run saves it) loads on one
+    device, each seed its own (seed 6's arrays are twice seed 5's here)."""
+    out, _ = run
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", _SHARDED_COPY, str(out), str(tmp_path / "two"),
+                           str(ITERATIONS)], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    one = load_policy(out)
+    a, b = load_policy(tmp_path / "two", seed=5), load_policy(tmp_path / "two", seed=6)
+    np.testing.assert_array_equal(a.params.x_std, one.params.x_std)
+    np.testing.assert_array_equal(b.params.x_std, 2 * np.asarray(one.params.x_std))
+    with pytest.raises(ValueError, match="seed=0: .* has seeds 5 .. 6"):
+        load_policy(tmp_path / "two")
 
 
 # ----------------------------------------------------------------------------- NumPy export
