@@ -24,7 +24,7 @@ import numpy as np
 import typer
 
 import gpsjax  # noqa: F401  (float64)
-from gpsjax.config import RigConfig, TaskConfig, check_compatible
+from gpsjax.config import check_compatible
 from gpsjax.evaluate import baseline_controllers, compare_controllers, comparison_table
 from gpsjax.experiment import TOLERANCE_G, _bad, _diff, apply_overrides, config_to_json, versions, write_json
 
