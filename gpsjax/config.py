@@ -31,13 +31,43 @@ def check_ints(cfg, names, lo: int = 1) -> None:
                name, v, f"must be an integer >= {lo}")
 
 
-def check_numbers(cfg, names, positive: bool = True) -> None:
-    """Every field in names of cfg is a finite number, > 0 (positive) or >= 0."""
+def check_numbers(cfg, names, positive: bool = True, upper: float | None = None) -> None:
+    """Every field in names of cfg is a finite number, > 0 (positive) or >= 0, and at
+    most upper when given."""
     for name in names:
         v = getattr(cfg, name)
         ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
         _check(ok and (v > 0 if positive else v >= 0), name, v,
                "must be a finite positive number" if positive else "must be a finite non-negative number")
+        if upper is not None:
+            _check(v <= upper, name, v, f"must be at most {upper:g} (physical bounds)")
+
+
+def check_bools(cfg, names) -> None:
+    """Every field in names of cfg is a bool (not 0/1, not a string)."""
+    for name in names:
+        v = getattr(cfg, name)
+        _check(isinstance(v, (bool, np.bool_)), name, v, "must be true or false")
+
+
+def check_instances(cfg, **classes) -> None:
+    """Every field name=cls of cfg is a cls (a config section, not a number or string)."""
+    for name, cls in classes.items():
+        v = getattr(cfg, name)
+        _check(isinstance(v, cls), name, v, f"must be a {cls.__name__}")
+
+
+# Upper bounds of the rig's physical parameters: far beyond any tabletop pouring rig,
+# but finite, so that a typo (1e200) fails here rather than as inf/NaN after the compile.
+RIG_BOUNDS = {
+    "cup_radius_cm": 100.0, "cup_height_cm": 200.0, "discharge_coeff": None,
+    "gravity_cm_s2": 1e4, "head_threshold_cm": 100.0, "drop_height_cm": 1000.0,
+    "cup_mass_kg": 100.0, "armature": 1e3, "actuator_kv": 1e4, "torque_limit": 1e4,
+    "max_velocity": 100.0, "physics_dt": None, "scale_rate_hz": 1e4,
+    "scale_window_min_s": 60.0, "scale_window_max_s": 60.0, "scale_quantum_g": 1e3,
+    "scale_noise_g": 1e3,
+}
+NON_NEGATIVE = ("head_threshold_cm", "drop_height_cm", "scale_noise_g")
 
 
 def _is_multiple(a: float, b: float) -> bool:
@@ -74,13 +104,11 @@ class RigConfig:
     scale_noise_g: float = 0.2
 
     def __post_init__(self):
-        check_numbers(self, (
-            "cup_radius_cm", "cup_height_cm", "discharge_coeff", "gravity_cm_s2",
-            "cup_mass_kg", "armature", "actuator_kv", "torque_limit", "max_velocity",
-            "physics_dt", "scale_rate_hz", "scale_window_min_s", "scale_window_max_s",
-            "scale_quantum_g",
-        ))
-        check_numbers(self, ("head_threshold_cm", "drop_height_cm", "scale_noise_g"), positive=False)
+        for name, top in RIG_BOUNDS.items():
+            check_numbers(self, (name,), positive=name not in NON_NEGATIVE, upper=top)
+        check_numbers(self, ("joint_min", "joint_max"), positive=False)
+        _check(self.physics_dt >= 1e-4, "physics_dt", self.physics_dt,
+               "physics steps below 0.1 ms would take millions of steps per rollout")
         _check(self.discharge_coeff <= 1.0, "discharge_coeff", self.discharge_coeff,
                "a discharge coefficient above 1 is unphysical")
         _check(0.0 <= self.joint_min < self.joint_max <= math.pi + 1e-9, "joint_max",
@@ -135,7 +163,7 @@ class TaskConfig:
 
     def __post_init__(self):
         check_ints(self, ("horizon", "num_conditions", "history"))
-        check_numbers(self, ("rate_hz", "fill_min_g", "fill_max_g", "target_g"))
+        check_numbers(self, ("rate_hz", "fill_min_g", "fill_max_g", "target_g"), upper=1e6)
         _check(self.fill_min_g <= self.fill_max_g, "fill_min_g", self.fill_min_g,
                f"must not exceed fill_max_g={self.fill_max_g}")
         _check(self.target_g < self.fill_min_g, "target_g", self.target_g,

@@ -58,11 +58,14 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import fcntl
 import functools
 import io
 import json
 import math
 import os
+import shutil
+import socket
 import tempfile
 import time
 from importlib import metadata
@@ -75,6 +78,7 @@ import numpy as np
 import typer
 
 import gpsjax  # noqa: F401  (float64)
+from gpsjax import health
 from gpsjax import sharding as sh
 from gpsjax.config import RigConfig, TaskConfig, check_compatible
 from gpsjax.control.cost import make_pouring_cost
@@ -85,6 +89,11 @@ TOLERANCE_G = 10.0  # the paper's +-10 g
 EVAL_FILL_SEED = 20160516  # the generalization fills (numpy default_rng)
 EVAL_KEY_SEED = 7  # the generalization rollouts' key, folded with each run's seed
 CONFIG_FILE = "experiment_config.json"
+LOCK_FILE = "run.lock"  # in out: held (flock) by the run writing there, with its PID and host
+DAMAGED_DIR = "checkpoints_damaged"  # in out: checkpoints that failed to restore, moved aside
+MAX_SEED = 2**32 - 1  # seed + seeds - 1 at most: fold_in (the evaluation keys) takes 32-bit data
+MAX_ITERATIONS = 10_000
+MAX_EVAL_FILLS = 100_000
 # The parts of the config a checkpoint must match to be resumed.
 RESUME_KEYS = ("rig", "task", "gps", "seeds", "seed")
 
@@ -117,7 +126,14 @@ def _set_path(changes: dict, cfg, path: list[str], value, item: str) -> None:
         return
     if dataclasses.is_dataclass(cur):
         raise ValueError(f"--set {item!r}: {type(cfg).__name__}.{name} is a section: set one of its fields")
-    if isinstance(cur, tuple) and isinstance(value, list):
+    if isinstance(cur, bool):
+        # JSON's true/false, or Python's True/False; anything else (0, "no") is refused
+        if isinstance(value, str) and value.strip().lower() in ("true", "false"):
+            value = value.strip().lower() == "true"
+        if not isinstance(value, bool):
+            raise ValueError(f"--set {item!r}: {type(cfg).__name__}.{name} is a boolean: "
+                             f"give true or false, got {value!r}")
+    elif isinstance(cur, tuple) and isinstance(value, list):
         value = tuple(value)
     elif isinstance(cur, float) and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
@@ -157,18 +173,34 @@ def apply_overrides(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig
         try:
             out[k] = _replaced(cfg, changes[k])
         except (ValueError, TypeError) as e:
-            given = " ".join(repr(i) for i in overrides if i.split("=", 1)[0].strip().startswith(k + "."))
+            mine = [i for i in overrides if i.split("=", 1)[0].strip().startswith(k + ".")]
+            # the override(s) whose field the error names; all of the section's if none does
+            named = [i for i in mine if _names_field(str(e), i.split("=", 1)[0].strip().split(".")[-1])]
+            given = " ".join(repr(i) for i in (named or mine))
             raise ValueError(f"--set {given}: {e}") from None
     return out["rig"], out["task"], out["gps"]
+
+
+def _names_field(msg: str, field: str) -> bool:
+    """Whether a config's error message names field (as "field=", "Cls.field" or "field must")."""
+    import re
+
+    return re.search(rf"(^|[\s.']){re.escape(field)}(=|\s|'|$)", msg) is not None
 
 
 def validate(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, *, iterations: int = 1,
              seeds: int = 1, seed: int = 0, eval_fills: int = 0) -> None:
     """Every check that can fail before anything is compiled or written; raises ValueError."""
-    for name, v, low in (("iterations", iterations, 1), ("seeds", seeds, 1), ("seed", seed, 0),
-                         ("eval_fills", eval_fills, 0)):
+    for name, v, low, high in (("iterations", iterations, 1, MAX_ITERATIONS), ("seeds", seeds, 1, None),
+                               ("seed", seed, 0, MAX_SEED), ("eval_fills", eval_fills, 0, MAX_EVAL_FILLS)):
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
             raise ValueError(f"{name}={v!r}: must be an integer >= {low}")
+        if high is not None and v > high:
+            raise ValueError(f"{name}={v!r}: must be at most {high}"
+                             + (" (the PRNG's seed range: 32 bits)" if name == "seed" else ""))
+    if seed + seeds - 1 > MAX_SEED:
+        raise ValueError(f"seed={seed!r}: the last seed, seed + seeds - 1 = {seed + seeds - 1}, must be "
+                         f"at most {MAX_SEED} (the PRNG's seed range: 32 bits)")
     for cfg, cls in ((rig_cfg, RigConfig), (task_cfg, TaskConfig), (gps_cfg, GPSConfig)):
         if not isinstance(cfg, cls):
             raise ValueError(f"expected a {cls.__name__}, got {type(cfg).__name__}")
@@ -177,6 +209,70 @@ def validate(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, *, it
                          f"n={gps_cfg.history!r} differ")
     check_compatible(rig_cfg, task_cfg)
     make_pouring_cost(gps_cfg.cost, task_cfg.horizon)
+    check_memory(rig_cfg, task_cfg, gps_cfg, seeds=seeds, eval_fills=eval_fills)
+
+
+def memory_estimate(task_cfg: TaskConfig, gps_cfg: GPSConfig, seeds: int = 1, eval_fills: int = 0) -> int:
+    """A lower bound (bytes) of what one iteration holds at once: the rollout buffer, the
+    dynamics fit's transition points and its [D, D] covariances per timestep and
+    component (D = 2 dx + du), the fitted model, and the evaluation rollouts; float64,
+    every condition and seed at once (they are vmapped)."""
+    n, T, N = task_cfg.history, task_cfg.horizon, task_cfg.num_conditions
+    M, K = gps_cfg.max_rollouts, gps_cfg.dynamics.num_components
+    dx, du = 4 * n, 1
+    D = 2 * dx + du
+    per_condition = (M * (T + 1) * dx + M * T * du  # the buffer
+                     + M * T * D + T * D * D + K * D * D  # the fit
+                     + T * dx * (2 * dx + du))  # F, Sigma
+    return 8 * seeds * (N * per_condition + eval_fills * (T + 1) * dx)
+
+
+def _memory_available() -> Optional[int]:
+    """Bytes of the first device (its allocator's limit), or of the host for a CPU; None if unknown."""
+    try:
+        d = jax.devices()[0]
+        if d.platform != "cpu":
+            stats = d.memory_stats() or {}
+            if stats.get("bytes_limit"):
+                return int(stats["bytes_limit"]) * len(jax.devices())
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError, RuntimeError):
+        return None
+
+
+def check_memory(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, *, seeds: int = 1,
+                 eval_fills: int = 0) -> None:
+    """ValueError naming history and horizon when the run cannot fit in memory."""
+    need = memory_estimate(task_cfg, gps_cfg, seeds, eval_fills)
+    have = _memory_available()
+    if have is not None and need > have:
+        short = memory_estimate(dataclasses.replace(task_cfg, history=1), gps_cfg, seeds, eval_fills)
+        head = (f"horizon={task_cfg.horizon!r}: with history={task_cfg.history}" if short > have else
+                f"history={task_cfg.history!r}: with horizon={task_cfg.horizon}")
+        raise ValueError(f"{head}, "
+                         f"{task_cfg.num_conditions} conditions, {gps_cfg.max_rollouts} rollouts kept "
+                         f"and {seeds} seed(s) the run needs at least {need / 2**30:.3g} GiB "
+                         f"(the dynamics fit's covariances grow as (8 n + 1)^2 per timestep); "
+                         f"this machine has {have / 2**30:.3g} GiB")
+
+
+def check_out(out) -> Path:
+    """out as a Path; ValueError when it is a file, or cannot be made or written."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out={str(out)!r}: is a file, not a folder")
+    p = out.absolute()
+    while not p.exists():
+        p = p.parent
+    if not p.is_dir():
+        raise ValueError(f"out={str(out)!r}: cannot be made: {str(p)!r} is a file")
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise ValueError(f"out={str(out)!r}: {str(p)!r} is not writable")
+    for sub in ("checkpoints", "results.json", "errors.csv", LOCK_FILE):
+        q = out / sub
+        if q.exists() and (q.is_dir() != (sub == "checkpoints")):
+            raise ValueError(f"out={str(out)!r}: {str(q)!r} is a {'folder' if q.is_dir() else 'file'}")
+    return out
 
 
 def experiment_config(rig_cfg, task_cfg, gps_cfg, *, iterations, seeds, seed, eval_fills) -> dict:
@@ -300,7 +396,9 @@ def build_programs(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
 
 
 @functools.lru_cache(maxsize=8)
-def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int) -> Programs:
+def _gps_functions(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int):
+    """(mesh, jitted vmapped init, jitted vmapped iteration, evaluate, keys' and state's
+    ShapeDtypeStructs): traced, not compiled."""
     mesh = sh.seed_mesh(jax.devices()[:devices]) if devices > 1 else None
     rig = make_rig(rig_cfg, task_cfg)
     init, iteration, evaluate = make_gps(
@@ -317,9 +415,23 @@ def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int) -> Pro
     else:  # shard_map: every device runs the vmapped program on its own seeds
         vinit = sh.sharded_init(gps_init, mesh).jitted
         viter = sh.sharded_iteration(iteration, mesh).jitted
-    init_c, t_init = _compiled(vinit, keys)
     state_shape = jax.tree.map(lambda a: _sds(a.shape, a.dtype, mesh),
                                jax.eval_shape(jax.vmap(gps_init), keys))
+    return mesh, vinit, viter, evaluate, keys, state_shape
+
+
+def state_shape(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, seeds: int,
+                devices: Optional[int] = None):
+    """The GPSState's ShapeDtypeStructs (with their shardings) of a run, without compiling:
+    what a checkpoint must restore to."""
+    return _gps_functions(rig_cfg, task_cfg, gps_cfg, int(seeds), seed_devices(seeds, devices))[-1]
+
+
+@functools.lru_cache(maxsize=8)
+def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int) -> Programs:
+    mesh, vinit, viter, evaluate, keys, state_shape = _gps_functions(rig_cfg, task_cfg, gps_cfg,
+                                                                     seeds, devices)
+    init_c, t_init = _compiled(vinit, keys)
     iter_c, t_iter = _compiled(viter, state_shape)
     return Programs(init=init_c, iteration=iter_c, evaluate_fn=evaluate, state_shape=state_shape,
                     compile_s=t_init + t_iter, mesh=mesh)
@@ -328,31 +440,61 @@ def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int) -> Pro
 # ----------------------------------------------------------------------------- results
 
 
-def iteration_row(i: int, metrics: dict, wall_s: float) -> dict:
-    """One entry of results["iterations"] from the [K, ...] metrics of iteration i."""
+def finite_or_none(x):
+    """x with every non-finite float (NaN, inf; nested in lists, tuples and dicts) as None:
+    results.json is strict JSON."""
+    if isinstance(x, dict):
+        return {k: finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [finite_or_none(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+# diagnostics reduced over seeds and conditions by their worst value, not their mean
+_WORST = {"ilqg_status": "ilqg_status_max", "dynamics_status": "dynamics_status_max",
+          "policy_fit_status": "policy_fit_status_max"}
+
+
+def iteration_row(i: int, metrics: dict, wall_s: float, seed: int = 0) -> dict:
+    """One entry of results["iterations"] from the [K, ...] metrics of iteration i.
+
+    Non-finite numbers are None (null); "status" is "ok" or "nonfinite", "nonfinite"
+    the names of the non-finite quantities (gpsjax.health, in the order the iteration
+    computes them) and "nonfinite_seeds" the seeds' values (seed + k) that hold them.
+    """
     e = np.asarray(metrics["errors_g"], np.float64)  # [K, N]
     K = e.shape[0]
-    return {
-        "iteration": int(i),
-        "errors_g": (e[0] if K == 1 else e).tolist(),
-        "mean_abs_error_g": float(np.mean(np.abs(e))),
-        "max_abs_error_g": float(np.max(np.abs(e))),
-        "std_error_g": float(np.std(e)),
-        "cost": float(np.mean(metrics["cost"])),
-        "wall_s": float(wall_s),
-        # every other metric of the iteration, as its mean over seeds and conditions
-        # (ilqg_status: the worst)
-        "diagnostics": {
-            (k + "_max" if k == "ilqg_status" else k):
-                (int(np.max(v)) if k == "ilqg_status" else float(np.mean(v)))
-            for k, v in sorted(metrics.items()) if k not in ("errors_g", "cost")
-        },
-    }
+    mask = np.asarray(metrics.get("nonfinite", np.zeros(K, np.int32))).reshape(K)
+    bad = health.names(int(np.bitwise_or.reduce(mask)))
+    with np.errstate(invalid="ignore"):
+        row = {
+            "iteration": int(i),
+            "errors_g": (e[0] if K == 1 else e).tolist(),
+            "mean_abs_error_g": float(np.mean(np.abs(e))),
+            "max_abs_error_g": float(np.max(np.abs(e))),
+            "std_error_g": float(np.std(e)),
+            "cost": float(np.mean(metrics["cost"])),
+            "wall_s": float(wall_s),
+            "status": "nonfinite" if bad else "ok",
+            "nonfinite": bad,
+            "nonfinite_seeds": [seed + k for k in range(K) if mask[k]],
+            # every other metric of the iteration, as its mean over seeds and conditions
+            # (the statuses: the worst; nonfinite: the union of the seeds' masks)
+            "diagnostics": {
+                _WORST.get(k, k): (int(np.max(v)) if k in _WORST else
+                                   int(np.bitwise_or.reduce(np.asarray(v).reshape(-1))) if k == "nonfinite"
+                                   else float(np.mean(v)))
+                for k, v in sorted(metrics.items()) if k not in ("errors_g", "cost")
+            },
+        }
+    return finite_or_none(row)
 
 
 def errors_array(results: dict) -> np.ndarray:
     """The errors of every iteration as [I, K, N] (K = 1 for a single-seed run)."""
-    e = np.asarray([r["errors_g"] for r in results["iterations"]], np.float64)
+    e = np.asarray([r["errors_g"] for r in results["iterations"]], np.float64)  # null -> NaN
     return e[:, None, :] if e.ndim == 2 else e
 
 
@@ -378,7 +520,7 @@ def summarize(results: dict, tolerance: float = TOLERANCE_G, by: int = 33) -> di
     conditions < tolerance; final_mean_abs_error_g, final_max_abs_error_g; and
     seeds_converged_by: how many seeds converged at iteration `by` (33, the paper's) or earlier.
     """
-    e = errors_array(results)  # [I, K, N]
+    e = errors_array(results)  # [I, K, N] (NaN where a row holds null)
     its = np.asarray([r["iteration"] for r in results["iterations"]])
     K = e.shape[1] if e.size else results["config"]["experiment"]["seeds"]
     ok = np.all(np.abs(e) <= tolerance, axis=-1)  # [I, K]
@@ -395,7 +537,7 @@ def summarize(results: dict, tolerance: float = TOLERANCE_G, by: int = 33) -> di
     out["tolerance_g"] = tolerance
     out["seeds_converged_by"] = {"iteration": by, "seeds": sum(
         c is not None and c <= by for c in per["converged_iteration"]), "of": K}
-    return out
+    return finite_or_none(out)
 
 
 def versions() -> dict:
@@ -450,7 +592,8 @@ def _atomic_write(path: Path, data: bytes) -> None:
 
 
 def write_json(path: Path, obj) -> None:
-    _atomic_write(Path(path), (json.dumps(obj, indent=1) + "\n").encode())
+    """obj as strict JSON (non-finite numbers as null) written atomically."""
+    _atomic_write(Path(path), (json.dumps(finite_or_none(obj), indent=1, allow_nan=False) + "\n").encode())
 
 
 def errors_csv(results: dict) -> str:
@@ -497,29 +640,185 @@ def _restore(mngr, step: int, state_shape):
     return r["state"], r["history"]
 
 
-def _check_resumable(out: Path, config: dict, iterations: int, resume: bool) -> Optional[int]:
-    """The latest checkpointed iteration to resume from (None: start afresh); raises
-    ValueError when the checkpoints belong to another config, or exist without resume."""
+def checkpoint_steps(ckpt: Path) -> list[int]:
+    """The iterations with a (finished) checkpoint in ckpt, ascending."""
+    return sorted(int(p.name) for p in ckpt.iterdir() if p.is_dir() and p.name.isdigit()) \
+        if ckpt.is_dir() else []
+
+
+def _check_resumable(out: Path, config: dict, iterations: int, resume: bool) -> list[int]:
+    """The checkpointed iterations to try resuming from, newest first ([]: start afresh);
+    raises ValueError when the checkpoints belong to another config, or exist without
+    resume. A config file without checkpoints (a run that stopped before its first)
+    does not count."""
     ckpt = out / "checkpoints"
     cfg_file = ckpt / CONFIG_FILE
-    steps = sorted(int(p.name) for p in ckpt.iterdir() if p.is_dir() and p.name.isdigit()) \
-        if ckpt.is_dir() else []
-    if not steps and not cfg_file.exists():
-        return None
+    steps = checkpoint_steps(ckpt)
+    if not steps:
+        return []
     if not resume:
         raise ValueError(f"out={str(out)!r} already holds checkpoints of a run: pass --resume to "
                          f"continue it, --overwrite to start afresh, or another --out")
     if cfg_file.exists():
-        saved = json.loads(cfg_file.read_text())
-        want, have = _resume_view(config), _resume_view(saved)
+        try:
+            have = _resume_view(json.loads(cfg_file.read_text()))
+        except (ValueError, KeyError, TypeError, UnicodeDecodeError) as e:
+            raise ValueError(f"resume: {str(cfg_file)!r}, the config the checkpoints belong to, is "
+                             f"damaged ({type(e).__name__}: {e}); restore it from results.json's "
+                             f"\"config\", or pass --overwrite to start afresh") from None
+        want = _resume_view(config)
         if want != have:
             diffs = _diff(have, want)
             raise ValueError(f"resume: the checkpoints in {str(ckpt)!r} were made with another "
                              f"config; differences (checkpoint -> now): {'; '.join(diffs[:8])}")
-    if steps and steps[-1] > iterations:
+    if steps[-1] > iterations:
         raise ValueError(f"iterations={iterations}: the latest checkpoint is already at iteration "
                          f"{steps[-1]}")
-    return steps[-1] if steps else None
+    return steps[::-1]
+
+
+def _restore_intact(ckpt: Path, steps: list[int], state_shape, log) -> tuple:
+    """Restore the newest checkpoint of steps (newest first) that restores whole ->
+    (step, state, history, damaged: [(step, path, why)]). Each one that fails is
+    reported through log by its path; ValueError when none restores."""
+    damaged = []
+    mngr = _manager(ckpt, 1000)
+    try:
+        for step in steps:
+            path = ckpt / str(step)
+            try:
+                state, hist = _restore(mngr, step, state_shape)
+                rows, timing = hist["rows"], hist["timing"]
+                if len(rows) != step or [r["iteration"] for r in rows] != list(range(1, step + 1)) \
+                        or not {"compile_s", "run_s"} <= set(timing):
+                    raise ValueError(f"its history holds {len(rows)} rows, not iterations 1..{step}")
+            except Exception as e:  # orbax and tensorstore raise many kinds
+                why = f"{type(e).__name__}: {str(e).strip().splitlines()[0][:300] if str(e).strip() else ''}"
+                damaged.append((step, path, why))
+                log(f"resume: the checkpoint {str(path)!r} fails to restore ({why})")
+                continue
+            if damaged:
+                log(f"resume: falling back to the newest intact checkpoint, iteration {step} "
+                    f"({str(path)!r}); the damaged one(s) go to {str(ckpt.parent / DAMAGED_DIR)!r}")
+            return step, state, hist, damaged
+    finally:
+        mngr.close()
+    raise ValueError(f"resume: no checkpoint in {str(ckpt)!r} restores: "
+                     + "; ".join(f"{p}: {w}" for _, p, w in damaged)
+                     + "; pass --overwrite to start afresh")
+
+
+def _move_damaged(out: Path, damaged) -> None:
+    """Move the damaged checkpoints out of the manager's way, to out/checkpoints_damaged/."""
+    if not damaged:
+        return
+    dest = out / DAMAGED_DIR
+    dest.mkdir(exist_ok=True)
+    for step, path, _ in damaged:
+        target = dest / str(step)
+        k = 1
+        while target.exists():
+            target, k = dest / f"{step}.{k}", k + 1
+        if path.exists():
+            os.replace(path, target)
+
+
+class RunLock:
+    """The lock on out for the whole run: out/run.lock, flock'ed (the kernel drops the
+    lock when the process dies, however it dies) and holding the holder's PID and host.
+
+    acquire() raises ValueError when another live run holds it, or when a lock left by a
+    process on another host cannot be checked (with the command to clear it); it takes
+    over a stale lock of a dead process on this host and returns a note saying so.
+    """
+
+    def __init__(self, out: Path):
+        self.path = Path(out) / LOCK_FILE
+        self.fd = None
+
+    @staticmethod
+    def _read(path_or_fd) -> dict:
+        try:
+            if isinstance(path_or_fd, int):
+                os.lseek(path_or_fd, 0, 0)
+                text = os.read(path_or_fd, 65536).decode()
+            else:
+                text = Path(path_or_fd).read_text()
+            info = json.loads(text)
+            return info if isinstance(info, dict) else {}
+        except (OSError, ValueError):
+            return {}
+
+    def acquire(self) -> Optional[str]:
+        host, pid = socket.gethostname(), os.getpid()
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                info = self._read(fd)
+                os.close(fd)
+                who = (f"process {info.get('pid')} on {info.get('host')} (started {info.get('started')})"
+                       if info else "another process")
+                raise ValueError(f"out={str(self.path.parent)!r} is in use: {str(self.path)!r} is held "
+                                 f"by {who}. Wait for that run to end, or pass another --out") from None
+            try:  # the file may have been removed by its last holder before our flock
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        old = self._read(fd)
+        note = None
+        if old:
+            if old.get("host") != host:
+                fcntl.flock(fd, fcntl.LOCK_UN)
+                os.close(fd)
+                raise ValueError(
+                    f"out={str(self.path.parent)!r}: {str(self.path)!r} was left by process "
+                    f"{old.get('pid')} on host {old.get('host')!r} (started {old.get('started')}), "
+                    f"which this host ({host}) cannot check. If no run uses that folder any more, "
+                    f"clear the lock with: rm {str(self.path)!r}")
+            note = (f"note: {str(self.path)!r} was left by process {old.get('pid')} on {host} "
+                    f"(started {old.get('started')}), which no longer holds it (killed?): a stale "
+                    f"lock, taken over")
+        info = {"pid": pid, "host": host, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(info) + "\n").encode(), 0)
+        os.fsync(fd)
+        self.fd = fd
+        return note
+
+    def release(self) -> None:
+        if self.fd is None:
+            return
+        try:
+            if os.stat(self.path).st_ino == os.fstat(self.fd).st_ino:
+                os.unlink(self.path)
+        except FileNotFoundError:
+            pass
+        fcntl.flock(self.fd, fcntl.LOCK_UN)
+        os.close(self.fd)
+        self.fd = None
+
+
+class NonFiniteError(RuntimeError):
+    """The health check found non-finite values in an iteration (see gpsjax.health).
+
+    iteration: the bad iteration; nonfinite: the quantities' names, the first where the
+    NaN entered; seeds: the seed values affected; checkpoint: the latest checkpointed
+    iteration (the state before the bad one), or None."""
+
+    def __init__(self, message, iteration, nonfinite, seeds, checkpoint):
+        super().__init__(message)
+        self.iteration, self.nonfinite, self.seeds, self.checkpoint = iteration, nonfinite, seeds, checkpoint
+
+
+def _stale_temporaries(out: Path) -> list[Path]:
+    """The temporary files of _atomic_write left by a killed run."""
+    return [p for d in (out, out / "checkpoints") if d.is_dir() for p in d.iterdir()
+            if p.is_file() and p.name.startswith(".") and p.name.endswith(".tmp")]
 
 
 def _diff(a, b, prefix=""):
@@ -534,20 +833,41 @@ def _diff(a, b, prefix=""):
 # ----------------------------------------------------------------------------- the run
 
 
+def _log(msg: str) -> None:
+    typer.echo(msg, err=True)
+
+
+def _missing_dirs(out: Path) -> list[Path]:
+    """out and those of its parents that do not exist yet, outermost first."""
+    missing, p = [], out.absolute()
+    while not p.exists():
+        missing.append(p)
+        p = p.parent
+    return missing[::-1]
+
+
 def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, *,
                    iterations: int = 40, seeds: int = 1, seed: int = 0, out="runs/pour",
                    resume: bool = False, overwrite: bool = False, eval_fills: int = 50,
                    progress: bool = True, figures: bool = True, max_to_keep: int = 3,
-                   devices: Optional[int] = None) -> dict:
+                   devices: Optional[int] = None, stop_on_nonfinite: bool = True,
+                   log=_log) -> dict:
     """Run GPS for `iterations` iterations on `seeds` seeds (seed, ..., seed + seeds - 1)
     and return the results dict (the content of out/results.json, see the module doc).
 
-    Everything is validated (ValueError) and compiled before anything is written to out.
-    resume: continue from the latest checkpoint in out/checkpoints (from scratch if none);
+    Everything is validated (ValueError) before anything is written to out; then the run
+    takes out's lock (:class:`RunLock`; ValueError when another run holds it), checks and
+    restores the checkpoint to resume from, compiles, and writes. A run that fails before
+    its first checkpoint leaves out as it found it.
+    resume: continue from the latest intact checkpoint in out/checkpoints (from scratch if
+    none; a damaged one is reported and moved to out/checkpoints_damaged);
     overwrite: delete out's checkpoints first (otherwise existing ones are refused).
     eval_fills: fills of the generalization test (0: none). figures: write Figure 3.
     devices: how many devices the seeds are split over (see :func:`seed_devices`; default
     the most that divide seeds); the results equal the one-device run's up to rounding.
+    stop_on_nonfinite: stop with :class:`NonFiniteError` at the first iteration whose
+    health check finds a non-finite quantity (gpsjax.health), without checkpointing it;
+    False: record it and go on. log: where notes go (stderr).
     """
     validate(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds, seed=seed,
              eval_fills=eval_fills)
@@ -555,98 +875,187 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
         raise ValueError(f"max_to_keep={max_to_keep!r}: must be an integer >= 1")
     if resume and overwrite:
         raise ValueError("resume and overwrite exclude each other")
-    out = Path(out)
+    if not isinstance(stop_on_nonfinite, bool):
+        raise ValueError(f"stop_on_nonfinite={stop_on_nonfinite!r}: must be true or false")
+    out = check_out(out)
     config = experiment_config(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds,
                                seed=seed, eval_fills=eval_fills)
-    start = None if overwrite else _check_resumable(out, config, iterations, resume)
-
     devices = seed_devices(seeds, devices)
-    misses = _build_programs.cache_info().misses
-    progs = build_programs(rig_cfg, task_cfg, gps_cfg, seeds, devices)
-    compile_s = progs.compile_s if _build_programs.cache_info().misses > misses else 0.0
-    if eval_fills:
-        evaluate, t_eval = progs.evaluate(eval_fills)
-        compile_s += t_eval
 
-    # Nothing has been written up to here.
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt_dir = out / "checkpoints"
-    if overwrite and ckpt_dir.exists():
-        import shutil
-
-        shutil.rmtree(ckpt_dir)
-    mngr = _manager(ckpt_dir, max_to_keep)
-    write_json(ckpt_dir / CONFIG_FILE, config)
-    keys = seed_keys(seed, seeds)
-
-    if start is not None:
-        state, hist = _restore(mngr, start, progs.state_shape)
-        rows, timing = hist["rows"], hist["timing"]
-        timing["compile_s"] += compile_s
-    else:
-        t0 = time.perf_counter()
-        state = jax.block_until_ready(progs.init(progs.place(keys)))
-        rows, timing = [], {"compile_s": compile_s, "run_s": time.perf_counter() - t0}
-        start = 0
-
-    results = {"config": config, "fills_g": task_cfg.fills.tolist(), "iterations": rows,
-               "converged_iteration": None, "summary": None, "generalization": None,
-               "timing": timing, "device": device(), "devices_used": devices,
-               "versions": versions()}
-
-    def refresh():
-        results["summary"] = summarize(results)
-        results["converged_iteration"] = results["summary"]["converged_iteration"]
-
-    from tqdm.auto import tqdm
-
-    bar = tqdm(total=iterations, initial=start, desc="GPS", unit="it", disable=not progress,
-               dynamic_ncols=True)
-    if progress:
-        bar.write(f"compiled in {compile_s:.1f} s" + (" (cached in this process)" if not compile_s else "")
-                  + (f"; resuming after iteration {start}" if start else ""))
+    # Every check has passed. From here the run holds out's lock.
+    made = _missing_dirs(out)
     try:
-        for i in range(start + 1, iterations + 1):
+        out.mkdir(parents=True, exist_ok=True)
+        lock = RunLock(out)
+        note = lock.acquire()
+    except BaseException as e:
+        for d in made[::-1]:
+            if d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
+        if isinstance(e, OSError):
+            raise ValueError(f"out={str(out)!r}: cannot be written ({e})") from None
+        raise
+    ckpt_dir = out / "checkpoints"
+    found = {p: p.exists() for p in (ckpt_dir, ckpt_dir / CONFIG_FILE, out / "results.json",
+                                     out / "errors.csv")}
+    steps, checkpointed = [], False
+    try:
+        if note:
+            log(note)
+        steps = [] if overwrite else _check_resumable(out, config, iterations, resume)
+        damaged = []
+        if steps:  # restored before the compile: a damaged checkpoint shows at once
+            start, state, hist, damaged = _restore_intact(
+                ckpt_dir, steps, state_shape(rig_cfg, task_cfg, gps_cfg, seeds, devices), log)
+
+        misses = _build_programs.cache_info().misses
+        progs = build_programs(rig_cfg, task_cfg, gps_cfg, seeds, devices)
+        compile_s = progs.compile_s if _build_programs.cache_info().misses > misses else 0.0
+        if eval_fills:
+            evaluate, t_eval = progs.evaluate(eval_fills)
+            compile_s += t_eval
+
+        # Nothing but the lock has been written up to here.
+        for p in _stale_temporaries(out):
+            p.unlink(missing_ok=True)
+        if overwrite and ckpt_dir.exists():
+            shutil.rmtree(ckpt_dir)
+        _move_damaged(out, damaged)
+        mngr = _manager(ckpt_dir, max_to_keep)
+        write_json(ckpt_dir / CONFIG_FILE, config)
+        keys = seed_keys(seed, seeds)
+
+        if steps:
+            rows, timing = hist["rows"], hist["timing"]
+            timing["compile_s"] += compile_s
+        else:
             t0 = time.perf_counter()
-            state, metrics = progs.iteration(state)
-            metrics = sh.gather(metrics)
-            wall = time.perf_counter() - t0
-            timing["run_s"] += wall
-            rows.append(iteration_row(i, metrics, wall))
-            _save(mngr, i, state, {"rows": rows, "timing": timing})
-            refresh()
-            write_outputs(out, results)
-            bar.set_postfix(mean=f"{rows[-1]['mean_abs_error_g']:.1f}g",
-                            max=f"{rows[-1]['max_abs_error_g']:.1f}g")
-            bar.update(1)
+            state = jax.block_until_ready(progs.init(progs.place(keys)))
+            rows, timing = [], {"compile_s": compile_s, "run_s": time.perf_counter() - t0}
+            start = 0
+
+        results = {"config": config, "fills_g": task_cfg.fills.tolist(), "iterations": rows,
+                   "converged_iteration": None, "summary": None, "generalization": None,
+                   "timing": timing, "device": device(), "devices_used": devices,
+                   "versions": versions(), "status": "running", "stopped": None}
+
+        def refresh():
+            results["summary"] = summarize(results)
+            results["converged_iteration"] = results["summary"]["converged_iteration"]
+
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=iterations, initial=start, desc="GPS", unit="it", disable=not progress,
+                   dynamic_ncols=True)
+        if progress:
+            bar.write(f"compiled in {compile_s:.1f} s" + (" (cached in this process)" if not compile_s else "")
+                      + (f"; resuming after iteration {start}" if start else ""))
+        # results.json is rewritten after every iteration, unless writing it costs more than
+        # 5 % of the time since the last write (a long run's file grows); always at the end
+        last_write, write_cost = -math.inf, 0.0
+        try:
+            for i in range(start + 1, iterations + 1):
+                t0 = time.perf_counter()
+                new_state, metrics = progs.iteration(state)
+                metrics = sh.gather(metrics)
+                wall = time.perf_counter() - t0
+                timing["run_s"] += wall
+                rows.append(iteration_row(i, metrics, wall, seed))
+                if rows[-1]["nonfinite"]:
+                    msg = _nonfinite_message(rows[-1], i - 1 if i > 1 else None, out, stop_on_nonfinite)
+                    if stop_on_nonfinite:
+                        results["status"] = "stopped"
+                        results["stopped"] = {"iteration": i, "nonfinite": rows[-1]["nonfinite"],
+                                              "seeds": rows[-1]["nonfinite_seeds"], "message": msg}
+                        refresh()
+                        write_outputs(out, results)
+                        raise NonFiniteError(msg, i, rows[-1]["nonfinite"], rows[-1]["nonfinite_seeds"],
+                                             i - 1 if i > 1 else None)
+                    bar.write(msg) if progress else log(msg)
+                state = new_state
+                _save(mngr, i, state, {"rows": rows, "timing": timing})
+                checkpointed = True
+                refresh()
+                if time.perf_counter() - last_write >= 20 * write_cost:
+                    t_w = time.perf_counter()
+                    write_outputs(out, results)
+                    last_write = time.perf_counter()
+                    write_cost = last_write - t_w
+                post = {k: f"{rows[-1][k]:.1f}g" if rows[-1][k] is not None else "nan"
+                        for k in ("mean_abs_error_g", "max_abs_error_g")}
+                bar.set_postfix(mean=post["mean_abs_error_g"], max=post["max_abs_error_g"])
+                bar.update(1)
+        finally:
+            bar.close()
+            mngr.wait_until_finished()
+            mngr.close()
+
+        refresh()
+        if eval_fills:
+            fills = eval_fill_values(task_cfg, eval_fills)
+            ekeys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(EVAL_KEY_SEED), seed + k)
+                               for k in range(seeds)])
+            t0 = time.perf_counter()
+            err = np.asarray(sh.gather(evaluate(state.params, jnp.asarray(fills), progs.place(ekeys))),
+                             np.float64)
+            timing["run_s"] += time.perf_counter() - t0
+            ok = bool(np.all(np.isfinite(err)))
+            with np.errstate(invalid="ignore"):
+                results["generalization"] = finite_or_none({
+                    "fills_g": fills.tolist(),
+                    "errors_g": (err[0] if seeds == 1 else err).tolist(),
+                    "mean_abs_error_g": float(np.mean(np.abs(err))),
+                    "max_abs_error_g": float(np.max(np.abs(err))),
+                    "std_error_g": float(np.std(err)),
+                    "within_tolerance": float(np.mean(np.abs(err) <= TOLERANCE_G)),
+                    "status": "ok" if ok else "nonfinite",
+                })
+            if not ok:
+                log("generalization: the final policy's errors are not finite (null in results.json)")
+        results["status"] = "done"
+        write_outputs(out, results)
+        if figures:
+            from gpsjax import plots
+
+            plots.save_figure3(results, out)
+        return results
+    except BaseException as e:
+        if not checkpointed and not steps:  # the folder as it was found
+            if not found[ckpt_dir] and ckpt_dir.exists():
+                shutil.rmtree(ckpt_dir, ignore_errors=True)
+            elif not found[ckpt_dir / CONFIG_FILE]:
+                (ckpt_dir / CONFIG_FILE).unlink(missing_ok=True)
+            if not isinstance(e, NonFiniteError):  # a stopped run keeps its record
+                for p in (out / "results.json", out / "errors.csv"):
+                    if not found[p]:
+                        p.unlink(missing_ok=True)
+            for p in _stale_temporaries(out):
+                p.unlink(missing_ok=True)
+        raise
     finally:
-        bar.close()
-        mngr.wait_until_finished()
-        mngr.close()
+        lock.release()
+        if not checkpointed:
+            for d in made[::-1]:
+                if d.is_dir() and not any(d.iterdir()):
+                    d.rmdir()
 
-    refresh()
-    if eval_fills:
-        fills = eval_fill_values(task_cfg, eval_fills)
-        ekeys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(EVAL_KEY_SEED), seed + k)
-                           for k in range(seeds)])
-        t0 = time.perf_counter()
-        err = np.asarray(sh.gather(evaluate(state.params, jnp.asarray(fills), progs.place(ekeys))),
-                         np.float64)
-        timing["run_s"] += time.perf_counter() - t0
-        results["generalization"] = {
-            "fills_g": fills.tolist(),
-            "errors_g": (err[0] if seeds == 1 else err).tolist(),
-            "mean_abs_error_g": float(np.mean(np.abs(err))),
-            "max_abs_error_g": float(np.max(np.abs(err))),
-            "std_error_g": float(np.std(err)),
-            "within_tolerance": float(np.mean(np.abs(err) <= TOLERANCE_G)),
-        }
-    write_outputs(out, results)
-    if figures:
-        from gpsjax import plots
 
-        plots.save_figure3(results, out)
-    return results
+def _nonfinite_message(row: dict, checkpoint: Optional[int], out: Path, stop: bool) -> str:
+    first = row["nonfinite"][0]
+    others = row["nonfinite"][1:]
+    seeds = row["nonfinite_seeds"]
+    msg = (f"iteration {row['iteration']}: non-finite {first}: {health.DESCRIPTIONS[first]} holds NaN "
+           f"or inf (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})"
+           + (f"; also non-finite: {', '.join(others)}" if others else "")
+           + f"; status {row['diagnostics'].get('dynamics_status_max')} of the dynamics fit, "
+             f"{row['diagnostics'].get('policy_fit_status_max')} of the policy fit, "
+             f"{row['diagnostics'].get('ilqg_status_max')} of iLQG.")
+    if not stop:
+        return msg + " Going on (--keep-going)."
+    where = (f"the latest checkpoint is iteration {checkpoint}, the state before it"
+             if checkpoint else "no checkpoint was written")
+    return (msg + f" Stopped: {where}; results.json in {str(out)!r} records the iteration. "
+            f"Pass --keep-going to run through non-finite iterations.")
 
 
 # ----------------------------------------------------------------------------- command line
@@ -664,7 +1073,7 @@ _OPTION_OF = {
     "scale_window_min_s": "--scale-window-min", "scale_window_max_s": "--scale-window-max",
     "scale_noise_g": "--scale-noise", "inner_steps": "--inner-steps", "iterations": "--iterations",
     "seeds": "--seeds", "seed": "--seed", "eval_fills": "--eval-fills", "max_to_keep": "--max-to-keep",
-    "devices": "--devices",
+    "devices": "--devices", "out": "--out",
 }
 
 
@@ -713,6 +1122,9 @@ def main(
     progress: bool = typer.Option(True, help="Show a progress bar (mean and max |error|)."),
     figures: bool = typer.Option(True, help="Draw Figure 3 into OUT at the end."),
     max_to_keep: int = typer.Option(3, help="Checkpoints kept (the latest ones)."),
+    keep_going: bool = typer.Option(False, "--keep-going", help="Run through iterations whose health "
+                                    "check finds NaN or inf (recorded as null with a status in "
+                                    "results.json); by default the run stops at the first one."),
     inner_steps: Optional[int] = typer.Option(None, hidden=True, help="iLQG + policy-fit pairs per "
                                               "iteration (default: GPSConfig's)."),
     devices: Optional[int] = typer.Option(None, help="Devices to split the seeds over (each runs "
@@ -741,21 +1153,25 @@ def main(
         res = run_experiment(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds, seed=seed,
                              out=out, resume=resume, overwrite=overwrite, eval_fills=eval_fills,
                              progress=progress, figures=figures, max_to_keep=max_to_keep,
-                             devices=devices)
+                             devices=devices, stop_on_nonfinite=not keep_going)
     except ValueError as e:
         raise _bad(e) from None
+    except NonFiniteError as e:
+        typer.echo(f"Error: {e}", err=True)
+        raise typer.Exit(3) from None
     s, t = res["summary"], res["timing"]
     typer.echo(f"compile {t['compile_s']:.1f} s, run {t['run_s']:.1f} s on {res['device']}"
                + (f", seeds split over {res['devices_used']}" if res["devices_used"] > 1 else ""))
+    fmt = lambda v: "nan" if v is None else f"{v:.2f}"
     if res["iterations"]:
         last = res["iterations"][-1]
-        typer.echo(f"iteration {last['iteration']}: mean |error| {last['mean_abs_error_g']:.2f} g, "
-                   f"max {last['max_abs_error_g']:.2f} g, std {last['std_error_g']:.2f} g")
+        typer.echo(f"iteration {last['iteration']}: mean |error| {fmt(last['mean_abs_error_g'])} g, "
+                   f"max {fmt(last['max_abs_error_g'])} g, std {fmt(last['std_error_g'])} g")
     typer.echo(f"converged (all within {TOLERANCE_G:g} g) at iteration: {s['converged_iteration']}")
     if res["generalization"]:
         g = res["generalization"]
         typer.echo(f"generalization on {len(g['fills_g'])} fills: mean |error| "
-                   f"{g['mean_abs_error_g']:.2f} g, max {g['max_abs_error_g']:.2f} g")
+                   f"{fmt(g['mean_abs_error_g'])} g, max {fmt(g['max_abs_error_g'])} g")
     typer.echo(f"results in {out}")
 
 

@@ -38,8 +38,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from gpsjax import history
-from gpsjax.config import check_ints, check_numbers
+from gpsjax import health, history
+from gpsjax.config import check_bools, check_instances, check_ints, check_numbers
 from gpsjax.control.controller import LinearGaussianController, Trajectory, controller_mean
 from gpsjax.control.cost import PouringCost, make_pouring_cost, policy_deviation_cost, total_cost
 from gpsjax.control.ilqg import ILQGConfig, ilqg_step
@@ -115,6 +115,10 @@ class GPSConfig:
         check_ints(self, ("history", "inner_steps", "initial_rollouts", "max_rollouts", "fit_recent"))
         check_ints(self, ("samples_per_iteration", "policy_rollouts"), lo=0)
         check_numbers(self, ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max"), positive=False)
+        check_numbers(self, ("eta_factor",))
+        check_bools(self, ("reject_worse",))
+        check_instances(self, cost=PouringCost, dynamics=DynamicsConfig, ilqg=ILQGConfig,
+                        policy_fit=PolicyFitConfig)
         if not self.eta_factor >= 1.0:
             raise ValueError(f"eta_factor={self.eta_factor!r}: must be >= 1")
         if not self.eta_min <= self.eta <= self.eta_max:
@@ -390,6 +394,7 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         k_dyn, k_fit, k_roll, key = jax.random.split(state.key, 4)
         dynamics = fit(state, k_dyn)
         traj, ctrl, params, opt_state, infos, fits = inner_loop(state, dynamics, k_fit)
+        params_fit = params
 
         (Xn, Un, errors), (Xo, Uo, err_o) = policy_rollouts(params, k_roll, state.params)
         rollout_cost = jax.vmap(jax.vmap(lambda X, U: total_cost(cost, X, U)))
@@ -423,6 +428,9 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
             "policy_loss": fits["final_loss"][-1],
             "eta": eta,  # [N] trust-region weights for the next iteration
         }
+        metrics.update(health.iteration_health(  # statuses and the non-finite quantities
+            state=state, dynamics=dynamics, trajectory=traj, controller=ctrl, params=params_fit,
+            fits=fits, costs=(new_cost, old_cost), errors=errors))
         return new, metrics
 
     def evaluate(params, eval_fills, key):

@@ -42,7 +42,13 @@ Choices:
 - **Rollout weights** (``mask``) are 0/1 or non-negative frequency weights; a
   masked rollout has no influence, whatever it holds. At least one must be
   positive (with none the fit returns the prior's conditional, finite, but
-  from a mixture fitted to nothing).
+  from a mixture fitted to nothing). A negative weight is refused (ValueError)
+  when the mask is concrete; under jit it counts as 0 and sets the status.
+- **Status** (``LinearGaussianDynamics.status``, [] int32 per condition, like
+  iLQG's): :data:`STATUS_OK`; :data:`STATUS_NEGATIVE_WEIGHTS` (some weights were
+  negative and taken as 0); :data:`STATUS_NONFINITE_DATA` (a rollout with positive
+  weight holds a NaN or an infinity); :data:`STATUS_NONFINITE` (F, f, Sigma, x0_mean
+  or x0_cov is not finite). The worst one found is reported.
 - **Keys**: ``fit_dynamics`` splits its key into one for subsampling and one
   for EM; ``fit_dynamics_all`` gives condition i the i-th of
   ``jax.random.split(key, N)`` (or, with ``shared_prior``, the whole key to the
@@ -72,6 +78,11 @@ from gpsjax.dynamics.gmm import (
 from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
 
 PRIOR_WEIGHTINGS = ("paper", "responsibility")
+
+STATUS_OK = 0  # finite data, finite fit
+STATUS_NEGATIVE_WEIGHTS = 1  # negative rollout weights, taken as 0
+STATUS_NONFINITE_DATA = 2  # a weighted rollout holds NaN or inf
+STATUS_NONFINITE = 3  # the fit (F, f, Sigma, x0_mean, x0_cov) is not finite
 
 
 @dataclasses.dataclass(frozen=True)
@@ -229,6 +240,9 @@ def _check_condition(X, U, mask, *, batch: bool):
         raise ValueError(f"dx and du must be >= 1, got X {X.shape}, U {U.shape}")
     if mask.shape != X.shape[:-2]:
         raise ValueError(f"mask must have shape {X.shape[:-2]} (one entry per rollout), got {mask.shape}")
+    if not isinstance(mask, jax.core.Tracer) and bool(jnp.any(mask < 0)):
+        raise ValueError(f"mask holds negative rollout weights ({mask.min()!r} the smallest): "
+                         f"weights are 0/1 or non-negative frequencies")
     dtype = jnp.result_type(X.dtype, U.dtype, jnp.float64)
     w = mask.astype(dtype)
     w = jnp.where(w > 0, w, 0.0)
@@ -299,7 +313,21 @@ def fit_dynamics_from_gmm(
     F, f, Sigma = jax.vmap(one_step, in_axes=(1, 1))(Z, logN)
     x0_mean, x0_cov = weighted_mean_cov(X[:, 0], w)
     x0_cov = x0_cov + jnp.diag(ridge[:dx])
-    return LinearGaussianDynamics(F=F, f=f, Sigma=Sigma, x0_mean=x0_mean, x0_cov=x0_cov)
+    dyn = LinearGaussianDynamics(F=F, f=f, Sigma=Sigma, x0_mean=x0_mean, x0_cov=x0_cov)
+    return dyn.replace(status=fit_status(dyn, Z, w, mask))
+
+
+def fit_status(dyn: LinearGaussianDynamics, Z: jax.Array, w: jax.Array, mask: jax.Array) -> jax.Array:
+    """[] int32 STATUS_* of one condition's fit: Z: [M, T, D] its transition points, w: [M]
+    the weights used, mask: [M] the weights given."""
+    fit_ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in
+                                (dyn.F, dyn.f, dyn.Sigma, dyn.x0_mean, dyn.x0_cov)]))
+    data_ok = jnp.all(jnp.isfinite(Z) | (w <= 0)[:, None, None])
+    negative = jnp.any(jnp.asarray(mask) < 0)
+    status = jnp.where(~fit_ok, STATUS_NONFINITE,
+                       jnp.where(~data_ok, STATUS_NONFINITE_DATA,
+                                 jnp.where(negative, STATUS_NEGATIVE_WEIGHTS, STATUS_OK)))
+    return status.astype(jnp.int32)
 
 
 def fit_dynamics(
@@ -328,9 +356,14 @@ def fit_dynamics_all(
     if config.shared_prior:
         gmm, _ = fit_gmm_on_points(*_gmm_points(transition_points_all(X, U), w), key, config)
         fit = lambda X, U, w: fit_dynamics_from_gmm(X, U, w, gmm, config)
-        return jax.vmap(fit)(X, U, w)
-    keys = jax.random.split(key, X.shape[0])
-    return jax.vmap(lambda X, U, w, k: fit_dynamics(X, U, w, k, config))(X, U, w, keys)
+        dyn = jax.vmap(fit)(X, U, w)
+    else:
+        keys = jax.random.split(key, X.shape[0])
+        dyn = jax.vmap(lambda X, U, w, k: fit_dynamics(X, U, w, k, config))(X, U, w, keys)
+    # the weights given, not the clipped ones, decide STATUS_NEGATIVE_WEIGHTS
+    negative = jnp.any(jnp.asarray(mask) < 0, axis=-1)
+    return dyn.replace(status=jnp.where(negative & (dyn.status == STATUS_OK), STATUS_NEGATIVE_WEIGHTS,
+                                        dyn.status).astype(jnp.int32))
 
 
 def transition_points_all(X: jax.Array, U: jax.Array) -> jax.Array:

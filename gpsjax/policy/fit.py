@@ -39,6 +39,11 @@ from gpsjax.policy.network import PolicyParams, policy_apply
 
 _OPTIMIZERS = ("adam", "sgd")
 
+# The status of a fit (metrics["status"], [] int32), numbered as the dynamics fit's.
+STATUS_OK = 0
+STATUS_NONFINITE_DATA = 2  # the training set (x, u, W) holds NaN or inf
+STATUS_NONFINITE = 3  # the fitted parameters, the optimizer state or the final loss are not finite
+
 
 @dataclasses.dataclass(frozen=True)
 class PolicyFitConfig:
@@ -203,7 +208,8 @@ def regress_policy(
     Returns the new params and optimizer state, and metrics:
     loss: [num_steps] (the loss of the (mini)batch before each step),
     initial_loss, final_loss (full batch, before the first and after the last step),
-    mse: mean squared error in raw control units after the fit (unweighted, all points).
+    mse: mean squared error in raw control units after the fit (unweighted, all points);
+    status: [] int32, STATUS_OK, STATUS_NONFINITE_DATA or STATUS_NONFINITE (the worst).
     """
     if x.ndim != 2 or x.shape[-1] != params.dx:
         raise ValueError(f"x must be [P, dx] with dx = {params.dx}, got shape {x.shape}")
@@ -241,7 +247,20 @@ def regress_policy(
         "final_loss": _loss(net, params, x, u, W),
         "mse": jnp.mean((policy_apply(params, x) - u) ** 2),
     }
+    metrics["status"] = _fit_status((x, u, W), (params, opt_state, metrics["final_loss"]))
     return params, opt_state, metrics
+
+
+def _finite(tree) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(a)) for a in jax.tree.leaves(tree)
+              if jnp.issubdtype(jnp.asarray(a).dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
+
+
+def _fit_status(data, result) -> jax.Array:
+    status = jnp.where(~_finite(result), STATUS_NONFINITE,
+                       jnp.where(~_finite(data), STATUS_NONFINITE_DATA, STATUS_OK))
+    return status.astype(jnp.int32)
 
 
 def fit_policy(
@@ -259,7 +278,7 @@ def fit_policy(
     X_hat: [N, T, dx]; U_hat: [N, T, du]; K: [N, T, du, dx];
     precision: [N, T, du, du] (Q_uu), used only with ``config.use_precision``.
     Pure; jit with ``static_argnames="config"``; vmap over (params, opt_state, key)
-    for seeds. Metrics as in :func:`regress_policy`.
+    for seeds. Metrics as in :func:`regress_policy` (with its status).
     """
     k_samples, k_batches = jax.random.split(key)
     x, u, W = training_set(params, X_hat, U_hat, K, k_samples, config, precision)
