@@ -345,3 +345,25 @@ def test_bad_shapes_raise():
         fit_dynamics(X, U[:3], mask, key, cfg)
     with pytest.raises(ValueError, match="X"):
         fit_dynamics_all(X, U, mask, key, cfg)
+
+
+def test_fit_status_flags_nonfinite_rollouts_and_negative_weights(small_problem):
+    """Issue 15: one NaN sample in a weighted rollout makes the fit non-finite and says so
+    (status, as iLQG's); garbage in a masked rollout does not; a negative weight is refused
+    when the mask is concrete and flagged under jit."""
+    from gpsjax.dynamics import niw
+    X, U, mask = small_problem  # rollout 2 (masked) holds NaN
+    key = jax.random.key(1)
+    assert int(fit_one(X, U, mask, key, config=SMALL).status) == niw.STATUS_OK
+    Xb = X.copy()
+    Xb[0, 4, 1] = np.nan  # one sample of a weighted rollout
+    dyn = fit_one(Xb, U, mask, key, config=SMALL)
+    assert int(dyn.status) == niw.STATUS_NONFINITE
+    assert not np.all(np.isfinite(dyn.F))
+    w = mask.astype(float)
+    w[0] = -1.0
+    with pytest.raises(ValueError, match="negative"):
+        fit_dynamics(X, U, w, key, SMALL)
+    assert int(fit_one(X, U, w, key, config=SMALL).status) == niw.STATUS_NEGATIVE_WEIGHTS
+    all_ = fit_all(np.stack([X, Xb]), np.stack([U, U]), np.stack([mask, mask]), key, config=SMALL)
+    assert all_.status.tolist() == [niw.STATUS_OK, niw.STATUS_NONFINITE]

@@ -440,3 +440,25 @@ def test_bad_shapes_raise():
         init_policy(key, X_hat, U_hat, std_floor=0.0)
     with pytest.raises(ValueError, match="share"):
         init_policy(key, X_hat, U_hat[:1])
+
+
+def test_fit_status_flags_nonfinite_data_and_results():
+    """Issue 15: a NaN in the training set or in the warm start gives a status, as iLQG does."""
+    from gpsjax.policy import fit as pf
+    X_hat, U_hat, K, prec = _small_problem(9)
+    params = init_jit(jax.random.key(9), X_hat, U_hat)
+    opt = init_opt_state(params, SMALL)
+    fit = lambda p, o, U: fit_jit(p, o, X_hat, U, K, jax.random.key(1), SMALL)[2]["status"]
+    assert int(fit(params, opt, U_hat)) == pf.STATUS_OK
+    U_bad = U_hat.copy()
+    U_bad[0, 1, 0] = np.nan  # one NaN label
+    assert int(fit(params, opt, U_bad)) == pf.STATUS_NONFINITE  # it spreads into the parameters
+    nan_opt = jax.tree.map(lambda a: a * np.nan if jnp.issubdtype(a.dtype, jnp.floating) else a, opt)
+    assert int(fit(params, nan_opt, U_hat)) == pf.STATUS_NONFINITE
+    # data non-finite but the result finite (a zero-weight point): the data status
+    x = np.ones((4, params.dx))
+    u = np.zeros((4, params.du))
+    W = np.ones((4, params.du, params.du))
+    x[0, 0], W[0] = np.inf, 0.0
+    m = regress_jit(params, opt, x, u, jax.random.key(0), SMALL, W)[2]
+    assert int(m["status"]) in (pf.STATUS_NONFINITE_DATA, pf.STATUS_NONFINITE)
