@@ -30,7 +30,14 @@ Outputs in ``out``:
      "converged_iteration": int | null (K = 1) or [K] of them,
      "summary": {...}, "generalization": {...} | null,
      "timing": {"compile_s", "run_s"}, "device": str, "devices_used": int,
-     "versions": {...}}
+     "versions": {...}, "status": "running" | "done" | "stopped",
+     "stopped": null | {"iteration", "nonfinite", "seeds", "message"}}
+
+  Strict JSON: a non-finite number is null, and each row carries "status" ("ok" or
+  "nonfinite"), "nonfinite" (the names of the non-finite quantities, gpsjax.health)
+  and "nonfinite_seeds". The file is rewritten after every iteration unless writing
+  it would cost more than 5 % of the time since the last write (long runs), and
+  always at the end.
 
   Iteration i is the noise-free policy rollout after i GPS iterations
   (numbered from 1; the initial PID controller has no row). errors_g are
@@ -51,7 +58,15 @@ Outputs in ``out``:
   GPS state (leading seed axis) and the result rows so far;
   ``checkpoints/experiment_config.json`` the config it belongs to.
   ``resume=True`` continues from the latest checkpoint, and ends with the same
-  results as an uninterrupted run (the state carries its keys).
+  results as an uninterrupted run (the state carries its keys). A checkpoint that
+  fails to restore is reported by its path and moved to ``checkpoints_damaged/``;
+  the run falls back to the newest intact one.
+- ``run.lock``: held (flock) by the run writing to out, with its PID and host; see
+  :class:`RunLock`. Removed at the end.
+
+Health: an iteration whose health check (gpsjax.health) finds NaN or inf stops the
+run with :class:`NonFiniteError` before it is checkpointed (``stop_on_nonfinite``;
+the CLI's ``--keep-going`` turns that off).
 """
 
 from __future__ import annotations
@@ -397,8 +412,8 @@ def build_programs(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
 
 @functools.lru_cache(maxsize=8)
 def _gps_functions(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int):
-    """(mesh, jitted vmapped init, jitted vmapped iteration, evaluate, keys' and state's
-    ShapeDtypeStructs): traced, not compiled."""
+    """(mesh, traced vmapped init, jitted vmapped iteration, evaluate, keys' and state's
+    ShapeDtypeStructs): nothing compiled."""
     mesh = sh.seed_mesh(jax.devices()[:devices]) if devices > 1 else None
     rig = make_rig(rig_cfg, task_cfg)
     init, iteration, evaluate = make_gps(
@@ -415,8 +430,8 @@ def _gps_functions(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int):
     else:  # shard_map: every device runs the vmapped program on its own seeds
         vinit = sh.sharded_init(gps_init, mesh).jitted
         viter = sh.sharded_iteration(iteration, mesh).jitted
-    state_shape = jax.tree.map(lambda a: _sds(a.shape, a.dtype, mesh),
-                               jax.eval_shape(jax.vmap(gps_init), keys))
+    vinit = vinit.trace(keys)  # traced once: its output is the state's shape, its .lower() the program
+    state_shape = jax.tree.map(lambda a: _sds(a.shape, a.dtype, mesh), vinit.out_info)
     return mesh, vinit, viter, evaluate, keys, state_shape
 
 
@@ -431,7 +446,9 @@ def state_shape(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, se
 def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int) -> Programs:
     mesh, vinit, viter, evaluate, keys, state_shape = _gps_functions(rig_cfg, task_cfg, gps_cfg,
                                                                      seeds, devices)
-    init_c, t_init = _compiled(vinit, keys)
+    t0 = time.perf_counter()
+    init_c = vinit.lower().compile()
+    t_init = time.perf_counter() - t0
     iter_c, t_iter = _compiled(viter, state_shape)
     return Programs(init=init_c, iteration=iter_c, evaluate_fn=evaluate, state_shape=state_shape,
                     compile_s=t_init + t_iter, mesh=mesh)
@@ -908,6 +925,13 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
             start, state, hist, damaged = _restore_intact(
                 ckpt_dir, steps, state_shape(rig_cfg, task_cfg, gps_cfg, seeds, devices), log)
 
+        # A folder without checkpoints gets its config now: a run killed from here on
+        # leaves at most this file (and the lock), which a plain rerun accepts.
+        prewritten = not checkpoint_steps(ckpt_dir)
+        if prewritten:
+            ckpt_dir.mkdir(exist_ok=True)
+            write_json(ckpt_dir / CONFIG_FILE, config)
+
         misses = _build_programs.cache_info().misses
         progs = build_programs(rig_cfg, task_cfg, gps_cfg, seeds, devices)
         compile_s = progs.compile_s if _build_programs.cache_info().misses > misses else 0.0
@@ -915,14 +939,16 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
             evaluate, t_eval = progs.evaluate(eval_fills)
             compile_s += t_eval
 
-        # Nothing but the lock has been written up to here.
+        # Nothing but the lock (and the config of a folder without checkpoints) has been
+        # written up to here.
         for p in _stale_temporaries(out):
             p.unlink(missing_ok=True)
         if overwrite and ckpt_dir.exists():
             shutil.rmtree(ckpt_dir)
         _move_damaged(out, damaged)
         mngr = _manager(ckpt_dir, max_to_keep)
-        write_json(ckpt_dir / CONFIG_FILE, config)
+        if not prewritten or overwrite:
+            write_json(ckpt_dir / CONFIG_FILE, config)
         keys = seed_keys(seed, seeds)
 
         if steps:

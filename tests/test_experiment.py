@@ -440,3 +440,336 @@ def test_atomic_write_leaves_the_old_file_on_failure(tmp, monkeypatch):
         ex.write_json(path, {"a": 2})
     assert json.loads(path.read_text()) == {"a": 1}
     assert [p.name for p in tmp.iterdir() if p.name.startswith(".atomic")] == []
+
+
+# ----------------------------------------------------------------------------- issue 15: hard to break
+# One test per point of the issue; each fails on the code before it. They reuse the
+# compiled programs of the runs above (same configuration), so they compile nothing new.
+
+def _strict(text):
+    """json.loads that refuses NaN and Infinity."""
+    def bad(c):
+        raise ValueError(f"non-standard JSON constant {c}")
+    return json.loads(text, parse_constant=bad)
+
+
+def _tree(out):
+    return sorted(str(p.relative_to(out)) for p in out.rglob("*")) if out.exists() else None
+
+
+def test_1_second_run_into_a_held_folder_is_refused_and_the_first_intact(full, tmp, monkeypatch):
+    """While a run holds --out, a second exits non-zero at once naming the holder; the
+    first ends with exactly the uninterrupted run's results and leaves no lock."""
+    import time as _time
+    out = tmp / "locked"
+    write = ex.write_outputs
+    second, calls = [], []
+
+    def write_outputs(o, results):
+        calls.append(len(results["iterations"]))
+        if not second:  # the first run holds the lock now: start a second one into out
+            t0 = _time.perf_counter()
+            second.append((cli("--iterations", 3, "--eval-fills", EVAL, "--no-figures", "--out", out),
+                           _time.perf_counter() - t0))
+            _time.sleep(0.3)  # and make this write look expensive (a long run's big file)
+        write(o, results)
+
+    monkeypatch.setattr(ex, "write_outputs", write_outputs)
+    res = run(out)
+    r2, dt = second[0]
+    assert r2.exit_code != 0 and dt < 10, r2.output
+    assert "in use" in r2.output and str(os.getpid()) in r2.output, r2.output
+    on_disk = _strict((out / "results.json").read_text())
+    assert [row["errors_g"] for row in on_disk["iterations"]] == [row["errors_g"] for row in full["iterations"]]
+    assert on_disk["generalization"]["errors_g"] == full["generalization"]["errors_g"]
+    assert res["status"] == "done" and not (out / ex.LOCK_FILE).exists()
+    assert ex.checkpoint_steps(out / "checkpoints") == [1, 2, 3]
+    # item 7: a write that costs more than 5 % of the time since the last is skipped
+    # (results.json is not rewritten whole after every iteration of a long run); the
+    # final write always happens
+    assert calls[0] == 1 and calls[-1] == 3 and len(calls) < 4, calls
+
+
+def test_1_lock_of_another_host_is_reported_with_the_command_to_clear_it(tmp):
+    out = tmp / "foreign_lock"
+    out.mkdir()
+    (out / ex.LOCK_FILE).write_text(json.dumps({"pid": 1, "host": "elsewhere", "started": "x"}))
+    before = _tree(out)
+    r = cli("--iterations", 1, "--out", out)
+    assert r.exit_code != 0 and "elsewhere" in r.output and f"rm '{out / ex.LOCK_FILE}'" in r.output, r.output
+    assert _tree(out) == before
+
+
+@pytest.mark.parametrize("value, parsed", [("false", False), ("False", False), ("true", True),
+                                           ("TRUE", True), ("0", None), ("1", None), ('"no"', None),
+                                           ("no", None), ('"False"', False)])
+def test_2_booleans_are_parsed_as_booleans_or_refused(value, parsed):
+    item = f"gps.reject_worse={value}"
+    if parsed is None:
+        with pytest.raises(ValueError, match="reject_worse.*true or false"):
+            ex.apply_overrides(RIG, TASK, GPS, [item])
+    else:
+        _, _, g = ex.apply_overrides(RIG, TASK, GPS, [item])
+        assert g.reject_worse is parsed
+    # the same field from Python
+    for bad in ("False", 0, 1, None):
+        with pytest.raises(ValueError, match="reject_worse"):
+            GPSConfig(reject_worse=bad)
+    with pytest.raises(ValueError, match="shared_prior"):
+        ex.apply_overrides(RIG, TASK, GPS, ["gps.dynamics.shared_prior=0"])
+
+
+def test_2_boolean_on_the_command_line(tmp):
+    out = tmp / "bool_cli"
+    r = runner.invoke(ex.app, ["--out", str(out), "--no-progress", "--set", "gps.reject_worse=0"])
+    assert r.exit_code != 0 and "reject_worse" in r.output and "true or false" in r.output, r.output
+    assert not out.exists()
+
+
+def _poisoned_programs(monkeypatch, at: int, poison):
+    """build_programs whose iteration gets poison(state) as its input on call number `at`."""
+    build = ex.build_programs
+
+    def build_programs(*a, **kw):
+        progs = build(*a, **kw)
+        calls = [0]
+
+        def iteration(state):
+            calls[0] += 1
+            return progs.iteration(poison(state) if calls[0] == at else state)
+
+        return dataclasses.replace(progs, iteration=iteration)
+
+    monkeypatch.setattr(ex, "build_programs", build_programs)
+
+
+def _nan_rollout(state):  # one NaN in a valid rollout of the data the dynamics are fitted to
+    return state.replace(X=state.X.at[0, 0, 0, 1, 0].set(jnp.nan))
+
+
+def _nan_policy_fit(state):  # the optimizer's moments NaN: the policy fit's result is NaN
+    return state.replace(opt_state=jax.tree.map(
+        lambda a: a * jnp.nan if jnp.issubdtype(a.dtype, jnp.floating) else a, state.opt_state))
+
+
+def test_3_nan_in_the_rollouts_is_flagged_and_stops_the_cli(tmp, full, monkeypatch):
+    out = tmp / "nan_rollouts"
+    _poisoned_programs(monkeypatch, 1, _nan_rollout)
+    r = cli("--iterations", 3, "--eval-fills", EVAL, "--no-figures", "--out", out)
+    assert r.exit_code == 3, r.output
+    assert "iteration 1: non-finite rollouts" in r.output and "--keep-going" in r.output, r.output
+    res = _strict((out / "results.json").read_text())
+    row = res["iterations"][-1]
+    assert res["status"] == "stopped" and res["stopped"]["iteration"] == 1
+    assert row["status"] == "nonfinite" and row["nonfinite"][:2] == ["rollouts", "dynamics"]
+    assert row["diagnostics"]["dynamics_status_max"] >= 2  # niw.STATUS_NONFINITE_DATA
+    # stopped before its first checkpoint: nothing of the run's but its record is left
+    assert ex.checkpoint_steps(out / "checkpoints") == [] and not (out / "checkpoints").exists()
+    assert not (out / ex.LOCK_FILE).exists()
+
+
+def test_3_nan_in_the_policy_fit_is_flagged_stops_and_keeps_the_last_good_checkpoint(tmp, full, monkeypatch):
+    out = tmp / "nan_policy"
+    _poisoned_programs(monkeypatch, 2, _nan_policy_fit)
+    r = cli("--iterations", 3, "--eval-fills", EVAL, "--no-figures", "--out", out)
+    assert r.exit_code == 3, r.output
+    assert "iteration 2: non-finite policy_params" in r.output, r.output
+    assert "latest checkpoint is iteration 1" in r.output, r.output
+    res = _strict((out / "results.json").read_text())
+    assert [row["status"] for row in res["iterations"]] == ["ok", "nonfinite"]
+    assert res["iterations"][1]["diagnostics"]["policy_fit_status_max"] == 3  # fit.STATUS_NONFINITE
+    assert res["iterations"][0]["errors_g"] == full["iterations"][0]["errors_g"]
+    assert ex.checkpoint_steps(out / "checkpoints") == [1]  # the state before the bad iteration
+
+
+def test_3_keep_going_records_nonfinite_as_null_with_a_status(tmp, full, monkeypatch):
+    out = tmp / "nan_keep_going"
+    _poisoned_programs(monkeypatch, 1, _nan_rollout)
+    r = cli("--iterations", 2, "--eval-fills", 0, "--no-figures", "--out", out, "--keep-going")
+    assert r.exit_code == 0, r.output
+    assert "iteration 1: non-finite rollouts" in r.output, r.output
+    text = (out / "results.json").read_text()
+    res = _strict(text)  # strict JSON: no NaN tokens
+    assert "NaN" not in text and res["status"] == "done"
+    assert res["iterations"][0]["status"] == "nonfinite"
+    assert ex.checkpoint_steps(out / "checkpoints") == [1, 2]
+    # a non-finite number is null beside its status, the summary stays computable
+    assert ex.finite_or_none({"a": [1.0, float("nan")], "b": float("inf")}) == {"a": [1.0, None], "b": None}
+
+
+def _copy_run(src, dst):
+    import shutil
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _delete_state(ckpt):
+    import shutil
+    shutil.rmtree(ckpt / "state")
+
+
+def _truncate_state(ckpt):
+    for p in (ckpt / "state").rglob("*"):
+        if p.is_file():
+            with open(p, "r+b") as f:
+                f.truncate(p.stat().st_size // 3)
+
+
+def _garble_metadata(ckpt):
+    (ckpt / "history" / "metadata").write_text("{garbage")
+
+
+@pytest.mark.parametrize("damage", [_delete_state, _truncate_state, _garble_metadata])
+def test_4_resume_falls_back_past_a_damaged_latest_checkpoint(full, tmp, damage):
+    out = _copy_run(tmp / "full", tmp / f"damaged_{damage.__name__}")
+    damage(out / "checkpoints" / "3")
+    (out / ".errors.csv.stale.tmp").write_text("left by a kill")  # item 7
+    r = cli("--iterations", 3, "--eval-fills", EVAL, "--no-figures", "--out", out, "--resume")
+    assert r.exit_code == 0, r.output
+    assert f"checkpoint '{out / 'checkpoints' / '3'}' fails to restore" in r.output, r.output
+    assert "falling back to the newest intact checkpoint, iteration 2" in r.output, r.output
+    res = _strict((out / "results.json").read_text())
+    assert [row["errors_g"] for row in res["iterations"]] == [row["errors_g"] for row in full["iterations"]]
+    assert res["generalization"]["errors_g"] == full["generalization"]["errors_g"]
+    assert (out / "errors.csv").read_bytes() == (tmp / "full" / "errors.csv").read_bytes()
+    assert (out / ex.DAMAGED_DIR / "3").is_dir() and ex.checkpoint_steps(out / "checkpoints") == [1, 2, 3]
+    assert not list(out.glob(".*.tmp"))
+
+
+def test_4_damaged_config_file_is_named(full, tmp):
+    out = _copy_run(tmp / "full", tmp / "damaged_config")
+    (out / "checkpoints" / ex.CONFIG_FILE).write_text("")
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*")}
+    r = cli("--iterations", 4, "--eval-fills", EVAL, "--no-figures", "--out", out, "--resume")
+    assert r.exit_code != 0 and ex.CONFIG_FILE in r.output and "damaged" in r.output, r.output
+    assert "Traceback" not in r.output
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before
+
+
+@pytest.mark.parametrize("args, option", [
+    (["--seed", str(2**64)], "--seed"),  # beyond int64
+    (["--seed", str(2**32)], "--seed"),  # beyond the evaluation keys' fold_in (uint32)
+    (["--seeds", "2", "--seed", str(2**32 - 1)], "--seed"),
+    (["--history", "100000"], "--history"),  # a 38 TB allocation after the compile
+    (["--horizon", "1000000000"], "--horizon"),
+    (["--cup-radius", "1e200"], "--cup-radius"),
+    (["--scale-noise", "1e200"], "--scale-noise"),  # NaN costs every iteration
+    (["--iterations", "100000"], "--iterations"),
+    (["--set", "rig.gravity_cm_s2=1e300"], "--set"),
+])
+def test_5_bad_values_refused_before_the_compile_with_nothing_written(tmp, args, option):
+    import time as _time
+    out = tmp / f"bad5_{option.strip('-')}_{len(args)}_{args[-1][:12]}"
+    t0 = _time.perf_counter()
+    r = runner.invoke(ex.app, ["--out", str(out), "--no-progress", *args])
+    assert r.exit_code != 0 and _time.perf_counter() - t0 < 10, r.output
+    assert option in r.output and "Traceback" not in r.output, r.output
+    assert not out.exists()
+
+
+def test_5_out_a_file_or_under_a_file_is_refused(tmp):
+    f = tmp / "a_file"
+    f.write_text("mine")
+    for out in (f, f / "sub"):
+        r = runner.invoke(ex.app, ["--out", str(out), "--no-progress"])
+        assert r.exit_code != 0 and "--out" in r.output and "file" in r.output, r.output
+    assert f.read_text() == "mine" and sorted(p.name for p in tmp.glob("a_file*")) == ["a_file"]
+
+
+def test_6_a_run_failing_before_its_first_checkpoint_leaves_the_folder_as_found(tmp, full, monkeypatch):
+    out = tmp / "fails_early"
+    save = ex._save
+
+    def boom(*a):
+        raise RuntimeError("disk gone")
+
+    monkeypatch.setattr(ex, "_save", boom)
+    with pytest.raises(RuntimeError, match="disk gone"):
+        run(out, iterations=1, eval_fills=0)
+    assert not out.exists()  # made by the run, removed again
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(RuntimeError, match="disk gone"):
+        run(out, iterations=1, eval_fills=0)
+    assert _tree(out) == ["notes.txt"]
+    # a leftover config of a run without checkpoints (one killed before its first) does
+    # not block a plain rerun, nor a --resume with another config
+    (out / "checkpoints").mkdir()
+    (out / "checkpoints" / ex.CONFIG_FILE).write_text(json.dumps({"other": "config"}))
+    monkeypatch.setattr(ex, "_save", save)
+    res = run(out, iterations=1, eval_fills=0)
+    assert [r["errors_g"] for r in res["iterations"]] == [full["iterations"][0]["errors_g"]]
+
+
+def test_7_a_set_error_names_only_the_bad_override():
+    with pytest.raises(ValueError) as e:
+        ex.apply_overrides(RIG, TASK, GPS, ["gps.inner_steps=2", "gps.lam=-1", "gps.eta_max=2000"])
+    assert "gps.lam=-1" in str(e.value) and "inner_steps" not in str(e.value) and "eta_max" not in str(e.value)
+    with pytest.raises(ValueError) as e:
+        ex.apply_overrides(RIG, TASK, GPS, ["gps.inner_steps=2", "gps.dynamics.em_iters=0"])
+    assert "em_iters=0" in str(e.value) and "inner_steps" not in str(e.value)
+
+
+KILL_DRIVER = r'''
+import os, signal, sys
+from gpsjax import experiment as ex
+
+point = os.environ.get("GPSJAX_TEST_KILL_AT", "")
+die = lambda: os.kill(os.getpid(), signal.SIGKILL)
+save, write = ex._save, ex.write_outputs
+if point == "before_first_checkpoint":  # the config and the lock written, the compile begun
+    ex.build_programs = lambda *a, **kw: die()
+elif point == "between_iterations":  # iteration 1 checkpointed and written, 2 not begun
+    def write_outputs(out, results):
+        write(out, results)
+        if len(results["iterations"]) == 1 and results["status"] == "running":
+            die()
+    ex.write_outputs = write_outputs
+elif point == "during_checkpoint_write":  # orbax's async write of iteration 2 under way
+    def _save(mngr, step, *a):
+        save(mngr, step, *a)
+        if step == 2:
+            die()
+    ex._save = _save
+elif point == "during_final_evaluation":
+    ex.eval_fill_values = lambda *a: die()
+ex.app(sys.argv[1:], prog_name="pour")
+'''
+
+
+def test_kill_9_at_four_points_resumes_to_the_uninterrupted_results(tmp, full):
+    """kill -9 before the first checkpoint (a plain rerun accepts the folder), between
+    iterations, during a checkpoint's write and during the final evaluation; the last
+    --resume ends with the uninterrupted run's results, errors.csv byte for byte."""
+    import signal
+    import subprocess
+    import sys
+    from conftest import _CACHE
+    driver = tmp / "kill_driver.py"
+    driver.write_text(KILL_DRIVER)
+    out = tmp / "killed"
+    base = [sys.executable, str(driver), *TINY_ARGS, "--iterations", "3", "--eval-fills", str(EVAL),
+            "--no-figures", "--out", str(out)]
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": _CACHE,
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
+    for point, resume in (("before_first_checkpoint", False), ("between_iterations", False),
+                          ("during_checkpoint_write", True), ("during_final_evaluation", True)):
+        p = subprocess.run(base + (["--resume"] if resume else []), env={**env, "GPSJAX_TEST_KILL_AT": point},
+                           capture_output=True, text=True, timeout=600)
+        assert p.returncode == -signal.SIGKILL, (point, p.returncode, p.stderr[-3000:])
+        assert (out / ex.LOCK_FILE).exists()  # the dead process's lock stays behind ...
+        if point == "before_first_checkpoint":  # ... with the config of a run without checkpoints
+            assert (out / "checkpoints" / ex.CONFIG_FILE).exists()
+            assert ex.checkpoint_steps(out / "checkpoints") == []
+        if point == "between_iterations":  # ... and is taken over as stale
+            assert "stale" in p.stderr, p.stderr[-3000:]
+    assert ex.checkpoint_steps(out / "checkpoints")[-1] == 3
+    (out / ".results.json.killed.tmp").write_text("{")  # what a kill during a write leaves
+    r = cli("--iterations", 3, "--eval-fills", EVAL, "--no-figures", "--out", out, "--resume")
+    assert r.exit_code == 0, r.output
+    res = _strict((out / "results.json").read_text())
+    for a, b in zip(res["iterations"], full["iterations"], strict=True):
+        assert a["errors_g"] == b["errors_g"] and a["cost"] == b["cost"]
+    assert res["generalization"]["errors_g"] == full["generalization"]["errors_g"]
+    assert (out / "errors.csv").read_bytes() == (tmp / "full" / "errors.csv").read_bytes()
+    assert not (out / ex.LOCK_FILE).exists() and not list(out.glob(".*.tmp"))
