@@ -269,7 +269,8 @@ def test_fit_all_equals_loop_over_conditions(conditions, shared):
         for a, b in zip(jax.tree.leaves(dyn), jax.tree.leaves(one)):
             np.testing.assert_allclose(a[i], b, rtol=1e-9, atol=1e-9 * np.abs(b).max())
         _assert_sym_pd(dyn.Sigma[i])
-    for leaf in jax.tree.leaves(dyn):
+    assert dyn.status.dtype == jnp.int32 and not np.any(dyn.status)  # niw.STATUS_OK
+    for leaf in jax.tree.leaves(dyn.replace(status=None)):
         assert leaf.dtype == jnp.float64 and np.all(np.isfinite(leaf))
 
 
