@@ -175,7 +175,7 @@ def _niw_deviation(X, U, mask, cfg):
     """Largest relative deviation of JAX's NIW fits from NumPy's, on the same (JAX) mixture."""
     worst = 0.0
     for n in range(X.shape[0]):
-        gmm, _ = jax.jit(fit_prior_gmm, static_argnames="config")(X[n], U[n], mask[n], jax.random.key(n), config=cfg)
+        gmm, *_ = jax.jit(fit_prior_gmm, static_argnames="config")(X[n], U[n], mask[n], jax.random.key(n), config=cfg)
         dyn = jax.jit(fit_dynamics_from_gmm, static_argnames="config")(X[n], U[n], mask[n], gmm, config=cfg)
         ref = np_niw(X[n], U[n], mask[n].astype(float), *(np.asarray(a) for a in (gmm.weights, gmm.means, gmm.covs)), cfg)
         for got, want in zip((dyn.F, dyn.f, dyn.Sigma), ref):

@@ -42,7 +42,7 @@ def run(seeds=(1,), parts=True) -> list[dict]:
         fit = jax.jit(g.fit)
         c, r = time_call(fit, state, key, repeats=3)
         rows.append({"part": "dynamics fit", "seeds": 1, "compile_s": c, "run_s": r})
-        dyn = fit(state, key)
+        dyn = fit(state, key)[0]
         c, r = time_call(jax.jit(g.inner_loop), state, dyn, key, repeats=3)
         rows.append({"part": "inner loop (10 x iLQG + policy fit)", "seeds": 1, "compile_s": c, "run_s": r})
         both = jax.jit(lambda p, k: g.policy_rollouts(p, k, p))  # new and old policy, one batch

@@ -44,8 +44,8 @@ from gpsjax.control.controller import LinearGaussianController, Trajectory, cont
 from gpsjax.control.cost import PouringCost, make_pouring_cost, policy_deviation_cost, total_cost
 from gpsjax.control.ilqg import ILQGConfig, ilqg_step
 from gpsjax.control.pid import PID
-from gpsjax.dynamics import (DynamicsConfig, LinearGaussianDynamics, fit_dynamics_all,
-                             fit_dynamics_from_gmm, fit_prior_gmm)
+from gpsjax.dynamics import (GMM, DynamicsConfig, LinearGaussianDynamics, fit_dynamics_from_gmm,
+                             fit_prior_gmm, fit_shared_prior)
 from gpsjax.policy import (PolicyFitConfig, PolicyParams, fit_policy, fit_policy_to_controllers,
                            init_opt_state, init_policy, policy_apply, regress_policy)
 
@@ -84,6 +84,9 @@ class GPSConfig:
         beside the noise-free evaluation rollout (also kept as data).
     explore_std: their exploration noise (rad/s).
     max_rollouts: rollouts kept per condition; the oldest go first.
+    warm_start_prior: start each iteration's EM from the last iteration's mixture (it
+        changes little: a sixth of the buffer is new), not from k-means++; with
+        DynamicsConfig.em_tol it then stops after a few iterations instead of em_iters.
     fit_recent: how many of a condition's newest rollouts the per-timestep NIW fits
         use; the GMM prior is fitted over all that are kept. A time-varying
         linear model is only valid near the trajectory it linearizes; old rollouts
@@ -104,6 +107,7 @@ class GPSConfig:
     samples_per_iteration: int = 4
     explore_std: float = 0.05
     max_rollouts: int = 30
+    warm_start_prior: bool = True
     fit_recent: int = 5
     policy_rollouts: int = 5
     cost: PouringCost = PouringCost()
@@ -116,7 +120,7 @@ class GPSConfig:
         check_ints(self, ("samples_per_iteration", "policy_rollouts"), lo=0)
         check_numbers(self, ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max"), positive=False)
         check_numbers(self, ("eta_factor",))
-        check_bools(self, ("reject_worse",))
+        check_bools(self, ("reject_worse", "warm_start_prior"))
         check_instances(self, cost=PouringCost, dynamics=DynamicsConfig, ilqg=ILQGConfig,
                         policy_fit=PolicyFitConfig)
         if not self.eta_factor >= 1.0:
@@ -155,6 +159,7 @@ class GPSState:
     count: jax.Array
     nominal: Trajectory
     dynamics: LinearGaussianDynamics
+    prior: GMM
     trajectory: Trajectory
     controller: LinearGaussianController
     lam: jax.Array
@@ -249,23 +254,31 @@ def fit_policy_step(params: PolicyParams, opt_state, traj: Trajectory, ctrl: Lin
     return fit_policy(params, opt_state, Xc, Uc, Kc, key, config, Pc if config.use_precision else None)
 
 
-def fit_local_dynamics(X, U, valid, count, key, config: "GPSConfig") -> LinearGaussianDynamics:
+def fit_local_dynamics(X, U, valid, count, key, config: "GPSConfig", prior: GMM | None = None):
     """Every condition's dynamics: NIW on the newest `fit_recent` rollouts, GMM prior on all kept.
 
-    X: [N, M, T+1, dx], U: [N, M, T, du], valid: [N, M], count: [N]. With a shared
-    prior (config.dynamics.shared_prior) the one mixture is fitted over the recent
-    rollouts of all conditions.
+    X: [N, M, T+1, dx], U: [N, M, T, du], valid: [N, M], count: [N]; prior: the mixtures
+    of the last fit (leading [N]; or one mixture with config.dynamics.shared_prior) to
+    warm-start EM from, None for k-means++. With a shared prior the one mixture is fitted
+    over the recent rollouts of all conditions.
+    Returns (dynamics: LinearGaussianDynamics with a leading [N], the mixtures, EM
+    iterations run: [N] (or [] shared)).
     """
     dyn = config.dynamics
     recent = recent_mask(valid, count, config.fit_recent)
     if dyn.shared_prior:
-        return fit_dynamics_all(X, U, recent, key, dyn)
+        gmm, _, iters = fit_shared_prior(X, U, recent, key, dyn, prior)
+        fit = lambda X, U, r: fit_dynamics_from_gmm(X, U, r, gmm, dyn)
+        return jax.vmap(fit)(X, U, recent), gmm, iters
 
-    def one(X, U, v, r, k):
-        gmm, _ = fit_prior_gmm(X, U, v, k, dyn)
-        return fit_dynamics_from_gmm(X, U, r, gmm, dyn)
+    def one(X, U, v, r, k, p):
+        gmm, _, iters = fit_prior_gmm(X, U, v, k, dyn, p)
+        return fit_dynamics_from_gmm(X, U, r, gmm, dyn), gmm, iters
 
-    return jax.vmap(one)(X, U, valid, recent, jax.random.split(key, X.shape[0]))
+    keys = jax.random.split(key, X.shape[0])
+    if prior is None:
+        return jax.vmap(lambda *a: one(*a, None))(X, U, valid, recent, keys)
+    return jax.vmap(one)(X, U, valid, recent, keys, prior)
 
 
 def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt: float,
@@ -348,12 +361,12 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         params, opt_state, _ = regress_policy(params, opt_state, X[:, :, :-1].reshape(-1, dx_),
                                               U.reshape(-1, du), k_clone, config.policy_fit)
         nominal = Trajectory(X=X[:, 0], U=U[:, 0])
-        dynamics = fit_local_dynamics(bX, bU, valid, count, k_dyn, config)
+        dynamics, prior, _ = fit_local_dynamics(bX, bU, valid, count, k_dyn, config)
         zeros_ctrl = LinearGaussianController(
             K=jnp.zeros((N, T, du, dx)), k=U[:, 0], cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)),
             chol_cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)), inv_cov=jnp.tile(jnp.eye(du), (N, T, 1, 1)))
         return GPSState(X=bX, U=bU, valid=valid, count=count, nominal=nominal, dynamics=dynamics,
-                        trajectory=nominal, controller=zeros_ctrl,
+                        prior=prior, trajectory=nominal, controller=zeros_ctrl,
                         lam=jnp.full((N,), config.lam if lam is None else lam, jnp.float64),
                         eta=jnp.full((N,), config.eta if eta is None else eta, jnp.float64),
                         params=params,
@@ -388,11 +401,13 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         return traj, ctrl, params, opt_state, infos, fits
 
     def fit(state: GPSState, key):
-        return fit_local_dynamics(state.X, state.U, state.valid, state.count, key, config)
+        """-> (dynamics, prior mixtures, EM iterations): see fit_local_dynamics."""
+        warm = state.prior if config.warm_start_prior else None
+        return fit_local_dynamics(state.X, state.U, state.valid, state.count, key, config, warm)
 
     def iteration(state: GPSState):
         k_dyn, k_fit, k_roll, key = jax.random.split(state.key, 4)
-        dynamics = fit(state, k_dyn)
+        dynamics, prior, em_iterations = fit(state, k_dyn)
         traj, ctrl, params, opt_state, infos, fits = inner_loop(state, dynamics, k_fit)
         params_fit = params
 
@@ -413,7 +428,7 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         bX, bU, valid, count = _insert(state.X, state.U, state.valid, state.count,
                                        jnp.concatenate([Xo, Xn], 1), jnp.concatenate([Uo, Un], 1))
         new = state.replace(X=bX, U=bU, valid=valid, count=count,
-                            nominal=nominal, dynamics=dynamics,
+                            nominal=nominal, dynamics=dynamics, prior=prior,
                             trajectory=traj, controller=ctrl, eta=eta,
                             params=params, opt_state=opt_state,
                             key=key, iteration=state.iteration + 1)
@@ -427,6 +442,7 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
             "ilqg_status": jnp.max(infos["status"], axis=0),  # [N] worst status over inner steps
             "policy_loss": fits["final_loss"][-1],
             "eta": eta,  # [N] trust-region weights for the next iteration
+            "em_iterations": em_iterations,  # [N] EM iterations of the prior fits ([] if shared)
         }
         metrics.update(health.iteration_health(  # statuses and the non-finite quantities
             state=state, dynamics=dynamics, trajectory=traj, controller=ctrl, params=params_fit,

@@ -231,3 +231,55 @@ def test_bad_input_raises(kwargs, match):
         fit_gmm(**args)
     with pytest.raises(ValueError, match="data"):
         fit_gmm(np.zeros(10), jax.random.key(0), 2, 3, 1e-6)
+
+
+def _standardized(data):
+    return (data - data.mean(0)) / data.std(0)
+
+
+def test_warm_start_equals_sklearn_from_the_same_mixture(mixture_data):
+    """EM started from a given mixture (GPS's warm start) is scikit-learn's EM started from
+    the same weights, means and precisions: the same mixture after 5 iterations. On
+    standardized data the relative ridge is sklearn's absolute reg_covar."""
+    import warnings
+
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.mixture import GaussianMixture
+
+    data = _standardized(mixture_data[0])
+    rng = np.random.default_rng(21)
+    init = GMM(weights=jnp.asarray([0.4, 0.35, 0.25]), means=jnp.asarray(data[rng.choice(len(data), 3)]),
+               covs=jnp.asarray(np.tile(np.eye(3), (3, 1, 1)) * rng.uniform(0.5, 2.0, (3, 1, 1))))
+    gmm, ll, iters = jax.jit(lambda d, k, i: fit_gmm(d, k, 3, 5, 1e-6, init=i, return_iterations=True))(
+        data, jax.random.key(0), init)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        sk = GaussianMixture(3, covariance_type="full", max_iter=5, tol=0.0, reg_covar=1e-6,
+                             weights_init=np.asarray(init.weights), means_init=np.asarray(init.means),
+                             precisions_init=np.linalg.inv(np.asarray(init.covs))).fit(data)
+    assert int(iters) == 5
+    np.testing.assert_allclose(np.asarray(gmm.weights), sk.weights_, rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(gmm.means), sk.means_, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(gmm.covs), sk.covariances_, atol=1e-9)
+    np.testing.assert_allclose(float(ll[-1]), _mean_loglik(data, gmm), rtol=1e-10)
+
+
+def test_convergence_test_stops_early_and_changes_nothing_beyond_tol(mixture_data):
+    """With tol, EM stops once an iteration gains less than tol: well before the cap on
+    well-separated data, with exactly the mixture of tol = 0 run for that many iterations,
+    loglik padded with its final value, and a final loglik within 100 tol of the cap's."""
+    data = mixture_data[0]
+    run = jax.jit(lambda n, tol: fit_gmm(data, jax.random.key(3), 3, n, 1e-6, tol=tol, return_iterations=True),
+                  static_argnums=(0, 1))
+    gmm, ll, iters = run(200, 1e-6)
+    n = int(iters)
+    assert 2 <= n < 100, n
+    ll = np.asarray(ll)
+    assert np.all(ll[n - 1:] == ll[-1]) and abs(ll[n - 1] - ll[n - 2]) < 1e-6
+    fixed, ll_fixed, it_fixed = run(n, 0.0)
+    assert int(it_fixed) == n
+    for a, b in zip(jax.tree.leaves(gmm), jax.tree.leaves(fixed)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+    _, ll_cap, it_cap = run(200, 0.0)
+    assert int(it_cap) == 200
+    assert abs(float(ll_cap[-1]) - ll[-1]) < 1e-4

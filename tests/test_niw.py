@@ -133,7 +133,7 @@ def small_problem():
 def test_niw_fit_equals_numpy_reference(small_problem, weighting):
     X, U, mask = small_problem
     cfg = dataclasses.replace(SMALL, prior_weighting=weighting, m=0.7, n0=1.3)
-    gmm, _ = prior_gmm(X, U, mask, jax.random.key(1), config=cfg)
+    gmm, *_ = prior_gmm(X, U, mask, jax.random.key(1), config=cfg)
     assert np.count_nonzero(np.asarray(gmm.weights)) == 3
     dyn = fit_from_gmm(X, U, mask, gmm, config=cfg)
     ref = _reference(X, U, mask, gmm, cfg)
@@ -148,7 +148,7 @@ def test_niw_fit_equals_numpy_reference(small_problem, weighting):
 
 def test_niw_jit_equals_eager_and_shapes(small_problem):
     X, U, mask = small_problem
-    gmm, _ = prior_gmm(X, U, mask, jax.random.key(1), config=SMALL)
+    gmm, *_ = prior_gmm(X, U, mask, jax.random.key(1), config=SMALL)
     dyn = fit_from_gmm(X, U, mask, gmm, config=SMALL)
     with jax.disable_jit():
         eager = fit_dynamics_from_gmm(X, U, mask, gmm, SMALL)
@@ -214,7 +214,7 @@ def test_per_timestep_prior_follows_the_right_component():
     U = U + np.where(first_half, u1, u2)[None, :, None]
     mask = np.ones(M)
     cfg = DynamicsConfig(num_components=2, em_iters=30, min_samples_per_component=0.0)
-    gmm, _ = prior_gmm(X, U, mask, jax.random.key(7), config=cfg)
+    gmm, *_ = prior_gmm(X, U, mask, jax.random.key(7), config=cfg)
     first = int(np.argmin(np.abs(np.asarray(gmm.means)[:, dx] - u1)))
     assert abs(float(gmm.means[1 - first, dx]) - u2) < 0.5
     Z = np.asarray(transition_points(jnp.asarray(X), jnp.asarray(U)))
@@ -260,7 +260,7 @@ def test_fit_all_equals_loop_over_conditions(conditions, shared):
         Z = jax.vmap(transition_points)(jnp.asarray(X), jnp.asarray(U))
         pts = Z.reshape(-1, Z.shape[-1])
         pw = jnp.repeat(jnp.asarray(mask, jnp.float64).reshape(-1), T)
-        gmm, _ = jax.jit(fit_gmm_on_points, static_argnames="config")(pts, pw, key, config=cfg)
+        gmm, *_ = jax.jit(fit_gmm_on_points, static_argnames="config")(pts, pw, key, config=cfg)
         loop = [fit_from_gmm(X[i], U[i], mask[i], gmm, config=cfg) for i in range(N)]
     else:
         keys = jax.random.split(key, N)

@@ -1,6 +1,7 @@
 """The gated ReLU policy and its regression (gpsjax.policy), against NumPy references."""
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -462,3 +463,20 @@ def test_fit_status_flags_nonfinite_data_and_results():
     x[0, 0], W[0] = np.inf, 0.0
     m = regress_jit(params, opt, x, u, jax.random.key(0), SMALL, W)[2]
     assert int(m["status"]) in (pf.STATUS_NONFINITE_DATA, pf.STATUS_NONFINITE)
+
+
+@pytest.mark.parametrize("P,B", [(63000, 1024), (97, 10), (1, 1), (64, 64)])
+def test_minibatch_walk_visits_every_point_once_per_pass(P, B):
+    """minibatch_indices is a bijection of the P points per P consecutive rows (as one
+    random permutation was), from any offset, and its stride is coprime with P."""
+    from gpsjax.policy.fit import golden_stride, minibatch_indices
+
+    a = golden_stride(P)
+    assert math.gcd(a, P) == 1
+    steps = -(-P // B)  # enough minibatches to cover P rows
+    for offset in (0, P // 3):
+        rows = np.concatenate([np.asarray(minibatch_indices(offset, i, B, P)) for i in range(steps)])[:P]
+        assert sorted(rows.tolist()) == list(range(P))
+    if P > 1000:  # a minibatch spreads over the points: every tenth of them is hit
+        first = np.asarray(minibatch_indices(0, 0, B, P))
+        assert np.all(np.bincount(first * 10 // P, minlength=10) > 0.8 * B / 10)

@@ -1,4 +1,5 @@
-"""Full-covariance Gaussian mixture fitted by EM, with a fixed iteration count compiled in.
+"""Full-covariance Gaussian mixture fitted by EM: an iteration cap compiled in, an optional
+convergence test and warm start.
 
 The GPS data buffer has a fixed size inside one jit, with rollouts not yet
 collected masked out; so every function here takes per-row ``weights`` and a
@@ -230,17 +231,28 @@ def fit_gmm(
     *,
     min_samples_per_component: float = 0.0,
     kmeans_iters: int = 10,
-) -> tuple[GMM, jax.Array]:
-    """EM for a full-covariance Gaussian mixture, ``num_iters`` iterations in one ``lax.scan``.
+    tol: float = 0.0,
+    init: GMM | None = None,
+    return_iterations: bool = False,
+):
+    """EM for a full-covariance Gaussian mixture, at most ``num_iters`` iterations.
 
     data: [N, D]; key: PRNG key; weights: [N] non-negative frequency weights (None = all 1,
     0 = masked out; at least one must be positive). ridge is relative to each dimension's
     spread (see the module docstring). min_samples_per_component > 0 caps the number of
     active components at sum(weights) / min_samples_per_component.
 
-    Returns (gmm, loglik): gmm in the data's units (weights: [K], means: [K, D],
-    covs: [K, D, D]); loglik: [num_iters], the weighted mean log-likelihood after each
-    iteration (loglik[-1] is that of the returned mixture).
+    tol > 0 stops EM once an iteration raises the weighted mean log-likelihood by less
+    than tol (scikit-learn's test; a re-seed, which may lower it, never stops it), after
+    at least 2 iterations; tol = 0 runs all num_iters. init: a mixture (data units, K
+    components) to start from instead of k-means++: its responsibilities are the first
+    M-step's (GPS warm-starts each iteration's prior from the last one).
+
+    Returns (gmm, loglik) or, with return_iterations, (gmm, loglik, iterations):
+    gmm in the data's units (weights: [K], means: [K, D], covs: [K, D, D]); loglik:
+    [num_iters], the weighted mean log-likelihood after each iteration, the entries
+    past an early stop holding the final value (loglik[-1] is that of the returned
+    mixture); iterations: [] int32, the EM iterations run.
     """
     data = jnp.asarray(data)
     if data.ndim != 2 or data.shape[0] < 1 or data.shape[1] < 1:
@@ -250,6 +262,7 @@ def fit_gmm(
     _check_positive("ridge", ridge)
     _check_positive("min_samples_per_component", min_samples_per_component, allow_zero=True)
     _check_positive("kmeans_iters", kmeans_iters, integer=True, allow_zero=True)
+    _check_positive("tol", tol, allow_zero=True)
     N, D = data.shape
     dtype = jnp.result_type(data.dtype, jnp.float64)
     data = data.astype(dtype)
@@ -278,20 +291,38 @@ def fit_gmm(
 
     # All the randomness in one draw (each random-number call costs compile time).
     u = jax.random.uniform(key, (num_iters + 1, K), dtype)
-    r0 = _kmeans_init(u[0], z, w, active, K, kmeans_iters)
+    if init is None:
+        r0 = _kmeans_init(u[0], z, w, active, K, kmeans_iters)
+    else:
+        if init.means.shape != (K, D):
+            raise ValueError(f"init has means of shape {init.means.shape}, expected {(K, D)}")
+        zm = (init.means - center) / scale
+        zc = init.covs / (scale[:, None] * scale[None, :])  # a fit's covs carry their ridge
+        pi0 = jnp.where(active, init.weights, 0.0)
+        r0, _ = _e_step(z, w, pi0 / jnp.maximum(jnp.sum(pi0), _tiny(z)), zm, zc)
 
-    def step(carry, uk):
-        r = carry[0]
-        pi, means, covs = _m_step(uk, z, w, r, active, num_active, ridge, global_cov)
-        r, ll = _e_step(z, w, pi, means, covs)
-        return (r, pi, means, covs), ll
+    def step(carry):
+        r, _, _, _, ll, k = carry
+        pi, means, covs = _m_step(u[k + 1], z, w, r, active, num_active, ridge, global_cov)
+        r, llk = _e_step(z, w, pi, means, covs)
+        return r, pi, means, covs, jnp.where(jnp.arange(num_iters) >= k, llk, ll), k + 1
 
-    init = (r0, jnp.zeros((K,), dtype), jnp.zeros((K, D), dtype), jnp.zeros((K, D, D), dtype))
-    (_, pi, means, covs), ll = lax.scan(step, init, u[1:])
+    def go(carry):
+        ll, k = carry[4], carry[5]
+        rise = ll[jnp.maximum(k - 1, 0)] - ll[jnp.maximum(k - 2, 0)]
+        return (k < num_iters) & ((k < 2) | (rise >= tol) | (rise < 0) | (tol <= 0))
+
+    carry = (r0, jnp.zeros((K,), dtype), jnp.zeros((K, D), dtype), jnp.zeros((K, D, D), dtype),
+             jnp.zeros((num_iters,), dtype), jnp.zeros((), jnp.int32))
+    if tol > 0:
+        _, pi, means, covs, ll, iters = lax.while_loop(go, step, carry)
+    else:  # a scan of known length: cheaper to compile and to differentiate
+        _, pi, means, covs, ll, iters = lax.fori_loop(0, num_iters, lambda _, c: step(c), carry)
     gmm = GMM(
         weights=pi,
         means=center + means * scale,
         covs=covs * scale[:, None] * scale[None, :],
     )
     # Density in the data's units: divide by the Jacobian of the standardization.
-    return gmm, ll - jnp.sum(jnp.log(scale))
+    ll = ll - jnp.sum(jnp.log(scale))
+    return (gmm, ll, iters) if return_iterations else (gmm, ll)

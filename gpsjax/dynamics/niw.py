@@ -89,7 +89,11 @@ STATUS_NONFINITE = 3  # the fit (F, f, Sigma, x0_mean, x0_cov) is not finite
 class DynamicsConfig:
     """Hyperparameters of the dynamics fit (static: hashable, one compile per value).
 
-    num_components: mixture components K. em_iters: EM iterations (fixed, compiled in).
+    num_components: mixture components K. em_iters: EM iterations at most (compiled in).
+    em_tol: EM stops once an iteration raises the mean log-likelihood per point by less
+    (0: always em_iters). em_iters_warm: the cap when EM starts from a given mixture
+    (GPS starts each iteration's EM from the last one, GPSConfig.warm_start_prior): EM
+    then continues over GPS iterations, and a few per iteration follow the data.
     gmm_ridge, sigma_ridge: covariance ridges of the mixture and of the NIW posterior,
     both relative to each dimension's variance. m, n0: prior strengths (paper: 1, 1).
     shared_prior: one mixture over all conditions' points instead of one per condition.
@@ -102,6 +106,8 @@ class DynamicsConfig:
 
     num_components: int = 8
     em_iters: int = 50
+    em_tol: float = 1e-3
+    em_iters_warm: int = 10
     gmm_ridge: float = 1e-6
     sigma_ridge: float = 1e-6
     m: float = 1.0
@@ -129,10 +135,12 @@ class DynamicsConfig:
 
         integer("num_components", 1)
         integer("em_iters", 1)
+        integer("em_iters_warm", 1)
         integer("kmeans_iters", 0)
         for name in ("gmm_ridge", "sigma_ridge", "m", "n0"):
             real(name, positive=True)
         real("min_samples_per_component", positive=False)
+        real("em_tol", positive=False)
         if not isinstance(self.shared_prior, bool):
             fail("shared_prior", self.shared_prior, "must be a bool")
         if self.prior_weighting not in PRIOR_WEIGHTINGS:
@@ -256,8 +264,11 @@ def _gmm_points(Z: jax.Array, w: jax.Array) -> tuple[jax.Array, jax.Array]:
     return Z.reshape(-1, D), jnp.broadcast_to(w[..., None], Z.shape[:-1]).reshape(-1)
 
 
-def fit_gmm_on_points(points: jax.Array, pw: jax.Array, key: jax.Array, config: DynamicsConfig):
-    """The prior mixture over transition points [P, D] with weights [P] -> (GMM, loglik: [em_iters])."""
+def fit_gmm_on_points(points: jax.Array, pw: jax.Array, key: jax.Array, config: DynamicsConfig,
+                      init: GMM | None = None):
+    """The prior mixture over transition points [P, D] with weights [P], from k-means++ or
+    from the mixture init -> (GMM, loglik: [em_iters] (init: [em_iters_warm]), EM
+    iterations run: [])."""
     k_sub, k_em = jax.random.split(key)
     cap = config.max_gmm_points
     if cap is not None and cap < points.shape[0]:
@@ -269,21 +280,26 @@ def fit_gmm_on_points(points: jax.Array, pw: jax.Array, key: jax.Array, config: 
         points,
         k_em,
         config.num_components,
-        config.em_iters,
+        config.em_iters if init is None else config.em_iters_warm,
         config.gmm_ridge,
         pw,
         min_samples_per_component=config.min_samples_per_component,
         kmeans_iters=config.kmeans_iters,
+        tol=config.em_tol,
+        init=init,
+        return_iterations=True,
     )
 
 
-def fit_prior_gmm(X: jax.Array, U: jax.Array, mask: jax.Array, key: jax.Array, config: DynamicsConfig):
+def fit_prior_gmm(X: jax.Array, U: jax.Array, mask: jax.Array, key: jax.Array, config: DynamicsConfig,
+                  init: GMM | None = None):
     """The mixture ``fit_dynamics`` uses for one condition. X: [M, T+1, dx], U: [M, T, du], mask: [M].
 
-    Returns (GMM, loglik: [em_iters]).
+    init: a mixture to warm-start EM from (see fit_gmm). Returns (GMM, loglik: [em_iters],
+    EM iterations run: []).
     """
     X, U, w = _check_condition(X, U, mask, batch=False)
-    return fit_gmm_on_points(*_gmm_points(transition_points(X, U), w), key, config)
+    return fit_gmm_on_points(*_gmm_points(transition_points(X, U), w), key, config, init)
 
 
 def fit_dynamics_from_gmm(
@@ -339,8 +355,19 @@ def fit_dynamics(
     key: PRNG key -> LinearGaussianDynamics with F: [T, dx, dx+du], f: [T, dx],
     Sigma: [T, dx, dx], x0_mean: [dx], x0_cov: [dx, dx].
     """
-    gmm, _ = fit_prior_gmm(X, U, mask, key, config)
+    gmm, *_ = fit_prior_gmm(X, U, mask, key, config)
     return fit_dynamics_from_gmm(X, U, mask, gmm, config)
+
+
+def fit_shared_prior(X: jax.Array, U: jax.Array, mask: jax.Array, key: jax.Array, config: DynamicsConfig,
+                     init: GMM | None = None):
+    """One mixture over the points of every condition (config.shared_prior).
+
+    X: [N, M, T+1, dx]; U: [N, M, T, du]; mask: [N, M]; init: a mixture to warm-start
+    EM from -> (GMM, loglik: [em_iters], EM iterations run: []).
+    """
+    X, U, w = _check_condition(X, U, mask, batch=True)
+    return fit_gmm_on_points(*_gmm_points(transition_points_all(X, U), w), key, config, init)
 
 
 def fit_dynamics_all(
@@ -354,7 +381,7 @@ def fit_dynamics_all(
     """
     X, U, w = _check_condition(X, U, mask, batch=True)
     if config.shared_prior:
-        gmm, _ = fit_gmm_on_points(*_gmm_points(transition_points_all(X, U), w), key, config)
+        gmm, *_ = fit_shared_prior(X, U, w, key, config)
         fit = lambda X, U, w: fit_dynamics_from_gmm(X, U, w, gmm, config)
         dyn = jax.vmap(fit)(X, U, w)
     else:

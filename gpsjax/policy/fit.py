@@ -57,8 +57,8 @@ class PolicyFitConfig:
     use_precision: weight each error by its controller's precision (``precision``
       argument of :func:`fit_policy`, required then).
     optimizer: "adam" (default) or "sgd".
-    batch_size: points per step, at most all of them (consecutive windows of one random
-      permutation of the points, so none repeats before all were used); None: the
+    batch_size: points per step, at most all of them (consecutive windows of a walk through
+      the points, minibatch_indices, so none repeats before all were used); None: the
       full batch every step. The default, 1024, is about a tenth of the paper's
       10 x 50 x 21 points: on a CPU a step costs about 5x less than a full-batch
       one and fits the benchmark's linear controller as well (benchmarks/policy.md);
@@ -192,6 +192,30 @@ def _loss(net, params: PolicyParams, x, u, W):
     return jnp.mean(jnp.einsum("pi,pij,pj->p", e, W, e))
 
 
+def golden_stride(P: int) -> int:
+    """The stride of minibatch_indices: the integer coprime with P nearest to P (sqrt 5 - 1) / 2."""
+    a = round(P * (math.sqrt(5.0) - 1.0) / 2.0)
+    for d in range(P):
+        for c in (a - d, a + d):
+            if 0 < c < P and math.gcd(c, P) == 1:
+                return c
+    return 1  # P = 1
+
+
+def minibatch_indices(offset, i, B: int, P: int) -> jax.Array:
+    """Minibatch i (of B rows) of a walk through P points: rows (a j + offset) mod P for
+    j = i B, ..., i B + B - 1, with a = golden_stride(P) coprime with P.
+
+    A bijection of [0, P) per P consecutive rows, so no point repeats before all have
+    been used, as with a random permutation; and each minibatch, a golden-ratio (Weyl)
+    sequence, spreads evenly over the points' conditions and timesteps. It costs no sort:
+    a random permutation of the 63,000 default points was 40 % of GPS's inner loop.
+    offset: [] int (random); i: [] int -> [B] int.
+    """
+    j = i * B + jnp.arange(B)
+    return (golden_stride(P) * (j % P) + offset) % P
+
+
 def regress_policy(
     params: PolicyParams,
     opt_state: optax.OptState,
@@ -204,7 +228,8 @@ def regress_policy(
     """``config.num_steps`` optimizer steps of least squares pi(x) ~ u.
 
     x: [P, dx]; u: [P, du]; W: [P, du, du] weights on the normalized error or None.
-    key: the permutation the minibatches walk through (unused with full batch).
+    key: where the minibatches' walk through the points starts (minibatch_indices; unused
+    with full batch).
     Returns the new params and optimizer state, and metrics:
     loss: [num_steps] (the loss of the (mini)batch before each step),
     initial_loss, final_loss (full batch, before the first and after the last step),
@@ -222,17 +247,14 @@ def regress_policy(
     opt = make_optimizer(config)
     grad_fn = jax.value_and_grad(_loss)
 
-    # Minibatches walk through one random permutation of the points, wrapping around:
-    # no point repeats before all have been used, and a step costs a gather of B rows
-    # instead of a fresh permutation (a sort of all P points).
-    perm = jax.random.permutation(key, P) if B is not None else None
+    offset = jax.random.randint(key, (), 0, P) if B is not None else None
 
     def step(carry, i):
         net, state = carry
         if B is None:
             xb, ub, Wb = x, u, W
         else:
-            idx = perm[(i * B + jnp.arange(B)) % P]
+            idx = minibatch_indices(offset, i, B, P)
             xb, ub, Wb = x[idx], u[idx], None if W is None else W[idx]
         loss, g = grad_fn(net, params, xb, ub, Wb)
         updates, state = opt.update(g, state, net)
