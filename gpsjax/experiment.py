@@ -585,6 +585,29 @@ def _git_commit() -> Optional[str]:
     return head + ("-dirty" if dirty else "")
 
 
+def default_cache_dir() -> Path:
+    """Where the CLI keeps JAX's persistent compilation cache: $XDG_CACHE_HOME/gpsjax/jax
+    (~/.cache/gpsjax/jax by default)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "gpsjax" / "jax"
+
+
+def use_compilation_cache(path) -> Optional[str]:
+    """Turn JAX's persistent compilation cache on in `path` (None: leave JAX's setting as it
+    is), so a second run of a configuration loads its programs instead of compiling them.
+    Returns the cache folder in use (None when off); results.json records it."""
+    if path is not None:
+        path = Path(path).expanduser()
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ValueError(f"cache_dir={str(path)!r}: cannot be created ({e})") from None
+        jax.config.update("jax_compilation_cache_dir", str(path))
+        # every program of a run is worth keeping: the iteration compiles in seconds
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return jax.config.jax_compilation_cache_dir
+
+
 def device() -> str:
     """The device the programs run on, e.g. "cpu (1 device)", "NVIDIA H100 ... (gpu, 1 device)"."""
     d = jax.devices()
@@ -963,7 +986,8 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
         results = {"config": config, "fills_g": task_cfg.fills.tolist(), "iterations": rows,
                    "converged_iteration": None, "summary": None, "generalization": None,
                    "timing": timing, "device": device(), "devices_used": devices,
-                   "versions": versions(), "status": "running", "stopped": None}
+                   "versions": versions(), "compilation_cache": use_compilation_cache(None),
+                   "status": "running", "stopped": None}
 
         def refresh():
             results["summary"] = summarize(results)
@@ -1158,6 +1182,11 @@ def main(
     devices: Optional[int] = typer.Option(None, help="Devices to split the seeds over (each runs "
                                           "seeds / devices of them); must divide --seeds. Default: "
                                           "the most of JAX's devices that divide --seeds."),
+    compilation_cache: bool = typer.Option(True, help="Keep compiled programs in JAX's persistent "
+                                           "cache (--cache-dir), so a rerun of a configuration starts at once."),
+    cache_dir: Path = typer.Option(None, help="The compilation cache's folder (default "
+                                   "$XDG_CACHE_HOME/gpsjax/jax, i.e. ~/.cache/gpsjax/jax).",
+                                   show_default=False),
     overrides: Optional[list[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="Advanced: override any config field, "
                                         "SECTION.FIELD=VALUE with SECTION rig, task or gps (nested: "
                                         "gps.policy_fit.num_steps=50), VALUE as JSON. Repeatable; "
@@ -1178,6 +1207,8 @@ def main(
         rig_cfg, task_cfg, gps_cfg = apply_overrides(rig_cfg, task_cfg, gps_cfg, overrides or ())
         validate(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds, seed=seed,
                  eval_fills=eval_fills)
+        if compilation_cache:
+            use_compilation_cache(cache_dir or default_cache_dir())
         res = run_experiment(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds, seed=seed,
                              out=out, resume=resume, overwrite=overwrite, eval_fills=eval_fills,
                              progress=progress, figures=figures, max_to_keep=max_to_keep,

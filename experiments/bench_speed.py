@@ -1,0 +1,186 @@
+"""Old code against new, side by side in one run on one machine: rig rollouts, one GPS
+iteration for several seed counts, and (on the CPU) the whole `make pour`.
+
+    python experiments/bench_speed.py --baseline DIR [--batches 10,1024] [--seeds 1]
+                                      [--pour] [--repeats 3]
+
+DIR holds the code to compare with (a checkout of the commit before the change, e.g.
+`git worktree add /tmp/base <commit>`; only its gpsjax/ and experiments/pour.py are
+used). Each measurement runs in a fresh subprocess with PYTHONPATH set to one tree, so
+both trees use the same benchmark code (bench_rig.mjx_row, bench_gps.run) and the same
+interpreter. Writes benchmarks/speed[_<platform>].json and .md, and with several seed
+counts docs/figures/gpu_seed_scaling.png (seed-iterations per second against seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+COLUMNS = ["measurement", "old_compile_s", "new_compile_s", "old_run_s", "new_run_s", "speedup",
+           "new_rate"]
+
+
+def _worker(kind: str, arg: int, repeats: int) -> dict:
+    """Runs in the subprocess: one measurement of the gpsjax on PYTHONPATH."""
+    sys.path.insert(0, str(HERE))
+    import jax
+
+    if kind == "rig":
+        import bench_rig
+
+        r = bench_rig.mjx_row(arg, repeats=repeats)
+        return {"compile_s": r["compile_s"], "run_s": r["run_s"], "rate": r["physics_steps_per_s"],
+                "unit": "physics steps/s"}
+    if kind == "gps":
+        import bench_gps
+
+        r = bench_gps.run((arg,), parts=False)[0]
+        return {"compile_s": r["compile_s"], "run_s": r["run_s"], "rate": r["seed_iterations_per_s"],
+                "unit": "seed-iterations/s", "device": str(jax.devices()[0].device_kind)}
+    raise ValueError(kind)
+
+
+def _env(tree: Path) -> dict:
+    """The environment of a subprocess that imports gpsjax from `tree` (first on the path)."""
+    path = os.pathsep.join([str(tree)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return dict(os.environ, PYTHONPATH=path, PYTHONUNBUFFERED="1")
+
+
+def measure(tree: Path, kind: str, arg: int, repeats: int, timeout: float) -> dict:
+    env = _env(tree)
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind, str(arg), str(repeats)]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
+    if p.returncode or not lines:
+        raise RuntimeError(f"{kind} {arg} on {tree} failed:\n{p.stdout[-2000:]}\n{p.stderr[-4000:]}")
+    return json.loads(lines[-1])
+
+
+def pour_time(tree: Path, cache: Path | None, timeout: float) -> float:
+    """Wall seconds of `python experiments/pour.py` with the defaults (as `make pour` runs
+    it after the install), into a fresh folder; the new tree with the compilation cache
+    in `cache`."""
+    env = _env(tree)
+    with tempfile.TemporaryDirectory() as out:
+        cmd = [sys.executable, str(tree / "experiments" / "pour.py"), "--out", out, "--no-progress"]
+        if cache is not None:
+            cmd += ["--cache-dir", str(cache)]
+        t0 = time.perf_counter()
+        p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+        wall = time.perf_counter() - t0
+    if p.returncode:
+        raise RuntimeError(f"pour.py on {tree} failed:\n{p.stderr[-4000:]}")
+    return wall
+
+
+def row(name: str, old: dict | None, new: dict) -> dict:
+    r = {"measurement": name, "new_compile_s": new["compile_s"], "new_run_s": new["run_s"],
+         "new_rate": f"{new['rate']:.3g} {new['unit']}" if "rate" in new else ""}
+    if old is not None:
+        r.update(old_compile_s=old["compile_s"], old_run_s=old["run_s"],
+                 speedup=f"{old['run_s'] / new['run_s']:.2f}x")
+    return r
+
+
+def seed_figure(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = [(r["seeds"], r["new_rate"], r.get("old_rate")) for r in rows]
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label="new")
+    olds = [(p[0], p[2]) for p in pts if p[2] is not None]
+    if olds:
+        ax.plot(*zip(*olds), "s--", label="old")
+    ax.set(xscale="log", yscale="log", xlabel="seeds in one program",
+           ylabel="seed-iterations / s", title="One GPS iteration, 10 conditions, T = 50")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
+def main():
+    if len(sys.argv) > 1 and sys.argv[1] == "--worker":
+        import gpsjax  # noqa: F401  (float64)
+
+        print(json.dumps(_worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))), flush=True)
+        return
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--baseline", type=Path, help="the old code's tree (none: new only)")
+    p.add_argument("--batches", default="10,1024", help="rig batch sizes")
+    p.add_argument("--seeds", default="1", help="GPS seed counts")
+    p.add_argument("--old-seeds", default=None, help="seed counts also run on the old code (default all)")
+    p.add_argument("--pour", action="store_true", help="also time the whole pour.py (CPU)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--timeout", type=float, default=1800.0, help="seconds per measurement")
+    p.add_argument("--note", default="")
+    a = p.parse_args()
+    trees = {"new": ROOT}
+    if a.baseline is not None:
+        if not (a.baseline / "gpsjax").is_dir():
+            p.error(f"--baseline {a.baseline}: holds no gpsjax/ package")
+        trees["old"] = a.baseline.resolve()
+    old_seeds = None if a.old_seeds is None else {int(s) for s in a.old_seeds.split(",") if s}
+    rows, seed_rows = [], []
+
+    def both(kind, arg, old_too=True):
+        got = {}
+        for name, tree in trees.items():
+            if name == "old" and not old_too:
+                continue
+            got[name] = measure(tree, kind, arg, a.repeats, a.timeout)
+            print(kind, arg, name, got[name], flush=True)
+        return got.get("old"), got["new"]
+
+    device = None
+    for B in (int(b) for b in a.batches.split(",") if b):
+        old, new = both("rig", B)
+        rows.append(row(f"rig rollouts, batch {B} (2,500 physics steps each)", old, new))
+    for K in (int(s) for s in a.seeds.split(",") if s):
+        old, new = both("gps", K, old_seeds is None or K in old_seeds)
+        device = new.get("device")
+        rows.append(row(f"one GPS iteration, {K} seed{'s' * (K > 1)}", old, new))
+        seed_rows.append({"seeds": K, "new_rate": new["rate"], "old_rate": old and old["rate"]})
+        if K >= 1024:
+            rows[-1]["measurement"] += f" (x 40 iterations: {40 * new['run_s']:.0f} s)"
+    if a.pour:
+        cache = Path(tempfile.mkdtemp(prefix="gpsjax_cache_"))
+        cold, warm = pour_time(ROOT, cache, a.timeout), pour_time(ROOT, cache, a.timeout)
+        print("pour new", cold, warm, flush=True)
+        old = pour_time(trees["old"], None, a.timeout) if "old" in trees else None
+        print("pour old", old, flush=True)
+        rows.append({"measurement": "python experiments/pour.py (make pour after the install), "
+                                    "cold compilation cache", "new_run_s": cold, "old_run_s": old,
+                     "speedup": f"{old / cold:.2f}x" if old else ""})
+        rows.append({"measurement": "the same, warm compilation cache (second run)", "new_run_s": warm,
+                     "old_run_s": old, "speedup": f"{old / warm:.2f}x" if old else ""})
+
+    sys.path.insert(0, str(HERE))
+    import jax
+    from bench_common import write
+
+    plat = jax.devices()[0].platform
+    note = (f"old = {trees['old']}, new = this tree; every number from a fresh subprocess. "
+            if "old" in trees else "") + (f"Device: {device}. " if device else "") + a.note
+    print(write("speed", rows, COLUMNS, f"Old code against new ({plat})",
+                suffix="" if plat == "cpu" else f"_{plat}", note=note))
+    if len(seed_rows) > 1:
+        seed_figure(seed_rows, ROOT / "docs" / "figures" / f"seed_scaling_{plat}.png")
+        (ROOT / "benchmarks" / f"seed_scaling_{plat}.json").write_text(json.dumps(seed_rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()
