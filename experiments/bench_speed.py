@@ -127,6 +127,7 @@ def main():
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--timeout", type=float, default=1800.0, help="seconds per measurement")
     p.add_argument("--note", default="")
+    p.add_argument("--name", default="speed", help="benchmarks/<name>[_<platform>].{json,md}")
     a = p.parse_args()
     trees = {"new": ROOT}
     if a.baseline is not None:
@@ -175,11 +176,11 @@ def main():
     plat = jax.devices()[0].platform
     note = (f"old = {trees['old']}, new = this tree; every number from a fresh subprocess. "
             if "old" in trees else "") + (f"Device: {device}. " if device else "") + a.note
-    print(write("speed", rows, COLUMNS, f"Old code against new ({plat})",
+    print(write(a.name, rows, COLUMNS, f"Old code against new ({plat})",
                 suffix="" if plat == "cpu" else f"_{plat}", note=note))
     if len(seed_rows) > 1:
-        seed_figure(seed_rows, ROOT / "docs" / "figures" / f"seed_scaling_{plat}.png")
-        (ROOT / "benchmarks" / f"seed_scaling_{plat}.json").write_text(json.dumps(seed_rows, indent=2))
+        seed_figure(seed_rows, ROOT / "docs" / "figures" / f"{a.name}_seed_scaling_{plat}.png")
+        (ROOT / "benchmarks" / f"{a.name}_seed_scaling_{plat}.json").write_text(json.dumps(seed_rows, indent=2))
 
 
 if __name__ == "__main__":
