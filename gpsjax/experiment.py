@@ -474,6 +474,25 @@ _WORST = {"ilqg_status": "ilqg_status_max", "dynamics_status": "dynamics_status_
           "policy_fit_status": "policy_fit_status_max"}
 
 
+def robustness(eval_errors, tolerance: float = TOLERANCE_G) -> dict:
+    """Per seed, the held policy's errors on the eval draws: eval_errors [K, N, D] (g) ->
+    lists of K: mean_abs_error_g, p90_abs_error_g (90th percentile of |error| over the
+    N D rollouts), max_abs_error_g, within_tolerance (the fraction within +-tolerance),
+    converged (every draw of every condition within it); and per_condition_mean_abs_g
+    [K][N]. NaN rollouts count as outside the tolerance (and make the statistics NaN)."""
+    a = np.abs(np.asarray(eval_errors, np.float64))
+    K = a.shape[0]
+    flat = a.reshape(K, -1)
+    with np.errstate(invalid="ignore"):
+        inside = np.where(np.isfinite(flat), flat <= tolerance, False)
+        return {"mean_abs_error_g": flat.mean(1).tolist(),
+                "p90_abs_error_g": np.percentile(flat, 90, axis=1).tolist(),
+                "max_abs_error_g": flat.max(1).tolist(),
+                "within_tolerance": inside.mean(1).tolist(),
+                "converged": inside.all(1).tolist(),
+                "per_condition_mean_abs_g": a.mean(2).tolist()}
+
+
 def iteration_row(i: int, metrics: dict, wall_s: float, seed: int = 0) -> dict:
     """One entry of results["iterations"] from the [K, ...] metrics of iteration i.
 
@@ -483,6 +502,7 @@ def iteration_row(i: int, metrics: dict, wall_s: float, seed: int = 0) -> dict:
     """
     e = np.asarray(metrics["errors_g"], np.float64)  # [K, N]
     K = e.shape[0]
+    ev = np.asarray(metrics["eval_errors_g"], np.float64)  # [K, N, D]
     mask = np.asarray(metrics.get("nonfinite", np.zeros(K, np.int32))).reshape(K)
     bad = health.names(int(np.bitwise_or.reduce(mask)))
     with np.errstate(invalid="ignore"):
@@ -493,6 +513,9 @@ def iteration_row(i: int, metrics: dict, wall_s: float, seed: int = 0) -> dict:
             "max_abs_error_g": float(np.max(np.abs(e))),
             "std_error_g": float(np.std(e)),
             "cost": float(np.mean(metrics["cost"])),
+            # the held policy on the run's D fixed scale-delay draws per condition
+            "eval_errors_g": (ev[0] if K == 1 else ev).tolist(),
+            "eval": robustness(ev),
             "wall_s": float(wall_s),
             "status": "nonfinite" if bad else "ok",
             "nonfinite": bad,
@@ -503,7 +526,7 @@ def iteration_row(i: int, metrics: dict, wall_s: float, seed: int = 0) -> dict:
                 _WORST.get(k, k): (int(np.max(v)) if k in _WORST else
                                    int(np.bitwise_or.reduce(np.asarray(v).reshape(-1))) if k == "nonfinite"
                                    else float(np.mean(v)))
-                for k, v in sorted(metrics.items()) if k not in ("errors_g", "cost")
+                for k, v in sorted(metrics.items()) if k not in ("errors_g", "cost", "eval_errors_g")
             },
         }
     return finite_or_none(row)
@@ -550,6 +573,15 @@ def summarize(results: dict, tolerance: float = TOLERANCE_G, by: int = 33) -> di
         "final_mean_abs_error_g": [float(np.mean(np.abs(e[-1, k]))) if e.size else None for k in range(K)],
         "final_max_abs_error_g": [float(np.max(np.abs(e[-1, k]))) if e.size else None for k in range(K)],
     }
+    rows = [r for r in results["iterations"] if r.get("eval")]
+    if rows:  # robustness on the eval draws: the first iteration from which every draw of
+        # every condition stays within the tolerance, and the final policy's statistics
+        conv = np.asarray([[bool(c) for c in r["eval"]["converged"]] for r in rows])  # [I, K]
+        its_e = np.asarray([r["iteration"] for r in rows])
+        per["eval_converged_iteration"] = [_first(conv[:, k], its_e) for k in range(K)]
+        per["eval_converged_stays_iteration"] = [_first_staying(conv[:, k], its_e) for k in range(K)]
+        for key in ("mean_abs_error_g", "p90_abs_error_g", "max_abs_error_g", "within_tolerance"):
+            per["final_eval_" + key] = rows[-1]["eval"][key]
     out = {k: (v[0] if K == 1 else v) for k, v in per.items()}
     out["tolerance_g"] = tolerance
     out["seeds_converged_by"] = {"iteration": by, "seeds": sum(
@@ -637,16 +669,21 @@ def write_json(path: Path, obj) -> None:
 
 
 def errors_csv(results: dict) -> str:
-    """iteration, seed, e_0 .. e_{N-1}: one line per iteration and seed."""
+    """iteration, seed, e_0 .. e_{N-1} (the single rollouts), then the eval draws' mean,
+    90th percentile and max |error|, fraction within the tolerance and converged (0/1):
+    one line per iteration and seed."""
     seed0 = results["config"]["experiment"]["seed"]
     e = errors_array(results)
     N = len(results["fills_g"])
+    stats = ("mean_abs_error_g", "p90_abs_error_g", "max_abs_error_g", "within_tolerance", "converged")
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["iteration", "seed"] + [f"e_{c}" for c in range(N)])
+    w.writerow(["iteration", "seed"] + [f"e_{c}" for c in range(N)] + [f"eval_{k}" for k in stats])
     for r, ei in zip(results["iterations"], e):
         for k, ek in enumerate(ei):
-            w.writerow([r["iteration"], seed0 + k] + [repr(float(x)) for x in ek])
+            ev = [r["eval"][q][k] if r.get("eval") else None for q in stats]
+            ev = [repr(float(x)) if x is not None else "nan" for x in ev]
+            w.writerow([r["iteration"], seed0 + k] + [repr(float(x)) for x in ek] + ev)
     return buf.getvalue()
 
 

@@ -50,13 +50,42 @@ from gpsjax.policy import (PolicyFitConfig, PolicyParams, fit_policy, fit_policy
                            init_opt_state, init_policy, policy_apply, regress_policy)
 
 
+STEP_RULES = ("kl", "legacy")
+_ETA_BISECTION_STEPS = 10  # halves log eta's bracket (of [1e-2, 1e6] by default) to 2 %
+
+
 @dataclasses.dataclass(frozen=True)
 class GPSConfig:
     """The algorithm's settings (the task and the rig are configured apart).
 
-    inner_steps: iLQG step + policy fit pairs per iteration (the paper: 10).
+    step_rule: how far each iteration moves and what it keeps.
+        "legacy" (default): eta_c x / eta_factor after each accepted iteration by
+        whether condition c's cost fell, the paper's lam term and inner loop, the whole
+        iteration rejected when its summed cost rose (reject_worse; see eta below).
+        "kl" (experimental, RESULTS.md; MDGPS, Montgomery & Levine 2016, with the step adjustment of
+        Levine & Abbeel 2014 as in cbfinn/gps): on every condition c the iLQG step is
+        the one whose trajectory stays within a KL bound eps_c of the policy that
+        collected the data, KL = mean_t ||u_t - pi_old(x_t)||^2 / (2 explore_std^2)
+        along the model's predicted trajectory (the KL of two policies with the shared
+        covariance explore_std^2), the weight eta_c of eta_c ||u - pi_old(x)||^2
+        found by bisection in log eta over [eta_min, eta_max]. eps_c = kl_step *
+        step_mult_c, and step_mult_c moves by predicted / (2 (predicted - actual))
+        (clipped to [0.1, 5]) within [step_mult_min, step_mult_max], where predicted
+        is the model's improvement of the task cost along the trajectory and actual
+        the measured one: the mean cost over the eval_draws fixed scale-delay draws
+        of the new policy against the old one's on the same draws. A step whose model
+        was right grows the next; one that was not shrinks it. Meant with inner_steps
+        1, lam 0, reject_worse off, eta_min 1e-2, eta_max 1e6 (MDGPS's C- and S-step).
+    kl_step: the base bound, per timestep (2: an RMS change of 2 explore_std).
+    eval_draws: D, the fixed scale-delay draws on which every iteration evaluates the
+        new policy on every condition (the same keys for the whole run, so that
+        iteration compares with iteration); also what "actual" improvement means.
+    compare_on_eval: legacy rule: compare new and old policy (reject_worse, the eta
+        rule) by their mean cost over the eval draws instead of one common draw.
+    inner_steps: iLQG step + policy fit pairs per iteration (the paper: 10; MDGPS: 1).
     lam: the weight of the paper's policy term lam ||u - pi(x)||^2 (rad/s)^-2, which
-        pulls every iLQG step toward the policy as the inner loop refits it.
+        pulls every iLQG step toward the policy as the inner loop refits it (0 with the
+        KL rule: the bound to pi_old is the step's only tie).
     eta, eta_min, eta_max, eta_factor: the trust region, per condition: the weight of
         eta_c ||u - pi_old(x)||^2, where pi_old is the policy that collected the
         data (frozen for the iteration). For policies with one shared covariance
@@ -74,7 +103,7 @@ class GPSConfig:
         rolled out with the same rig keys (the same scale delay and noise), so the
         comparison measures the policies, not the draw of the delay.
     reject_worse: keep the old policy when the new one's summed cost over all
-        conditions (same rig keys) is higher; the step is retried next iteration
+        conditions (same rig keys; with the KL rule, the eval draws) is higher; the step is retried next iteration
         with the larger eta_c and the new rollouts as extra data. Without it one bad
         step can tip every condition into never pouring, where the local models
         see no flow and give no way back.
@@ -95,6 +124,12 @@ class GPSConfig:
     """
 
     history: int = 4
+    step_rule: str = "legacy"
+    kl_step: float = 2.0
+    step_mult_min: float = 0.1
+    step_mult_max: float = 10.0
+    eval_draws: int = 8
+    compare_on_eval: bool = False
     inner_steps: int = 10
     lam: float = 100.0
     eta: float = 100.0
@@ -116,11 +151,18 @@ class GPSConfig:
     policy_fit: PolicyFitConfig = PolicyFitConfig()
 
     def __post_init__(self):
-        check_ints(self, ("history", "inner_steps", "initial_rollouts", "max_rollouts", "fit_recent"))
+        if self.step_rule not in STEP_RULES:
+            raise ValueError(f"step_rule={self.step_rule!r}: must be one of {STEP_RULES}")
+        check_ints(self, ("history", "inner_steps", "initial_rollouts", "max_rollouts", "fit_recent",
+                          "eval_draws"))
+        check_numbers(self, ("kl_step", "step_mult_min", "step_mult_max"))
+        if not self.step_mult_min <= 1.0 <= self.step_mult_max:
+            raise ValueError(f"step_mult_min={self.step_mult_min!r}, step_mult_max={self.step_mult_max!r}: "
+                             f"must bracket 1 (the first step is kl_step)")
         check_ints(self, ("samples_per_iteration", "policy_rollouts"), lo=0)
         check_numbers(self, ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max"), positive=False)
         check_numbers(self, ("eta_factor",))
-        check_bools(self, ("reject_worse", "warm_start_prior"))
+        check_bools(self, ("reject_worse", "warm_start_prior", "compare_on_eval"))
         check_instances(self, cost=PouringCost, dynamics=DynamicsConfig, ilqg=ILQGConfig,
                         policy_fit=PolicyFitConfig)
         if not self.eta_factor >= 1.0:
@@ -149,7 +191,9 @@ class GPSState:
     (X [N, T+1, dx], U [N, T, du]), where iLQG starts. dynamics, trajectory,
     controller: the last fit and iLQG result, with a leading [N]. lam: [N] the
     policy term's weights and eta: [N] the trust-region weights (both traced, so a
-    sweep over them is one program). params, opt_state: the policy and its optimizer.
+    sweep over them is one program); step_mult: [N] the KL rule's step multipliers;
+    held_cost: [N] the held policy's mean cost over the eval draws (0 before the first
+    iteration); eval_key: the key of the run's fixed eval draws. params, opt_state: the policy and its optimizer.
     key; iteration.
     """
 
@@ -164,6 +208,9 @@ class GPSState:
     controller: LinearGaussianController
     lam: jax.Array
     eta: jax.Array
+    step_mult: jax.Array
+    held_cost: jax.Array
+    eval_key: jax.Array
     params: PolicyParams
     opt_state: Any
     key: jax.Array
@@ -193,6 +240,17 @@ def rig_policy(params: PolicyParams, n: int, noise_std=0.0):
 def controller_rig_policy(ctrl: LinearGaussianController, n: int, noise_std=0.0):
     """One condition's linear-Gaussian controller (its mean) as the rig runs it."""
     return history_policy(lambda x, t: controller_mean(ctrl, x, t), n, noise_std)
+
+
+def adjust_step(step_mult, predicted, actual, lo: float, hi: float):
+    """The step multiplier after an iteration (Levine & Abbeel 2014; cbfinn/gps's MDGPS):
+    x predicted / (2 (predicted - actual)), that factor clipped to [0.1, 5], the result to
+    [lo, hi]. For a quadratic model that is exact the factor is 1/2 only where the step
+    overshot its optimum (actual = 0 at twice the best step); a step that did as the model
+    said (actual = predicted) grows by 5, one that made things worse (actual < 0) shrinks.
+    All [N] (or scalars)."""
+    mult = predicted / (2.0 * jnp.maximum(predicted - actual, 1e-4))
+    return jnp.clip(step_mult * jnp.clip(mult, 0.1, 5.0), lo, hi)
 
 
 def _insert(state_X, state_U, valid, count, X_new, U_new):
@@ -316,6 +374,43 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
     s0 = jnp.zeros((n, 4))
     S_noisy = config.samples_per_iteration
 
+    D = config.eval_draws
+
+    def collect(params, key, old_params=None, eval_key=None):
+        """Every rollout of an iteration in one batch of lanes, per condition: params'
+        noise-free rollout and samples_per_iteration noisy ones (fresh rig keys); with
+        old_params, old_params' noise-free rollout under the first one's rig keys (common
+        random numbers); with eval_key, params' noise-free rollouts on the D eval draws.
+        -> dict: X [N, 1+S, T+1, dx], U [N, 1+S, T, du], errors [N] (the noise-free one);
+        old: (X [N, 1, T+1, dx], U, errors [N]) or None; eval_errors [N, D], eval_cost
+        [N, D] (the pouring cost of each eval rollout) or None.
+        """
+        k_eval, k_noisy = jax.random.split(key)
+        ke = jax.random.split(k_eval, (N, 1))
+        kn = jax.random.split(k_noisy, (N, S_noisy))
+        pols, noise, keys = [params] * (1 + S_noisy), [0.0] + [config.explore_std] * S_noisy, [ke, kn]
+        if old_params is not None:
+            pols, noise, keys = pols + [old_params], noise + [0.0], keys + [ke]
+        if eval_key is not None:
+            pols, noise, keys = pols + [params] * D, noise + [0.0] * D, keys + [eval_keys(eval_key)]
+        lanes = (jax.tree.map(lambda *a: jnp.stack(a), *pols), jnp.asarray(noise))
+        X, U, err = roll(lambda lane: rig_policy(lane[0], n, lane[1]), lanes, s0, fills,
+                         jnp.concatenate(keys, axis=1))
+        out = {"X": X[:, :1 + S_noisy], "U": U[:, :1 + S_noisy], "errors": err[:, 0], "old": None,
+               "eval_errors": None, "eval_cost": None}
+        i = 1 + S_noisy
+        if old_params is not None:
+            out["old"] = (X[:, i:i + 1], U[:, i:i + 1], err[:, i])
+            i += 1
+        if eval_key is not None:
+            out["eval_errors"] = err[:, i:]
+            out["eval_cost"] = rollout_cost(X[:, i:], U[:, i:])
+        return out
+
+    def eval_keys(eval_key):
+        """The rig keys of the D eval draws: [N, D] (the same for every iteration)."""
+        return jax.random.split(eval_key, (N, D))
+
     def policy_rollouts(params, key, old_params=None):
         """The noise-free rollout + samples_per_iteration noisy ones of params on every
         condition -> X: [N, 1+S, T+1, dx], U: [N, 1+S, T, du], errors: [N] (noise-free).
@@ -324,19 +419,11 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         params' (common random numbers, to compare the two), returned as a second
         (X [N, 1, T+1, dx], U, errors [N]); all 2 + S lanes in one batch.
         """
-        k_eval, k_noisy = jax.random.split(key)
-        ke = jax.random.split(k_eval, (N, 1))
-        kn = jax.random.split(k_noisy, (N, S_noisy))
-        pols, noise, keys = [params] * (1 + S_noisy), [0.0] + [config.explore_std] * S_noisy, [ke, kn]
-        if old_params is not None:
-            pols, noise, keys = pols + [old_params], noise + [0.0], keys + [ke]
-        lanes = (jax.tree.map(lambda *a: jnp.stack(a), *pols), jnp.asarray(noise))
-        X, U, err = roll(lambda lane: rig_policy(lane[0], n, lane[1]), lanes, s0, fills,
-                         jnp.concatenate(keys, axis=1))
-        new = (X[:, :1 + S_noisy], U[:, :1 + S_noisy], err[:, 0])
-        if old_params is None:
-            return new
-        return new, (X[:, -1:], U[:, -1:], err[:, -1])
+        r = collect(params, key, old_params)
+        new = (r["X"], r["U"], r["errors"])
+        return new if old_params is None else (new, r["old"])
+
+    rollout_cost = jax.vmap(jax.vmap(lambda X, U: total_cost(cost, X, U)))  # [N, L, ...] -> [N, L]
 
     def init(key, lam=None, eta=None) -> GPSState:
         """The initial state; lam and eta override config.lam and config.eta (may be traced).
@@ -345,6 +432,8 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         and commands), so the policy term means something from the first step.
         """
         k_pid, k_eval, k_pol, k_dyn, k_clone, key = jax.random.split(key, 6)
+        # the eval draws' key, folded out of the run's key so that the other streams stay
+        eval_key = jax.random.fold_in(key, 0x5EED)
         pid = PID(dt=dt, max_velocity=max_velocity)
         # the noise-free PID rollout first (the nominal trajectory), then the noisy ones
         R0 = config.initial_rollouts
@@ -369,7 +458,8 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
                         prior=prior, trajectory=nominal, controller=zeros_ctrl,
                         lam=jnp.full((N,), config.lam if lam is None else lam, jnp.float64),
                         eta=jnp.full((N,), config.eta if eta is None else eta, jnp.float64),
-                        params=params,
+                        step_mult=jnp.ones((N,), jnp.float64), held_cost=jnp.zeros((N,), jnp.float64),
+                        eval_key=eval_key, params=params,
                         opt_state=opt_state, key=key,
                         iteration=jnp.zeros((), jnp.int32))
 
@@ -380,6 +470,11 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
 
         pi_old = lambda x, t: policy_apply(state.params, x)
 
+        def kl(tr):
+            """mean_t ||u_t - pi_old(x_t)||^2 / (2 explore_std^2) along tr: []."""
+            dev = tr.U - jax.vmap(pi_old)(tr.X[:-1], jnp.arange(T))
+            return jnp.mean(jnp.sum(dev**2, -1)) / (2.0 * config.explore_std**2)
+
         def inner(carry, inp):
             traj, params, opt_state = carry
             j, k = inp
@@ -389,7 +484,33 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
                 anchored = policy_deviation_cost(cost, pi_old, eta, T)
                 return ilqg_step(d, anchored, tr, pi, lam, config.ilqg)
 
-            traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam, state.eta)
+            def bounded_step(d, tr, lam, bound):
+                """The iLQG step with the smallest eta in [eta_min, eta_max] whose
+                trajectory's KL to pi_old is within bound (bisection in log eta; KL falls
+                as eta grows); eta_max when none is."""
+                kl_at = lambda log_eta: kl(step(d, tr, lam, jnp.exp(log_eta))[0])
+
+                def bisect(_, lo_hi):
+                    lo, hi = lo_hi
+                    mid = 0.5 * (lo + hi)
+                    over = kl_at(mid) > bound
+                    return jnp.where(over, mid, lo), jnp.where(over, hi, mid)
+
+                lo, hi = jnp.log(config.eta_min), jnp.log(config.eta_max)
+                _, hi = jax.lax.fori_loop(0, _ETA_BISECTION_STEPS, bisect, (lo, hi))
+                eta = jnp.where(kl_at(lo) <= bound, config.eta_min, jnp.exp(hi))
+                tr, ctrl, info = step(d, tr, lam, eta)
+                return tr, ctrl, {**info, "eta": eta, "kl": kl(tr)}
+
+            def eta_step(d, tr, lam, eta):
+                tr, ctrl, info = step(d, tr, lam, eta)
+                return tr, ctrl, {**info, "eta": eta, "kl": kl(tr)}
+
+            if config.step_rule == "kl":
+                bound = config.kl_step * state.step_mult
+                traj, ctrl, info = jax.vmap(bounded_step)(dynamics, traj, state.lam, bound)
+            else:
+                traj, ctrl, info = jax.vmap(eta_step)(dynamics, traj, state.lam, state.eta)
             params, opt_state, fit = fit_policy_step(params, opt_state, traj, ctrl, X_visited, k,
                                                      config.policy_fit, max_velocity)
             return (traj, params, opt_state), (ctrl, info, fit)
@@ -410,43 +531,75 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         dynamics, prior, em_iterations = fit(state, k_dyn)
         traj, ctrl, params, opt_state, infos, fits = inner_loop(state, dynamics, k_fit)
         params_fit = params
+        task_cost = jax.vmap(lambda X, U: total_cost(cost, X, U))
+        predicted_improvement = task_cost(state.nominal.X, state.nominal.U) - task_cost(traj.X, traj.U)
 
-        (Xn, Un, errors), (Xo, Uo, err_o) = policy_rollouts(params, k_roll, state.params)
-        rollout_cost = jax.vmap(jax.vmap(lambda X, U: total_cost(cost, X, U)))
-        new_cost, old_cost = rollout_cost(Xn[:, :1], Un[:, :1])[:, 0], rollout_cost(Xo, Uo)[:, 0]
-        accept = (jnp.sum(new_cost) <= jnp.sum(old_cost)) | (not config.reject_worse)
-        # a rejected step failed as a whole: every condition's next step is smaller
-        better = (new_cost < old_cost) & accept
-        eta = jnp.clip(jnp.where(better, state.eta / config.eta_factor, state.eta * config.eta_factor),
-                       config.eta_min, config.eta_max)
+        legacy = config.step_rule == "legacy"
+        single = legacy and not config.compare_on_eval  # old and new on one common draw
+        r = collect(params, k_roll, state.params if single else None, state.eval_key)
+        Xn, Un, errors = r["X"], r["U"], r["errors"]
+        new_cost = rollout_cost(Xn[:, :1], Un[:, :1])[:, 0]
+        eval_cost = jnp.mean(r["eval_cost"], axis=1)  # [N] over the D fixed draws
+        first = state.iteration == 0  # the held policy has no eval cost yet
+        if legacy:
+            if single:
+                Xo, Uo, err_o = r["old"]
+                cmp_new, old_cost = new_cost, rollout_cost(Xo, Uo)[:, 0]
+            else:
+                cmp_new, old_cost = eval_cost, jnp.where(first, eval_cost, state.held_cost)
+            accept = (jnp.sum(cmp_new) <= jnp.sum(old_cost)) | (not config.reject_worse)
+            # a rejected step failed as a whole: every condition's next step is smaller
+            better = (cmp_new < old_cost) & accept
+            eta = jnp.clip(jnp.where(better, state.eta / config.eta_factor, state.eta * config.eta_factor),
+                           config.eta_min, config.eta_max)
+            step_mult = state.step_mult
+        else:
+            old_cost = jnp.where(first, eval_cost, state.held_cost)
+            accept = (jnp.sum(eval_cost) <= jnp.sum(old_cost)) | (not config.reject_worse)
+            eta = infos["eta"][-1]
+            step_mult = jnp.where(first, state.step_mult,
+                                  adjust_step(state.step_mult, predicted_improvement, state.held_cost - eval_cost,
+                                              config.step_mult_min, config.step_mult_max))
         pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(accept, x, y), a, b)
         params, opt_state = pick((params, opt_state), (state.params, state.opt_state))
-        nominal = pick(Trajectory(X=Xn[:, 0], U=Un[:, 0]), Trajectory(X=Xo[:, 0], U=Uo[:, 0]))
-        errors = jnp.where(accept, errors, err_o)
-        held_cost = jnp.where(accept, new_cost, old_cost)
+        if single:
+            nominal = pick(Trajectory(X=Xn[:, 0], U=Un[:, 0]), Trajectory(X=Xo[:, 0], U=Uo[:, 0]))
+            errors = jnp.where(accept, errors, err_o)
+            X_in, U_in = jnp.concatenate([Xo, Xn], 1), jnp.concatenate([Uo, Un], 1)
+        else:  # a rejected step keeps the old nominal; the new rollouts are data either way
+            nominal = pick(Trajectory(X=Xn[:, 0], U=Un[:, 0]), state.nominal)
+            X_in, U_in = Xn, Un
+        held_cost = jnp.where(accept, eval_cost, state.held_cost)  # on the eval draws
         # newest last: the new policy's rollouts are what fit_recent sees first
-        bX, bU, valid, count = _insert(state.X, state.U, state.valid, state.count,
-                                       jnp.concatenate([Xo, Xn], 1), jnp.concatenate([Uo, Un], 1))
+        bX, bU, valid, count = _insert(state.X, state.U, state.valid, state.count, X_in, U_in)
         new = state.replace(X=bX, U=bU, valid=valid, count=count,
                             nominal=nominal, dynamics=dynamics, prior=prior,
-                            trajectory=traj, controller=ctrl, eta=eta,
+                            trajectory=traj, controller=ctrl, eta=eta, step_mult=step_mult,
+                            held_cost=held_cost,
                             params=params, opt_state=opt_state,
                             key=key, iteration=state.iteration + 1)
+        actual = jnp.where(first, 0.0, state.held_cost - eval_cost)
         metrics = {
-            "errors_g": errors,  # [N] true grams poured - target, noise-free rollouts of the held policy
-            "cost": jnp.mean(held_cost),  # the pouring cost of those rollouts
-            "cost_old": jnp.mean(old_cost),  # the old policy's, same rig keys
+            "errors_g": errors,  # [N] true grams poured - target, one noise-free rollout (fresh draw)
+            "eval_errors_g": r["eval_errors"],  # [N, D] the new policy on the run's fixed eval draws
+            "cost": jnp.mean(jnp.where(accept, new_cost, old_cost) if single else new_cost),  # errors_g's
+            "cost_old": jnp.mean(old_cost),  # the old policy's: same rig keys, or on the eval draws
+            "eval_cost": eval_cost,  # [N] the new policy's mean cost over the eval draws
             "accepted": accept,  # [] whether the new policy replaced the old one
+            "predicted_improvement": predicted_improvement,  # [N] of the task cost, under the model
+            "actual_improvement": actual,  # [N] on the eval draws (0 in the first: not measured)
+            "step_mult": step_mult,  # [N] the KL rule's multipliers for the next iteration
+            "kl": infos["kl"][-1],  # [N] the last step's KL to pi_old along its trajectory
             "ilqg_cost_before": infos["cost_before"][0],  # [N], under the model, first inner step
             "ilqg_cost_after": infos["cost_after"][-1],  # [N], last inner step
             "ilqg_status": jnp.max(infos["status"], axis=0),  # [N] worst status over inner steps
             "policy_loss": fits["final_loss"][-1],
-            "eta": eta,  # [N] trust-region weights for the next iteration
+            "eta": eta,  # [N] trust-region weights (kl: solved this iteration; legacy: for the next)
             "em_iterations": em_iterations,  # [N] EM iterations of the prior fits ([] if shared)
         }
         metrics.update(health.iteration_health(  # statuses and the non-finite quantities
             state=state, dynamics=dynamics, trajectory=traj, controller=ctrl, params=params_fit,
-            fits=fits, costs=(new_cost, old_cost), errors=errors))
+            fits=fits, costs=(new_cost, old_cost, eval_cost), errors=(errors, r["eval_errors"])))
         return new, metrics
 
     def evaluate(params, eval_fills, key):

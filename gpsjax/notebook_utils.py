@@ -48,6 +48,7 @@ def gps_configs(small: bool | None = None) -> tuple[RigConfig, TaskConfig, GPSCo
     task = TaskConfig(horizon=10, num_conditions=3, fill_min_g=200.0, fill_max_g=400.0, history=2)
     gps = GPSConfig(
         history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, policy_rollouts=2, max_rollouts=8,
+        eval_draws=2,
         policy_fit=PolicyFitConfig(num_steps=20, samples_per_point=5),
         dynamics=DynamicsConfig(em_iters=10, num_components=2, kmeans_iters=3),
     )

@@ -37,6 +37,7 @@ TINY_ARGS = ["--horizon", "10", "--conditions", "3", "--history", "2", "--inner-
              "--set", "gps.max_rollouts=8", "--set", "gps.policy_fit.num_steps=20",
              "--set", "gps.policy_fit.samples_per_point=5", "--set", "gps.dynamics.em_iters=10",
              "--set", "gps.dynamics.num_components=2", "--set", "gps.dynamics.kmeans_iters=3",
+             "--set", "gps.eval_draws=2",
              "--no-progress"]
 EVAL = 4
 runner = CliRunner()
@@ -221,11 +222,31 @@ def test_errors_csv_matches_results(full, tmp):
     with open(tmp / "full" / "errors.csv") as f:
         rows = list(csv.reader(f))
     N = TASK.num_conditions
-    assert rows[0] == ["iteration", "seed"] + [f"e_{c}" for c in range(N)]
+    stats = ["mean_abs_error_g", "p90_abs_error_g", "max_abs_error_g", "within_tolerance", "converged"]
+    assert rows[0] == ["iteration", "seed"] + [f"e_{c}" for c in range(N)] + [f"eval_{k}" for k in stats]
     assert len(rows) == 1 + len(full["iterations"])
     for line, it in zip(rows[1:], full["iterations"]):
         assert int(line[0]) == it["iteration"] and int(line[1]) == 0
-        assert [float(x) for x in line[2:]] == it["errors_g"]  # repr: exact round trip
+        assert [float(x) for x in line[2:2 + N]] == it["errors_g"]  # repr: exact round trip
+        assert [float(x) for x in line[2 + N:]] == [float(it["eval"][k][0]) for k in stats]
+        ev = np.abs(np.asarray(it["eval_errors_g"]))  # [N, D]
+        assert ev.shape == (N, GPS.eval_draws)
+        assert it["eval"]["mean_abs_error_g"][0] == pytest.approx(ev.mean(), rel=1e-12)
+
+
+def test_robustness_metrics_by_hand():
+    """Two seeds, two conditions, four draws, counted by hand."""
+    e = np.array([[[1.0, -2.0, 3.0, -4.0], [5.0, -6.0, 7.0, 9.0]],      # all within 10 g
+                  [[0.0, 0.0, 0.0, 0.0], [20.0, -10.0, 10.5, np.nan]]])  # 2 out, 1 NaN
+    r = ex.robustness(e)
+    assert r["mean_abs_error_g"][0] == pytest.approx(37.0 / 8)
+    assert r["max_abs_error_g"][0] == 9.0
+    # the 90th percentile of |e| = 1..7, 9 (numpy's linear interpolation): 7 + 0.3 (9 - 7)
+    assert r["p90_abs_error_g"][0] == pytest.approx(7.6)
+    assert r["within_tolerance"] == [1.0, 5 / 8]  # 10.0 is inside, 10.5, 20 and NaN are not
+    assert r["converged"] == [True, False]
+    assert r["per_condition_mean_abs_g"][0] == [2.5, 6.75]
+    assert np.isnan(r["mean_abs_error_g"][1])  # a NaN rollout is not hidden
 
 
 def test_checkpoints_kept_with_their_config(full, tmp):
