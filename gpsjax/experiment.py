@@ -526,7 +526,8 @@ def iteration_row(i: int, metrics: dict, wall_s: float, seed: int = 0) -> dict:
                 _WORST.get(k, k): (int(np.max(v)) if k in _WORST else
                                    int(np.bitwise_or.reduce(np.asarray(v).reshape(-1))) if k == "nonfinite"
                                    else float(np.mean(v)))
-                for k, v in sorted(metrics.items()) if k not in ("errors_g", "cost", "eval_errors_g")
+                for k, v in sorted(metrics.items())
+                if k not in ("errors_g", "cost", "eval_errors_g", "candidate_eval_errors_g")
             },
         }
     return finite_or_none(row)

@@ -78,7 +78,7 @@ class GPSConfig:
         1, lam 0, reject_worse off, eta_min 1e-2, eta_max 1e6 (MDGPS's C- and S-step).
     kl_step: the base bound, per timestep (2: an RMS change of 2 explore_std).
     eval_draws: D, the fixed scale-delay draws on which every iteration evaluates the
-        new policy on every condition (the same keys for the whole run, so that
+        new policy on every condition (reported: the held policy's errors there) (the same keys for the whole run, so that
         iteration compares with iteration); also what "actual" improvement means.
     compare_on_eval: legacy rule: compare new and old policy (reject_worse, the eta
         rule) by their mean cost over the eval draws instead of one common draw.
@@ -193,7 +193,8 @@ class GPSState:
     policy term's weights and eta: [N] the trust-region weights (both traced, so a
     sweep over them is one program); step_mult: [N] the KL rule's step multipliers;
     held_cost: [N] the held policy's mean cost over the eval draws (0 before the first
-    iteration); eval_key: the key of the run's fixed eval draws. params, opt_state: the policy and its optimizer.
+    iteration) and held_eval_errors: [N, D] its errors there; eval_key: the key of the
+    run's fixed eval draws. params, opt_state: the policy and its optimizer.
     key; iteration.
     """
 
@@ -210,6 +211,7 @@ class GPSState:
     eta: jax.Array
     step_mult: jax.Array
     held_cost: jax.Array
+    held_eval_errors: jax.Array
     eval_key: jax.Array
     params: PolicyParams
     opt_state: Any
@@ -459,6 +461,7 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
                         lam=jnp.full((N,), config.lam if lam is None else lam, jnp.float64),
                         eta=jnp.full((N,), config.eta if eta is None else eta, jnp.float64),
                         step_mult=jnp.ones((N,), jnp.float64), held_cost=jnp.zeros((N,), jnp.float64),
+                        held_eval_errors=jnp.zeros((N, config.eval_draws), jnp.float64),
                         eval_key=eval_key, params=params,
                         opt_state=opt_state, key=key,
                         iteration=jnp.zeros((), jnp.int32))
@@ -570,18 +573,20 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
             nominal = pick(Trajectory(X=Xn[:, 0], U=Un[:, 0]), state.nominal)
             X_in, U_in = Xn, Un
         held_cost = jnp.where(accept, eval_cost, state.held_cost)  # on the eval draws
+        held_eval_errors = jnp.where(accept, r["eval_errors"], state.held_eval_errors)
         # newest last: the new policy's rollouts are what fit_recent sees first
         bX, bU, valid, count = _insert(state.X, state.U, state.valid, state.count, X_in, U_in)
         new = state.replace(X=bX, U=bU, valid=valid, count=count,
                             nominal=nominal, dynamics=dynamics, prior=prior,
                             trajectory=traj, controller=ctrl, eta=eta, step_mult=step_mult,
-                            held_cost=held_cost,
+                            held_cost=held_cost, held_eval_errors=held_eval_errors,
                             params=params, opt_state=opt_state,
                             key=key, iteration=state.iteration + 1)
         actual = jnp.where(first, 0.0, state.held_cost - eval_cost)
         metrics = {
             "errors_g": errors,  # [N] true grams poured - target, one noise-free rollout (fresh draw)
-            "eval_errors_g": r["eval_errors"],  # [N, D] the new policy on the run's fixed eval draws
+            "eval_errors_g": held_eval_errors,  # [N, D] the held policy on the run's fixed eval draws
+            "candidate_eval_errors_g": r["eval_errors"],  # [N, D] the new policy's, kept or not
             "cost": jnp.mean(jnp.where(accept, new_cost, old_cost) if single else new_cost),  # errors_g's
             "cost_old": jnp.mean(old_cost),  # the old policy's: same rig keys, or on the eval draws
             "eval_cost": eval_cost,  # [N] the new policy's mean cost over the eval draws
