@@ -3,6 +3,7 @@ iteration for several seed counts, and (on the CPU) the whole `make pour`.
 
     python experiments/bench_speed.py --baseline DIR [--batches 10,1024] [--seeds 1]
                                       [--pour] [--repeats 3]
+    python experiments/bench_speed.py --baseline-commit 1905018 --pour   # as make benchmark
 
 DIR holds the code to compare with (a checkout of the commit before the change, e.g.
 `git worktree add /tmp/base <commit>`; only its gpsjax/ and experiments/pour.py are
@@ -120,6 +121,8 @@ def main():
         return
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--baseline", type=Path, help="the old code's tree (none: new only)")
+    p.add_argument("--baseline-commit", help="or a commit of this repository, checked out into a "
+                   "temporary worktree (needs git), e.g. 1905018, the commit before the speed work")
     p.add_argument("--batches", default="10,1024", help="rig batch sizes")
     p.add_argument("--seeds", default="1", help="GPS seed counts")
     p.add_argument("--old-seeds", default=None, help="seed counts also run on the old code (default all)")
@@ -130,6 +133,10 @@ def main():
     p.add_argument("--name", default="speed", help="benchmarks/<name>[_<platform>].{json,md}")
     a = p.parse_args()
     trees = {"new": ROOT}
+    if a.baseline_commit:
+        a.baseline = Path(tempfile.mkdtemp(prefix="gpsjax_base_")) / "tree"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(a.baseline),
+                        a.baseline_commit], check=True, capture_output=True)
     if a.baseline is not None:
         if not (a.baseline / "gpsjax").is_dir():
             p.error(f"--baseline {a.baseline}: holds no gpsjax/ package")

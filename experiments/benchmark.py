@@ -16,8 +16,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-ORDER = ["rig", "dynamics", "ilqg", "policy", "gps", "sharding", "notebooks"]
-TITLES = {"rig": "Rig", "dynamics": "Dynamics fit", "ilqg": "iLQG", "policy": "Policy fit",
+ORDER = ["speed", "rig", "dynamics", "ilqg", "policy", "gps", "sharding", "notebooks"]
+TITLES = {"speed": "Old code against new", "rig": "Rig", "dynamics": "Dynamics fit", "ilqg": "iLQG", "policy": "Policy fit",
           "gps": "GPS iteration", "sharding": "Sharding over devices", "notebooks": "Notebooks"}
 
 
@@ -48,7 +48,9 @@ def main():
             script = ROOT / "experiments" / f"bench_{name}.py"
             if script.exists():
                 print(f"== {script.name}", flush=True)
-                subprocess.run([sys.executable, str(script)], cwd=ROOT / "experiments", check=True)
+                # the speed table compares with the commit before the speed work (issue 13)
+                extra = ["--baseline-commit", "1905018", "--pour"] if name == "speed" else []
+                subprocess.run([sys.executable, str(script), *extra], cwd=ROOT / "experiments", check=True)
     assemble()
     print("wrote BENCHMARKS.md")
 

@@ -502,12 +502,16 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
                 lo, hi = jnp.log(config.eta_min), jnp.log(config.eta_max)
                 _, hi = jax.lax.fori_loop(0, _ETA_BISECTION_STEPS, bisect, (lo, hi))
                 eta = jnp.where(kl_at(lo) <= bound, config.eta_min, jnp.exp(hi))
+                # the model's own forecast of staying with pi_old (the step at eta_max):
+                # the predicted improvement compares two forecasts of one model
+                stay = step(d, tr, lam, config.eta_max)[0]
                 tr, ctrl, info = step(d, tr, lam, eta)
-                return tr, ctrl, {**info, "eta": eta, "kl": kl(tr)}
+                return tr, ctrl, {**info, "eta": eta, "kl": kl(tr), "model_cost_old": total_cost(cost, stay.X, stay.U)}
 
             def eta_step(d, tr, lam, eta):
+                old = total_cost(cost, tr.X, tr.U)  # the nominal's (the old policy's rollout)
                 tr, ctrl, info = step(d, tr, lam, eta)
-                return tr, ctrl, {**info, "eta": eta, "kl": kl(tr)}
+                return tr, ctrl, {**info, "eta": eta, "kl": kl(tr), "model_cost_old": old}
 
             if config.step_rule == "kl":
                 bound = config.kl_step * state.step_mult
@@ -535,7 +539,9 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         traj, ctrl, params, opt_state, infos, fits = inner_loop(state, dynamics, k_fit)
         params_fit = params
         task_cost = jax.vmap(lambda X, U: total_cost(cost, X, U))
-        predicted_improvement = task_cost(state.nominal.X, state.nominal.U) - task_cost(traj.X, traj.U)
+        # kl: the model's forecast for pi_old against its forecast for the step; legacy:
+        # the nominal rollout's cost against the forecast
+        predicted_improvement = infos["model_cost_old"][0] - task_cost(traj.X, traj.U)
 
         legacy = config.step_rule == "legacy"
         single = legacy and not config.compare_on_eval  # old and new on one common draw
