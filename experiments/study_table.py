@@ -26,7 +26,7 @@ T975 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31,
 
 def mean_ci(x) -> str:
     """'m ± h': the mean and the half-width of its 95 % t interval over the values x."""
-    x = np.asarray(x, np.float64)
+    x = np.asarray([np.nan if v is None else v for v in np.ravel(x)], np.float64)
     x = x[np.isfinite(x)]
     if x.size == 0:
         return "-"

@@ -193,8 +193,9 @@ class GPSState:
     policy term's weights and eta: [N] the trust-region weights (both traced, so a
     sweep over them is one program); step_mult: [N] the KL rule's step multipliers;
     held_cost: [N] the held policy's mean cost over the eval draws (0 before the first
-    iteration) and held_eval_errors: [N, D] its errors there; eval_key: the key of the
-    run's fixed eval draws. params, opt_state: the policy and its optimizer.
+    iteration) and held_eval_errors: [N, D] its errors there (NaN until an iteration keeps
+    a policy: the initial one is not evaluated); eval_key: the key of the run's fixed eval
+    draws. params, opt_state: the policy and its optimizer.
     key; iteration.
     """
 
@@ -461,7 +462,8 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
                         lam=jnp.full((N,), config.lam if lam is None else lam, jnp.float64),
                         eta=jnp.full((N,), config.eta if eta is None else eta, jnp.float64),
                         step_mult=jnp.ones((N,), jnp.float64), held_cost=jnp.zeros((N,), jnp.float64),
-                        held_eval_errors=jnp.zeros((N, config.eval_draws), jnp.float64),
+                        # not measured until a policy is kept (NaN: never counted as within)
+                        held_eval_errors=jnp.full((N, config.eval_draws), jnp.nan, jnp.float64),
                         eval_key=eval_key, params=params,
                         opt_state=opt_state, key=key,
                         iteration=jnp.zeros((), jnp.int32))

@@ -99,7 +99,12 @@ def test_one_iteration_jitted_finite_and_lowers_the_cost():
     for k in ("errors_g", "ilqg_cost_before", "ilqg_cost_after", "ilqg_status"):
         assert np.shape(m[k]) == (1, N), k
     for k, v in m.items():
-        assert np.all(np.isfinite(v)), k
+        if k != "eval_errors_g":
+            assert np.all(np.isfinite(v)), k
+    # the held policy's eval errors: measured once a policy is kept, NaN (not measured:
+    # the initial clone is never evaluated) while none is
+    assert np.all(np.isfinite(m["eval_errors_g"])) == bool(m["accepted"][0])
+    assert np.all(np.isnan(m["eval_errors_g"])) != bool(m["accepted"][0])
     assert int(state1.iteration[0]) == 1
     # the old policy's evaluation rollout, the new one's and its noisy samples
     assert np.all(np.asarray(state1.count) == np.asarray(state0.count) + 2 + GPS.samples_per_iteration)
@@ -228,10 +233,14 @@ def test_errors_csv_matches_results(full, tmp):
     for line, it in zip(rows[1:], full["iterations"]):
         assert int(line[0]) == it["iteration"] and int(line[1]) == 0
         assert [float(x) for x in line[2:2 + N]] == it["errors_g"]  # repr: exact round trip
-        assert [float(x) for x in line[2 + N:]] == [float(it["eval"][k][0]) for k in stats]
-        ev = np.abs(np.asarray(it["eval_errors_g"]))  # [N, D]
+        want = [np.nan if it["eval"][k][0] is None else float(it["eval"][k][0]) for k in stats]
+        np.testing.assert_equal([float(x) for x in line[2 + N:]], want)  # NaN: not yet measured
+        ev = np.abs(np.asarray(it["eval_errors_g"], dtype=float))  # [N, D] (None -> NaN)
         assert ev.shape == (N, GPS.eval_draws)
-        assert it["eval"]["mean_abs_error_g"][0] == pytest.approx(ev.mean(), rel=1e-12)
+        if np.all(np.isfinite(ev)):
+            assert it["eval"]["mean_abs_error_g"][0] == pytest.approx(ev.mean(), rel=1e-12)
+        else:
+            assert it["eval"]["mean_abs_error_g"][0] is None and not it["eval"]["converged"][0]
 
 
 def test_robustness_metrics_by_hand():
