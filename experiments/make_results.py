@@ -152,6 +152,9 @@ def main():
                   "(3 of 5 seeds by iteration 33), 1e3 (4 of 5), and samples_per_iteration = 8 with "
                   "eta_max = 1e4 (3 of 5 by iteration 30, when it was stopped). Most iterations are "
                   "rejected, so eta sits at eta_max for most of a run and sets the late step size."]
+    study = Path("docs/study.md")  # the multi-seed studies (experiments/study_table.py), kept as written
+    if study.is_file():
+        lines += ["", study.read_text().strip()]
     lines += ["", "## Baselines", "",
               f"`python experiments/baselines.py --seed {a.baseline_seed}` (no exploration noise):", "",
               "| controller | final mean / max abs error (g) | errors per condition (g) |", "|---|---|---|"]

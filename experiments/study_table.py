@@ -69,7 +69,7 @@ def main():
     a = p.parse_args()
     lines = [HEADER.format(by=a.by)]
     for item in a.runs:
-        label, _, d = item.partition("=")
+        label, _, d = item.rpartition("=")
         if not d:
             p.error(f"{item!r}: expected LABEL=RUN_DIR")
         f = Path(d) / "results.json"
