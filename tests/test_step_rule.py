@@ -1,0 +1,59 @@
+"""The KL step rule (gps.step_rule="kl"): the step adjustment by hand, the bound on the
+tiny configuration (apart from test_experiment.py so that pytest-xdist's loadfile can run
+the two files on different workers)."""
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gpsjax import experiment as ex
+from gpsjax import gps
+from test_experiment import GPS, RIG, TASK
+
+# ----------------------------------------------------------------------------- the KL step rule
+
+
+def test_adjust_step_by_hand():
+    """Levine & Abbeel's step adjustment on cases worked by hand: a step that did as its
+    model said grows by the cap 5, one at twice the optimum (actual 0) halves, a worse one
+    shrinks to the floor 0.1, [lo, hi] bounds it, and it finds the best step of its model."""
+    pred = jnp.array([10.0, 10.0, 10.0, 10.0, 4.0])
+    act = jnp.array([10.0, 0.0, -90.0, 7.5, 4.0])
+    got = np.asarray(gps.adjust_step(jnp.ones(5), pred, act, 0.1, 10.0))
+    # 10 / (2 * 1e-4) -> 5; 10 / 20; 10 / 200 -> 0.1; 10 / 5 = 2; as the model said -> 5
+    np.testing.assert_allclose(got, [5.0, 0.5, 0.1, 2.0, 5.0])
+    assert float(gps.adjust_step(jnp.asarray(4.0), 1.0, 1.0, 0.1, 10.0)) == 10.0  # capped at hi
+    # the rule's model: the predicted improvement is linear in the step, b s, the actual
+    # one falls short by a quadratic, b s - c s^2, best at s* = b / (2 c); one observation
+    # at any s (within the clip) moves the step to s*
+    b, c = 10.0, 8.0
+    for s in (0.7, 1.0, 1.5):
+        new = float(gps.adjust_step(jnp.asarray(s), b * s, b * s - c * s**2, 1e-4, 10.0))
+        assert new == pytest.approx(b / (2 * c), rel=1e-12)
+
+
+def test_kl_rule_step_stays_within_its_bound():
+    """One iteration of the KL rule on the tiny configuration: every condition's step is
+    within kl_step * step_mult of pi_old (the bisection's 2 % on eta aside, from the
+    feasible side), eta in [eta_min, eta_max], and the iteration reports what it predicted."""
+    cfg = dataclasses.replace(GPS, step_rule="kl", inner_steps=1, lam=0.0, reject_worse=False,
+                              eta_min=1e-2, eta_max=1e6, kl_step=0.5)
+    progs = ex.build_programs(RIG, TASK, cfg, 1)
+    s0 = progs.init(ex.seed_keys(0, 1))
+    s1, m = progs.iteration(s0)
+    s2, m2 = progs.iteration(s1)
+    for mm, st in ((m, s0), (m2, s1)):
+        kl, eta = np.asarray(mm["kl"][0]), np.asarray(mm["eta"][0])
+        bound = cfg.kl_step * np.asarray(st.step_mult[0])
+        free = eta <= cfg.eta_min * (1 + 1e-12)  # the bound is not active
+        assert np.all((kl <= bound * (1 + 1e-9)) | (eta >= cfg.eta_max)), (kl, bound, eta)
+        assert np.all(kl[free] <= bound[free] + 1e-12)
+        assert np.all((eta >= cfg.eta_min) & (eta <= cfg.eta_max))
+        assert np.all(np.isfinite(np.asarray(mm["predicted_improvement"])))
+    assert np.all(np.asarray(m["actual_improvement"]) == 0.0)  # nothing to compare with yet
+    # the second iteration's step multipliers are the first's adjusted by what happened
+    want = gps.adjust_step(s1.step_mult[0], m2["predicted_improvement"][0], m2["actual_improvement"][0],
+                           cfg.step_mult_min, cfg.step_mult_max)
+    np.testing.assert_allclose(np.asarray(s2.step_mult[0]), np.asarray(want), rtol=1e-12)
