@@ -435,7 +435,8 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         and commands), so the policy term means something from the first step.
         """
         k_pid, k_eval, k_pol, k_dyn, k_clone, key = jax.random.split(key, 6)
-        # the eval draws' key, folded out of the run's key so that the other streams stay
+        # the eval draws' key, folded out of the run's key so that the other streams stay as
+        # they were before the eval draws existed
         eval_key = jax.random.fold_in(key, 0x5EED)
         pid = PID(dt=dt, max_velocity=max_velocity)
         # the noise-free PID rollout first (the nominal trajectory), then the noisy ones
@@ -540,10 +541,9 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         dynamics, prior, em_iterations = fit(state, k_dyn)
         traj, ctrl, params, opt_state, infos, fits = inner_loop(state, dynamics, k_fit)
         params_fit = params
-        task_cost = jax.vmap(lambda X, U: total_cost(cost, X, U))
         # kl: the model's forecast for pi_old against its forecast for the step; legacy:
         # the nominal rollout's cost against the forecast
-        predicted_improvement = infos["model_cost_old"][0] - task_cost(traj.X, traj.U)
+        predicted_improvement = infos["model_cost_old"][0] - rollout_cost(traj.X[:, None], traj.U[:, None])[:, 0]
 
         legacy = config.step_rule == "legacy"
         single = legacy and not config.compare_on_eval  # old and new on one common draw
@@ -552,12 +552,14 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         new_cost = rollout_cost(Xn[:, :1], Un[:, :1])[:, 0]
         eval_cost = jnp.mean(r["eval_cost"], axis=1)  # [N] over the D fixed draws
         first = state.iteration == 0  # the held policy has no eval cost yet
+        held = jnp.where(first, eval_cost, state.held_cost)  # [N] on the eval draws
+        actual = held - eval_cost  # [N] measured improvement (0 in the first: not measured)
         if legacy:
             if single:
                 Xo, Uo, err_o = r["old"]
                 cmp_new, old_cost = new_cost, rollout_cost(Xo, Uo)[:, 0]
             else:
-                cmp_new, old_cost = eval_cost, jnp.where(first, eval_cost, state.held_cost)
+                cmp_new, old_cost = eval_cost, held
             accept = (jnp.sum(cmp_new) <= jnp.sum(old_cost)) | (not config.reject_worse)
             # a rejected step failed as a whole: every condition's next step is smaller
             better = (cmp_new < old_cost) & accept
@@ -565,11 +567,11 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
                            config.eta_min, config.eta_max)
             step_mult = state.step_mult
         else:
-            old_cost = jnp.where(first, eval_cost, state.held_cost)
+            old_cost = held
             accept = (jnp.sum(eval_cost) <= jnp.sum(old_cost)) | (not config.reject_worse)
             eta = infos["eta"][-1]
             step_mult = jnp.where(first, state.step_mult,
-                                  adjust_step(state.step_mult, predicted_improvement, state.held_cost - eval_cost,
+                                  adjust_step(state.step_mult, predicted_improvement, actual,
                                               config.step_mult_min, config.step_mult_max))
         pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(accept, x, y), a, b)
         params, opt_state = pick((params, opt_state), (state.params, state.opt_state))
@@ -590,7 +592,6 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
                             held_cost=held_cost, held_eval_errors=held_eval_errors,
                             params=params, opt_state=opt_state,
                             key=key, iteration=state.iteration + 1)
-        actual = jnp.where(first, 0.0, state.held_cost - eval_cost)
         metrics = {
             "errors_g": errors,  # [N] true grams poured - target, one noise-free rollout (fresh draw)
             "eval_errors_g": held_eval_errors,  # [N, D] the held policy on the run's fixed eval draws
