@@ -56,14 +56,21 @@ def _G(a, R):
     return g - (a - ac) * _S(ac, R)
 
 
-def volume_below(theta, h, R, H):
-    """Water volume (cm^3) below a horizontal plane h cm above the lowest lip point."""
+def _plane(theta, h, R, H):
+    """(s, |c|, a, a2) of the module docstring for the plane h above the lowest lip point:
+    sin and |cos| clamped away from 0, and the chord coordinates where the plane meets the
+    cup's two ends (V = (s / |c|) [G(a) - G(a2)])."""
     s = jnp.maximum(jnp.sin(theta), _EPS)
     c = jnp.cos(theta)
     ac = jnp.maximum(jnp.abs(c), _EPS)
-    m = s / ac
     a = R - (H * jnp.maximum(c, 0.0) + h) / s
-    return m * (_G(a, R) - _G(a + H * ac / s, R))
+    return s, ac, a, a + H * ac / s
+
+
+def volume_below(theta, h, R, H):
+    """Water volume (cm^3) below a horizontal plane h cm above the lowest lip point."""
+    s, ac, a, a2 = _plane(theta, h, R, H)
+    return s / ac * (_G(a, R) - _G(a2, R))
 
 
 def v_cap(theta, R, H):
@@ -78,12 +85,9 @@ def surface_area(theta, h, R, H):
     From V = m [G(a) - G(a2)] with G'(a) = -S(a) (the linear extension included) and
     da/dh = da2/dh = -1/s: dV/dh = (S(a) - S(a2)) / |c|.
     """
-    s = jnp.maximum(jnp.sin(theta), _EPS)
-    c = jnp.cos(theta)
-    ac = jnp.maximum(jnp.abs(c), _EPS)
-    a = R - (H * jnp.maximum(c, 0.0) + h) / s
+    _, ac, a, a2 = _plane(theta, h, R, H)
     S = lambda a: _S(jnp.clip(a, -R, R), R)
-    return (S(a) - S(a + H * ac / s)) / ac
+    return (S(a) - S(a2)) / ac
 
 
 def _head_bracket(theta, R, H):
