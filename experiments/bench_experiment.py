@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "notebooks"))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -30,7 +31,7 @@ import numpy as np  # noqa: E402
 import gpsjax  # noqa: E402,F401
 from bench_common import write  # noqa: E402
 from gpsjax import experiment as ex  # noqa: E402
-from gpsjax.notebook_utils import gps_configs  # noqa: E402
+from notebook_utils import gps_configs  # noqa: E402
 
 TINY = gps_configs(small=True)  # the test suite's and the notebooks' tiny configuration
 DEFAULT = gps_configs(small=False)
@@ -80,7 +81,7 @@ def bench(name: str, cfgs, seeds: int, its: int) -> dict:
     jax.block_until_ready(err)
     nbytes = sum(np.asarray(x).nbytes for x in jax.tree.leaves(state))
     T, N = task.horizon, task.num_conditions
-    return {"config": f"{name} (T={T}, N={N}, n={task.history})", "seeds": seeds,
+    return {"config": f"{name} (T={T}, N={N}, n={gps.history})", "seeds": seeds,
             "compile_s": progs.compile_s, "eval_compile_s": t_eval, "init_s": t_init,
             "iteration_s": statistics.median(walls), "checkpoint_s": statistics.median(saves),
             "restore_s": t_restore, "files_s": statistics.median(files), "state_MB": nbytes / 2**20,

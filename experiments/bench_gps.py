@@ -16,17 +16,14 @@ import jax
 
 from bench_common import machine, time_call, write
 from gpsjax.config import RigConfig, TaskConfig
-from gpsjax.gps import GPSConfig, make_gps_parts
-from gpsjax.rig.rig import make_rig, rollout
+from gpsjax.gps import GPSConfig, make_gps
+from gpsjax.tasks.pouring import make_pouring
 
 COLUMNS = ["part", "seeds", "compile_s", "run_s", "seed_iterations_per_s"]
 
 
 def run(seeds=(1,), parts=True) -> list[dict]:
-    rig = make_rig(RigConfig(), TaskConfig())
-    tc = rig.task_cfg
-    g = make_gps_parts(GPSConfig(), lambda p, c, f, k: rollout(rig, p, c, f, k), tc.fills,
-                       T=tc.horizon, dt=tc.dt)
+    g = make_gps(make_pouring(RigConfig(), TaskConfig(), GPSConfig()).problem, GPSConfig())
     rows = []
     for K in seeds:
         keys = jax.random.split(jax.random.PRNGKey(0), K)
@@ -39,13 +36,13 @@ def run(seeds=(1,), parts=True) -> list[dict]:
     if parts:
         state = jax.jit(g.init)(jax.random.PRNGKey(0))
         key = jax.random.PRNGKey(1)
-        fit = jax.jit(g.fit)
+        fit = jax.jit(g.fit_dynamics)
         c, r = time_call(fit, state, key, repeats=3)
         rows.append({"part": "dynamics fit", "seeds": 1, "compile_s": c, "run_s": r})
         dyn = fit(state, key)[0]
         c, r = time_call(jax.jit(g.inner_loop), state, dyn, key, repeats=3)
         rows.append({"part": "inner loop (10 x iLQG + policy fit)", "seeds": 1, "compile_s": c, "run_s": r})
-        both = jax.jit(lambda p, k: g.policy_rollouts(p, k, p))  # new and old policy, one batch
+        both = jax.jit(lambda p, k: g.collect(p, k, p))  # new and old policy, one batch
         c, r = time_call(both, state.params, key, repeats=3)
         rows.append({"part": "rollouts (new policy 1 + 4, old 1, per condition)", "seeds": 1,
                      "compile_s": c, "run_s": r})

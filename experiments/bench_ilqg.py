@@ -23,7 +23,9 @@ import jax.numpy as jnp
 
 from bench_common import timed, write
 from gpsjax.control.controller import Trajectory
-from gpsjax.control.cost import PouringCost, make_pouring_cost, quadratize
+from gpsjax.config import PouringCost
+from gpsjax.control.cost import quadratize
+from gpsjax.tasks.cost import make_pouring_cost
 from gpsjax.control.ilqg import ILQGConfig, backward_pass, forward_pass, ilqg_step
 from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
 

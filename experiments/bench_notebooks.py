@@ -2,7 +2,7 @@
 
     python experiments/bench_notebooks.py [--quick]
 
-Each notebook runs in a fresh kernel (gpsjax.notebook_utils.execute_notebook) with
+Each notebook runs in a fresh kernel (notebooks/notebook_utils.execute_notebook) with
 GPSJAX_NB_SMALL=1, first with an empty persistent compilation cache (everything
 compiles: "cold"), then again with the cache that run filled ("warm": the programs
 are loaded, not compiled). cold - warm is about the compile time; warm is kernel
@@ -26,7 +26,9 @@ from pathlib import Path
 
 import jax
 
-from gpsjax import notebook_utils as nbu
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "notebooks"))
+
+import notebook_utils as nbu  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ("01_rig.ipynb", "02_gps_walkthrough.ipynb", "03_results.ipynb")

@@ -38,10 +38,8 @@ import numpy as np
 from bench_common import BENCH_DIR, machine, markdown_table, time_call
 from gpsjax import sharding as sh
 from gpsjax.config import RigConfig, TaskConfig
-from gpsjax.dynamics import DynamicsConfig
 from gpsjax.gps import GPSConfig, make_gps
-from gpsjax.policy import PolicyFitConfig
-from gpsjax.rig.rig import make_rig, rollout
+from gpsjax.tasks.pouring import make_pouring, tiny_configs
 
 COLUMNS = ["method", "devices", "seeds", "compile_s", "iteration_s", "seed_iters_per_s", "efficiency"]
 REPO = Path(__file__).resolve().parent.parent
@@ -50,16 +48,10 @@ REPO = Path(__file__).resolve().parent.parent
 def problem(quick: bool):
     """(init, iteration, description) of the benchmarked GPS problem."""
     if quick:
-        task = TaskConfig(horizon=10, num_conditions=3, history=2)
-        cfg = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, policy_rollouts=2,
-                        max_rollouts=5, dynamics=DynamicsConfig(num_components=2, em_iters=10),
-                        policy_fit=PolicyFitConfig(num_steps=20))
+        _, task, cfg = tiny_configs()
     else:
-        task = TaskConfig()
-        cfg = GPSConfig(history=task.history)
-    rig = make_rig(RigConfig(), task)
-    init, iteration, _ = make_gps(cfg, lambda p, c, f, k: rollout(rig, p, c, f, k), task.fills,
-                                  T=task.horizon, dt=task.dt)
+        task, cfg = TaskConfig(), GPSConfig()
+    init, iteration, *_ = make_gps(make_pouring(RigConfig(), task, cfg).problem, cfg)
     desc = (f"T = {task.horizon}, {task.num_conditions} conditions, history {cfg.history}, "
             f"{cfg.inner_steps} inner steps, policy fit {cfg.policy_fit.num_steps} steps, "
             f"EM {cfg.dynamics.em_iters} iterations")

@@ -6,7 +6,7 @@
     python experiments/evaluate.py --help
 
 The saved policy (gpsjax.load_policy(RUN_DIR, seed, step)), PID and the onset pour
-(gpsjax.control.pid; the onset pour knows the evaluated cup) are rolled out in one
+(gpsjax.tasks.baselines; the onset pour knows the evaluated cup) are rolled out in one
 program on the same fills and the same delay draws (rig keys PRNGKey(key_seed + d),
 gpsjax.evaluate.draw_keys). Rig and task options default to the run's own. Prints a
 table (mean, 90th percentile and max of |error|, fraction within +-10 g), and writes
@@ -26,7 +26,8 @@ import typer
 import gpsjax  # noqa: F401  (float64)
 from gpsjax.config import check_compatible
 from gpsjax.evaluate import baseline_controllers, compare_controllers, comparison_table
-from gpsjax.experiment import TOLERANCE_G, _bad, _diff, apply_overrides, config_to_json, versions, write_json
+from gpsjax.experiment import TOLERANCE_G, _diff, apply_overrides, config_to_json, versions, write_json
+from gpsjax.experiment.cli import _bad
 
 app = typer.Typer(add_completion=False, rich_markup_mode=None,
                   help="Evaluate a trained GPS policy beside the PID and onset-pour baselines.")
@@ -55,9 +56,9 @@ def eval_configs(policy, rig_kw: dict, task_kw: dict, overrides=(), fills=None):
     task_cfg = dataclasses.replace(policy.task_cfg, **{k: v for k, v in task_kw.items() if v is not None})
     if any(item.strip().startswith("gps.") for item in overrides):
         raise ValueError(f"--set {' '.join(overrides)!r}: only rig. and task. fields change an evaluation")
-    rig_cfg, task_cfg, _ = apply_overrides(rig_cfg, task_cfg, _gps_placeholder(task_cfg), overrides)
-    if task_cfg.history != policy.history:
-        raise ValueError(f"history={task_cfg.history}: the policy was trained with n={policy.history} "
+    rig_cfg, task_cfg, gps_cfg = apply_overrides(rig_cfg, task_cfg, _gps_placeholder(policy.history), overrides)
+    if gps_cfg.history != policy.history:
+        raise ValueError(f"history={gps_cfg.history}: the policy was trained with n={policy.history} "
                          f"and takes only that")
     check_compatible(rig_cfg, task_cfg)
     if fills is None:
@@ -73,10 +74,10 @@ def eval_configs(policy, rig_kw: dict, task_kw: dict, overrides=(), fills=None):
     return rig_cfg, task_cfg, np.asarray(fills, np.float64)
 
 
-def _gps_placeholder(task_cfg):
+def _gps_placeholder(history: int):
     from gpsjax.gps import GPSConfig
 
-    return GPSConfig(history=task_cfg.history)
+    return GPSConfig(history=history)
 
 
 def _fail(e: Exception) -> typer.BadParameter:

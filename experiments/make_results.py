@@ -21,9 +21,9 @@ import jax
 import numpy as np
 
 from gpsjax.config import RigConfig, TaskConfig
-from gpsjax.control.pid import PID, OnsetPour
+from gpsjax.tasks.baselines import PID, OnsetPour
 from gpsjax.evaluate import run_controller
-from gpsjax.experiment import summarize
+from gpsjax.experiment import summarize, upgrade_config
 from gpsjax.rig.rig import make_rig
 
 PAPER = {"converged": "33 (from then on)", "std": "23", "final": "within 10 g (all 10)", "gen": "not measured"}
@@ -170,7 +170,7 @@ def main():
     lines += ["", "## Figures", "",
               "The paper's Figure 3, drawn by the runs above and copied to docs/figures/ by this script.", ""]
     figdir = Path("docs/figures")
-    loaded = {f"n = {r['config']['task']['history']}": r for r in results.values() if r is not None}
+    loaded = {f"n = {upgrade_config(r['config'])['gps']['history']}": r for r in results.values() if r is not None}
     if loaded:
         from gpsjax import plots
 

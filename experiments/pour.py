@@ -3,10 +3,10 @@
     python experiments/pour.py [--iterations 40] [--seeds 5] [--history 4] [--out runs/pour] ...
     python experiments/pour.py --help
 
-All options and the outputs: gpsjax/experiment.py.
+All options and the outputs: gpsjax/experiment/ (cli.py, loop.py).
 """
 
-from gpsjax.experiment import app
+from gpsjax.experiment.cli import app
 
 if __name__ == "__main__":
     app()

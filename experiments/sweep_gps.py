@@ -21,9 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from gpsjax.config import RigConfig, TaskConfig
-from gpsjax.experiment import apply_overrides
+from gpsjax.experiment import apply_overrides, run_loop
 from gpsjax.gps import GPSConfig, make_gps
-from gpsjax.rig.rig import make_rig, rollout
+from gpsjax.tasks.pouring import make_pouring
 
 
 def main():
@@ -40,9 +40,7 @@ def main():
     etas = [float(v) for v in a.etas.split(",")]
     combos = list(itertools.product(lams, etas, range(a.seeds)))
     rc, tc, cfg = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), a.overrides)
-    rig = make_rig(rc, tc)
-    init, iteration, _ = make_gps(cfg, lambda pol, c, f, k: rollout(rig, pol, c, f, k), tc.fills,
-                                  T=tc.horizon, dt=tc.dt, max_velocity=rc.max_velocity)
+    init, iteration, *_ = make_gps(make_pouring(rc, tc, cfg).problem, cfg)
     keys = jnp.stack([jax.random.PRNGKey(s) for _, _, s in combos])
     L = jnp.array([c[0] for c in combos])
     E = jnp.array([c[1] for c in combos])
@@ -52,14 +50,15 @@ def main():
     jax.block_until_ready(st)
     print(f"init {time.time() - t0:.1f}s", flush=True)
     hist = []
-    for i in range(a.iterations):
-        t0 = time.time()
-        st, m = it(st)
-        e = np.asarray(m["errors_g"])
+
+    def progress_fn(i, state, metrics, wall_s):
+        e = np.asarray(metrics["errors_g"])
         hist.append(e.tolist())
-        print(f"iter {i + 1} {time.time() - t0:.1f}s " + " ".join(
+        print(f"iter {i} {wall_s:.1f}s " + " ".join(
             f"[{l:g},{et:g},{s}]{np.abs(e[j]).mean():.0f}/{np.abs(e[j]).max():.0f}"
             for j, (l, et, s) in enumerate(combos)), flush=True)
+
+    run_loop(it, st, range(1, a.iterations + 1), progress_fn)  # the experiment's loop
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps({"combos": combos, "errors": hist}))
 

@@ -3,7 +3,7 @@
 One column per fill (three by default), one frame per control step (T + 1 frames):
 
 - the cup at its tilt: a MuJoCo render of the wrist and cup where a GL backend exists
-  (``render="auto"`` or ``"mujoco"``; ``gpsjax.notebook_utils.render_rig``), otherwise a
+  (``render="auto"`` or ``"mujoco"``; ``gpsjax.rig.render.render_rig``), otherwise a
   drawn 2-D section of the cup about its hinge with the water in it (the area of the
   water in the section is the cup's grams over its capacity; the surface is level, and
   never above the lip) and the stream while the cup pours;
@@ -139,7 +139,7 @@ def cup_frames(rig_cfg: RigConfig, angles, render: str = "auto"):
         raise ValueError(f"render={render!r}: must be one of {', '.join(RENDER_MODES)}")
     if render == "draw":
         return None, "cup drawn (render='draw')"
-    from gpsjax.notebook_utils import render_rig
+    from gpsjax.rig.render import render_rig
 
     angles = np.asarray(angles, np.float64)
     frames, note = render_rig(rig_cfg, angles.reshape(-1), width=240, height=180)

@@ -1,8 +1,9 @@
 """Frozen, validated configuration of the rig and the task.
 
 Every physical parameter of the simulated rig lives in `RigConfig`; the
-experiment's task (horizon, rate, conditions, target, history) in
-`TaskConfig`. Both refuse impossible values with a `ValueError` that names
+pouring task's (horizon, rate, conditions, target, the cost's weights) in
+`TaskConfig` and its `PouringCost`. The algorithm's settings, the history length n
+among them, are `gpsjax.gps.GPSConfig`. Both refuse impossible values with a `ValueError` that names
 the field and the value, so a typo on the command line fails before anything
 is compiled or written.
 
@@ -48,6 +49,37 @@ def check_bools(cfg, names) -> None:
     for name in names:
         v = getattr(cfg, name)
         _check(isinstance(v, (bool, np.bool_)), name, v, "must be true or false")
+
+
+def check_choice(cfg, name: str, choices) -> None:
+    """The field name of cfg is one of choices."""
+    v = getattr(cfg, name)
+    _check(isinstance(v, str) and v in choices, name, v, f"must be one of {tuple(choices)}")
+
+
+def check_optional_ints(cfg, names, lo: int = 1) -> None:
+    """Every field in names of cfg is None or an integer >= lo."""
+    check_ints(cfg, [n for n in names if getattr(cfg, n) is not None], lo)
+
+
+def from_json(cls, d: dict):
+    """The config cls from its JSON form (dataclasses.asdict's), nested sections built as
+    their field's class (their defaults' types); validated as any construction."""
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in d:
+            continue
+        v = d[f.name]
+        default = f.default if f.default is not dataclasses.MISSING else None
+        if dataclasses.is_dataclass(default) and isinstance(v, dict):
+            v = from_json(type(default), v)
+        elif isinstance(default, tuple) and isinstance(v, list):
+            v = tuple(v)
+        kw[f.name] = v
+    unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no field(s) {', '.join(sorted(unknown))}")
+    return cls(**kw)
 
 
 def check_instances(cfg, **classes) -> None:
@@ -150,8 +182,33 @@ class RigConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class PouringCost:
+    """Weights of the pouring cost (gpsjax.tasks.cost, whose docstring gives the reasoning).
+
+    Units: grams (g), radians, rad/s; steps are control steps.
+    """
+
+    final_l2: float = 1.0  # 1/g^2 on grams remaining at T
+    final_l1: float = 10.0  # 1/g, pseudo-Huber on grams remaining at T
+    final_l1_alpha: float = 2.0  # g, where the pseudo-Huber term turns from quadratic to linear
+    running_l2: float = 1e-4  # 1/g^2 per step on grams remaining
+    upright: float = 1.0  # 1/rad^2 per step on the angle, end window and T
+    settle: float = 0.1  # 1/(g/step)^2 on the change of grams remaining, end window and T
+    end_steps: int = 6  # steps of the end window before T (0: terminal step only)
+    action: float = 0.1  # (rad/s)^-2 per step on |u|^2
+    angle_limit: float = 10.0  # 1/rad^2 per step outside [0, angle_max]
+    angle_max: float = math.pi  # rad, upper joint limit
+
+    def __post_init__(self):
+        check_numbers(self, ("final_l2", "final_l1", "running_l2", "upright", "settle", "action", "angle_limit"),
+                      positive=False)
+        check_numbers(self, ("final_l1_alpha", "angle_max"))
+        check_ints(self, ("end_steps",), lo=0)
+
+
+@dataclasses.dataclass(frozen=True)
 class TaskConfig:
-    """The paper's experiment: T steps at `rate_hz`, `num_conditions` fills, a target."""
+    """The paper's experiment: T steps at `rate_hz`, `num_conditions` fills, a target, the cost."""
 
     horizon: int = 50  # T
     rate_hz: float = 2.0
@@ -159,10 +216,11 @@ class TaskConfig:
     fill_min_g: float = 200.0
     fill_max_g: float = 400.0
     target_g: float = 100.0
-    history: int = 4  # n: current state + n - 1 previous
+    cost: PouringCost = PouringCost()
 
     def __post_init__(self):
-        check_ints(self, ("horizon", "num_conditions", "history"))
+        check_ints(self, ("horizon", "num_conditions"))
+        check_instances(self, cost=PouringCost)
         check_numbers(self, ("rate_hz", "fill_min_g", "fill_max_g", "target_g"), upper=1e6)
         _check(self.fill_min_g <= self.fill_max_g, "fill_min_g", self.fill_min_g,
                f"must not exceed fill_max_g={self.fill_max_g}")
@@ -177,12 +235,6 @@ class TaskConfig:
     def fills(self) -> np.ndarray:
         """The conditions' initial fills in grams: [num_conditions]."""
         return np.linspace(self.fill_min_g, self.fill_max_g, self.num_conditions)
-
-    @property
-    def state_dim(self) -> int:
-        """dx of the augmented state: 4 entries per remembered rig state."""
-        return 4 * self.history
-
 
 def check_compatible(rig: RigConfig, task: TaskConfig) -> None:
     """Cross-checks between the rig and the task; raises ValueError."""

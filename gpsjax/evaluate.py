@@ -9,8 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gpsjax.config import RigConfig, TaskConfig
-from gpsjax.control.pid import PID, OnsetPour
+from gpsjax.tasks.pouring import baseline_controllers  # noqa: F401  (re-exported)
 from gpsjax.rig.rig import Rig, Rollout, rollout, rollout_conditions
 
 
@@ -49,15 +48,6 @@ def error_table(name: str, fills, errors, times) -> str:
 
 
 # ----------------------------------------------------------------------------- several controllers, many draws
-
-
-def baseline_controllers(rig_cfg: RigConfig, task_cfg: TaskConfig, noise_std: float = 0.0) -> dict:
-    """The two baselines of gpsjax.control.pid for a rig and task: {"PID": PID, "OnsetPour": OnsetPour}.
-
-    PID runs on the delayed reading at the task's rate; OnsetPour knows this rig's cup.
-    """
-    return {"PID": PID(dt=task_cfg.dt, noise_std=noise_std, max_velocity=rig_cfg.max_velocity),
-            "OnsetPour": OnsetPour.for_configs(rig_cfg, task_cfg, noise_std=noise_std)}
 
 
 def draw_keys(seed: int, draws: int, n_fills: int) -> jax.Array:

@@ -27,7 +27,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
-TOLERANCE_G = 10.0
+from gpsjax.tasks.pouring import TOLERANCE_G
 
 
 def _errors(results: dict):

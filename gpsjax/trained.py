@@ -30,8 +30,8 @@ import jax
 import numpy as np
 
 import gpsjax
-from gpsjax.config import RigConfig, TaskConfig
-from gpsjax.experiment import CONFIG_FILE
+from gpsjax.config import RigConfig, TaskConfig, from_json
+from gpsjax.experiment import CONFIG_FILE, upgrade_config
 from gpsjax.gps import rig_policy
 from gpsjax.policy import PolicyParams, policy_apply
 from gpsjax.policy import numpy_policy
@@ -160,7 +160,7 @@ def run_config(run_dir) -> dict:
                                 f"checkpoints/{CONFIG_FILE} (python experiments/pour.py --out DIR "
                                 f"writes one)")
     try:
-        config = json.loads(cfg_file.read_text())
+        config = upgrade_config(json.loads(cfg_file.read_text()))
         exp = config["experiment"]
         int(exp["seed"]), int(exp["seeds"]), config["rig"], config["task"]
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
@@ -247,8 +247,9 @@ def load_policy(run_dir, seed: int = 0, step: Optional[int] = None) -> TrainedPo
     config = run_config(run_dir)
     where = str(run_dir)
     try:
-        rig_cfg, task_cfg = RigConfig(**config["rig"]), TaskConfig(**config["task"])
-    except (TypeError, ValueError) as e:
+        rig_cfg, task_cfg = from_json(RigConfig, config["rig"]), from_json(TaskConfig, config["task"])
+        history = int(config["gps"]["history"])
+    except (TypeError, ValueError, KeyError) as e:
         raise IncompatibleCheckpoint(f"{where}: its rig or task config does not build in this "
                                      f"version of gpsjax{_made_by(run_dir)}: {e}") from None
     s0, K = int(config["experiment"]["seed"]), int(config["experiment"]["seeds"])
@@ -264,6 +265,6 @@ def load_policy(run_dir, seed: int = 0, step: Optional[int] = None) -> TrainedPo
         raise ValueError(f"step={step!r}: the run at {where} has checkpoints of iterations "
                          f"{', '.join(map(str, steps))}")
     state = restore_state(run_dir, step)
-    params = _params_of(state, seed - s0, task_cfg.history, f"{where}, checkpoint {step}")
-    return TrainedPolicy(params=params, history=task_cfg.history, iteration=int(step), seed=int(seed),
+    params = _params_of(state, seed - s0, history, f"{where}, checkpoint {step}")
+    return TrainedPolicy(params=params, history=history, iteration=int(step), seed=int(seed),
                          rig_cfg=rig_cfg, task_cfg=task_cfg, config=config, run_dir=run_dir)

@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from gpsjax.config import PouringCost
+from gpsjax.tasks.cost import make_pouring_cost
 from gpsjax.control.cost import (
-    PouringCost,
-    make_pouring_cost,
     policy_deviation_cost,
     quadratize,
     total_cost,

@@ -22,23 +22,20 @@ import pytest
 from typer.testing import CliRunner
 
 from gpsjax import experiment as ex
-from gpsjax import notebook_utils as nbu
+import notebook_utils as nbu
 from gpsjax import plots
 from gpsjax.config import TaskConfig
-from gpsjax.control.cost import make_pouring_cost, total_cost
+from gpsjax.control.cost import total_cost
+from gpsjax.tasks.cost import make_pouring_cost
+from gpsjax.tasks.pouring import overrides_of
 from gpsjax import gps
 from gpsjax.gps import GPSConfig
 
 # The notebooks' small configuration (notebook_utils.gps_configs), so they share programs.
 RIG, TASK, GPS = nbu.gps_configs(small=True)
-# The same configuration on the command line.
-TINY_ARGS = ["--horizon", "10", "--conditions", "3", "--history", "2", "--inner-steps", "2",
-             "--set", "gps.policy_rollouts=2", "--set", "gps.initial_rollouts=2", "--set", "gps.samples_per_iteration=1",
-             "--set", "gps.max_rollouts=8", "--set", "gps.policy_fit.num_steps=20",
-             "--set", "gps.policy_fit.samples_per_point=5", "--set", "gps.dynamics.em_iters=10",
-             "--set", "gps.dynamics.num_components=2", "--set", "gps.dynamics.kmeans_iters=3",
-             "--set", "gps.eval_draws=2",
-             "--no-progress"]
+# The same configuration on the command line (its --set strings, from the one definition).
+TINY_ARGS = [a for item in overrides_of(TASK, TaskConfig(), "task") + overrides_of(GPS, GPSConfig(), "gps")
+             for a in ("--set", item)] + ["--no-progress"]
 EVAL = 4
 runner = CliRunner()
 
@@ -116,7 +113,7 @@ def test_one_iteration_jitted_finite_and_lowers_the_cost():
     assert np.all(m["ilqg_cost_after"] < m["ilqg_cost_before"]), m
     # ... and so is the plain pouring cost of the planned trajectory against the PID
     # rollout it started from, computed here apart from the algorithm
-    cost = make_pouring_cost(GPS.cost, TASK.horizon)
+    cost = make_pouring_cost(TASK.cost, TASK.horizon)
     c = lambda tr: np.asarray(jax.vmap(jax.vmap(lambda X, U: total_cost(cost, X, U)))(tr.X, tr.U))
     assert np.all(c(state1.trajectory) < c(state0.nominal))
     # the reported errors are the evaluation rollouts', error = poured - target in [-target, fill - target]
@@ -398,8 +395,11 @@ def test_overrides_replace_nested_fields_and_name_bad_ones():
         ex.apply_overrides(RIG, TASK, GPS, ["gps.lam=-1"])
     with pytest.raises(ValueError, match="SECTION"):
         ex.apply_overrides(RIG, TASK, GPS, ["gps.lam"])
-    with pytest.raises(ValueError, match="history"):
-        ex.validate(RIG, TASK, dataclasses.replace(GPS, history=3))
+    # one history length (GPSConfig.history): the old spelling task.history sets it alone,
+    # as gps.cost.X still sets the task's cost weights
+    _, t, g = ex.apply_overrides(RIG, TASK, GPSConfig(), ["task.history=2", "gps.cost.final_l2=2"])
+    assert g.history == 2 and t.cost.final_l2 == 2.0 and t == dataclasses.replace(TASK, cost=t.cost)
+    ex.validate(RIG, TASK, dataclasses.replace(GPS, history=3))  # nothing to disagree with
     with pytest.raises(ValueError, match="lam=\\{'a': 1\\}"):  # a JSON object is a value, not a section
         ex.apply_overrides(RIG, TASK, GPS, ['gps.lam={"a": 1}'])
     with pytest.raises(ValueError, match="no field 'nope'"):
@@ -504,7 +504,7 @@ def test_1_second_run_into_a_held_folder_is_refused_and_the_first_intact(full, t
             _time.sleep(0.3)  # and make this write look expensive (a long run's big file)
         write(o, results)
 
-    monkeypatch.setattr(ex, "write_outputs", write_outputs)
+    monkeypatch.setattr(ex.loop, "write_outputs", write_outputs)
     res = run(out)
     r2, dt = second[0]
     assert r2.exit_code != 0 and dt < 10, r2.output
@@ -570,7 +570,7 @@ def _poisoned_programs(monkeypatch, at: int, poison):
 
         return dataclasses.replace(progs, iteration=iteration)
 
-    monkeypatch.setattr(ex, "build_programs", build_programs)
+    monkeypatch.setattr(ex.loop, "build_programs", build_programs)
 
 
 def _nan_rollout(state):  # one NaN in a valid rollout of the data the dynamics are fitted to
@@ -713,7 +713,7 @@ def test_6_a_run_failing_before_its_first_checkpoint_leaves_the_folder_as_found(
     def boom(*a):
         raise RuntimeError("disk gone")
 
-    monkeypatch.setattr(ex, "_save", boom)
+    monkeypatch.setattr(ex.loop, "_save", boom)
     with pytest.raises(RuntimeError, match="disk gone"):
         run(out, iterations=1, eval_fills=0)
     assert not out.exists()  # made by the run, removed again
@@ -726,7 +726,7 @@ def test_6_a_run_failing_before_its_first_checkpoint_leaves_the_folder_as_found(
     # not block a plain rerun, nor a --resume with another config
     (out / "checkpoints").mkdir()
     (out / "checkpoints" / ex.CONFIG_FILE).write_text(json.dumps({"other": "config"}))
-    monkeypatch.setattr(ex, "_save", save)
+    monkeypatch.setattr(ex.loop, "_save", save)
     res = run(out, iterations=1, eval_fills=0)
     assert [r["errors_g"] for r in res["iterations"]] == [full["iterations"][0]["errors_g"]]
 
@@ -743,26 +743,27 @@ def test_7_a_set_error_names_only_the_bad_override():
 KILL_DRIVER = r'''
 import os, signal, sys
 from gpsjax import experiment as ex
+from gpsjax.experiment import loop  # the run loop's module: what it calls is patched there
 
 point = os.environ.get("GPSJAX_TEST_KILL_AT", "")
 die = lambda: os.kill(os.getpid(), signal.SIGKILL)
 save, write = ex._save, ex.write_outputs
 if point == "before_first_checkpoint":  # the config and the lock written, the compile begun
-    ex.build_programs = lambda *a, **kw: die()
+    loop.build_programs = lambda *a, **kw: die()
 elif point == "between_iterations":  # iteration 1 checkpointed and written, 2 not begun
     def write_outputs(out, results):
         write(out, results)
         if len(results["iterations"]) == 1 and results["status"] == "running":
             die()
-    ex.write_outputs = write_outputs
+    loop.write_outputs = write_outputs
 elif point == "during_checkpoint_write":  # orbax's async write of iteration 2 under way
     def _save(mngr, step, *a):
         save(mngr, step, *a)
         if step == 2:
             die()
-    ex._save = _save
+    loop._save = _save
 elif point == "during_final_evaluation":
-    ex.eval_fill_values = lambda *a: die()
+    loop.eval_fill_values = lambda *a: die()
 ex.app(sys.argv[1:], prog_name="pour")
 '''
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gpsjax import history
-from gpsjax.control.pid import PID
+from gpsjax.tasks.baselines import PID
 
 
 def augment_ref(S, n):

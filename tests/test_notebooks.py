@@ -21,7 +21,7 @@ from nbclient import NotebookClient
 
 import gpsjax  # noqa: F401  (float64)
 from gpsjax import history
-from gpsjax import notebook_utils as nbu
+import notebook_utils as nbu
 from gpsjax.config import RigConfig, check_compatible
 from gpsjax.dynamics import LinearGaussianDynamics
 
@@ -78,7 +78,7 @@ def test_one_step_prediction_refuses_wrong_shapes():
 def test_rollouts_since_reads_the_ring_buffer():
     from types import SimpleNamespace
 
-    from gpsjax.gps import _insert
+    from gpsjax.gps import insert_rollouts
 
     rng = np.random.default_rng(4)
     N, M, T, dx, du = 2, 5, 3, 4, 1
@@ -87,7 +87,7 @@ def test_rollouts_since_reads_the_ring_buffer():
     valid, count = jnp.ones((N, M), bool), jnp.array([4, 9])  # the second wraps around
     X_new = jnp.asarray(rng.normal(size=(N, 3, T + 1, dx)))
     U_new = jnp.asarray(rng.normal(size=(N, 3, T, du)))
-    bX, bU, _, c = _insert(X, U, valid, count, X_new, U_new)
+    bX, bU, _, c = insert_rollouts(X, U, valid, count, X_new, U_new)
     got_X, got_U = nbu.rollouts_since(SimpleNamespace(X=X, U=U, count=count),
                                       SimpleNamespace(X=bX, U=bU, count=c))
     np.testing.assert_array_equal(got_X, X_new)
@@ -134,7 +134,7 @@ def test_settings_from_the_environment(monkeypatch):
     assert nbu.small_settings()
     rig, task, gps = nbu.gps_configs()
     check_compatible(rig, task)
-    assert (task.horizon, task.num_conditions) == (10, 3) and gps.history == task.history
+    assert (task.horizon, task.num_conditions) == (10, 3) and gps.history == 2
     from gpsjax.experiment import validate
 
     validate(rig, task, gps)

@@ -27,7 +27,7 @@ from gpsjax import animation
 from gpsjax import evaluate as ev
 from gpsjax import experiment as ex
 from gpsjax import history
-from gpsjax import notebook_utils as nbu
+import notebook_utils as nbu
 from gpsjax.policy import init_policy, policy_apply
 from gpsjax.policy import numpy_policy
 from gpsjax.rig.rig import make_rig
@@ -90,10 +90,10 @@ def test_load_policy_carries_its_config(run):
     out, results = run
     p = gpsjax.load_policy(out)
     assert isinstance(p, TrainedPolicy)
-    assert (p.history, p.iteration, p.seed) == (TASK.history, ITERATIONS, 0)
+    assert (p.history, p.iteration, p.seed) == (GPS.history, ITERATIONS, 0)
     assert p.rig_cfg == RIG and p.task_cfg == TASK
     assert p.config == results["config"] and p.run_dir == out
-    assert p.params.dx == 4 * TASK.history and p.params.du == 1
+    assert p.params.dx == 4 * GPS.history and p.params.du == 1
     p1 = load_policy(out, step=1)
     assert p1.iteration == 1
     raw = restore_state(out, 1)["params"]
@@ -176,7 +176,7 @@ def test_load_policy_errors_name_the_problem(run, tmp_path):
     with pytest.raises(IncompatibleCheckpoint, match="does not build.*made by gpsjax.*cup_radius"):
         load_policy(bad)
     # arrays of another shape than the config says (history 3: dx = 12, the checkpoint's 8)
-    cfg_file.write_text(json.dumps({**cfg, "task": {**cfg["task"], "history": 3}}))
+    cfg_file.write_text(json.dumps({**cfg, "gps": {**cfg["gps"], "history": 3}}))
     with pytest.raises(IncompatibleCheckpoint, match="hidden.kernel has shape \\(1, 8, 8\\)"):
         load_policy(bad)
     # no policy where this version keeps it: a state without params

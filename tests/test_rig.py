@@ -223,7 +223,7 @@ BAD_RIG = [
     ("scale_window_min_s", 0.01),  # shorter than one internal sample
     ("joint_max", 4.0), ("drop_height_cm", float("nan")),
 ]
-BAD_TASK = [("horizon", 0), ("history", 0), ("num_conditions", -3), ("target_g", 250.0),
+BAD_TASK = [("horizon", 0), ("cost", None), ("num_conditions", -3), ("target_g", 250.0),
             ("fill_min_g", 500.0), ("rate_hz", -2.0)]
 
 

@@ -73,13 +73,16 @@ def toy_rollout(policy, carry0, fill, key, *, T=10, dt=0.5, target=100.0):
 
 def tiny_gps():
     from gpsjax.dynamics import DynamicsConfig
+    from gpsjax.config import TaskConfig
     from gpsjax.gps import GPSConfig, make_gps
+    from gpsjax.tasks.pouring import pouring_problem
     from gpsjax.policy import PolicyFitConfig
 
     cfg = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, policy_rollouts=2,
                     max_rollouts=5, dynamics=DynamicsConfig(num_components=2, em_iters=10),
                     policy_fit=PolicyFitConfig(num_steps=20))
-    init, iteration, _ = make_gps(cfg, toy_rollout, np.linspace(200.0, 400.0, 3), T=10, dt=0.5)
+    task = TaskConfig(horizon=10, num_conditions=3, fill_min_g=200.0, fill_max_g=400.0, rate_hz=2.0)
+    init, iteration, *_ = make_gps(pouring_problem(task, cfg, toy_rollout), cfg)
     return init, iteration
 
 
@@ -210,7 +213,7 @@ def experiment_child() -> dict:
 def report():
     env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={NUM_DEVICES}",
                JAX_COMPILATION_CACHE_DIR=str(REPO / ".jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
-               PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+               PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "notebooks"), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.run([sys.executable, str(Path(__file__).resolve())], env=env, cwd=REPO,
                           capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-5000:]

@@ -39,6 +39,7 @@ from flax import struct
 import jax
 import jax.numpy as jnp
 
+from gpsjax.config import check_ints, check_numbers
 from gpsjax.control.controller import LinearGaussianController, Trajectory, controller_from_precision
 from gpsjax.control.cost import Cost, QuadraticCost, policy_deviation_cost, quadratize, total_cost
 from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
@@ -77,23 +78,16 @@ class ILQGConfig:
     alphas: tuple[float, ...] = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.0)
 
     def __post_init__(self):
-        if not _is_num(self.reg_init) or self.reg_init < 0:
-            raise ValueError(f"ILQGConfig.reg_init must be a finite number >= 0, got {self.reg_init!r}")
-        if not _is_num(self.reg_min) or self.reg_min <= 0:
-            raise ValueError(f"ILQGConfig.reg_min must be a finite number > 0, got {self.reg_min!r}")
-        if not _is_num(self.reg_factor) or self.reg_factor <= 1:
-            raise ValueError(f"ILQGConfig.reg_factor must be a finite number > 1, got {self.reg_factor!r}")
-        if not _is_num(self.reg_max) or self.reg_max < max(self.reg_min, self.reg_init):
-            raise ValueError(
-                f"ILQGConfig.reg_max must be finite and >= reg_min and reg_init, got {self.reg_max!r}"
-            )
-        if not isinstance(self.max_tries, int) or isinstance(self.max_tries, bool) or self.max_tries < 1:
-            raise ValueError(f"ILQGConfig.max_tries must be an int >= 1, got {self.max_tries!r}")
-        if not isinstance(self.alphas, tuple) or not self.alphas:
-            raise ValueError(f"ILQGConfig.alphas must be a non-empty tuple, got {self.alphas!r}")
-        for a in self.alphas:
-            if not _is_num(a) or a < 0:
-                raise ValueError(f"ILQGConfig.alphas must hold finite numbers >= 0, got {a!r} in {self.alphas!r}")
+        check_numbers(self, ("reg_init",), positive=False)
+        check_numbers(self, ("reg_min", "reg_factor", "reg_max"))
+        check_ints(self, ("max_tries",))
+        if not self.reg_factor > 1:
+            raise ValueError(f"reg_factor={self.reg_factor!r}: must be > 1")
+        if not self.reg_max >= max(self.reg_min, self.reg_init):
+            raise ValueError(f"reg_max={self.reg_max!r}: must be >= reg_min and reg_init")
+        if not isinstance(self.alphas, tuple) or not self.alphas or not all(
+                _is_num(a) and a >= 0 for a in self.alphas):
+            raise ValueError(f"alphas={self.alphas!r}: must be a non-empty tuple of finite numbers >= 0")
 
 
 @struct.dataclass

@@ -254,28 +254,14 @@ def fit_gmm(
     past an early stop holding the final value (loglik[-1] is that of the returned
     mixture); iterations: [] int32, the EM iterations run.
     """
-    data = jnp.asarray(data)
-    if data.ndim != 2 or data.shape[0] < 1 or data.shape[1] < 1:
-        raise ValueError(f"data must have shape [N, D] with N, D >= 1, got shape {data.shape}")
     _check_positive("num_components", num_components, integer=True)
     _check_positive("num_iters", num_iters, integer=True)
     _check_positive("ridge", ridge)
     _check_positive("min_samples_per_component", min_samples_per_component, allow_zero=True)
     _check_positive("kmeans_iters", kmeans_iters, integer=True, allow_zero=True)
     _check_positive("tol", tol, allow_zero=True)
-    N, D = data.shape
-    dtype = jnp.result_type(data.dtype, jnp.float64)
-    data = data.astype(dtype)
-    if weights is None:
-        w = jnp.ones((N,), dtype)
-    else:
-        w = jnp.asarray(weights)
-        if w.shape != (N,):
-            raise ValueError(f"weights must have shape ({N},) to match data {data.shape}, got {w.shape}")
-        w = w.astype(dtype)
-    valid = w > 0
-    w = jnp.where(valid, w, 0.0)
-    x = jnp.where(valid[:, None], data, 0.0)
+    x, w, valid, dtype = _weighted_data(data, weights)
+    N, D = x.shape
     W = jnp.sum(w)
 
     K = num_components
@@ -294,12 +280,57 @@ def fit_gmm(
     if init is None:
         r0 = _kmeans_init(u[0], z, w, active, K, kmeans_iters)
     else:
-        if init.means.shape != (K, D):
-            raise ValueError(f"init has means of shape {init.means.shape}, expected {(K, D)}")
-        zm = (init.means - center) / scale
-        zc = init.covs / (scale[:, None] * scale[None, :])  # a fit's covs carry their ridge
-        pi0 = jnp.where(active, init.weights, 0.0)
-        r0, _ = _e_step(z, w, pi0 / jnp.maximum(jnp.sum(pi0), _tiny(z)), zm, zc)
+        r0 = _responsibilities_of(init, z, w, active, center, scale)
+    pi, means, covs, ll, iters = _em(u, z, w, r0, active, num_active, ridge, global_cov, num_iters, tol)
+    gmm = GMM(
+        weights=pi,
+        means=center + means * scale,
+        covs=covs * scale[:, None] * scale[None, :],
+    )
+    # Density in the data's units: divide by the Jacobian of the standardization.
+    ll = ll - jnp.sum(jnp.log(scale))
+    return (gmm, ll, iters) if return_iterations else (gmm, ll)
+
+
+def _weighted_data(data, weights):
+    """fit_gmm's data [N, D] and weights [N] checked -> (x: the data with masked rows 0,
+    w: the weights with masked ones 0, valid: [N] w > 0, dtype)."""
+    data = jnp.asarray(data)
+    if data.ndim != 2 or data.shape[0] < 1 or data.shape[1] < 1:
+        raise ValueError(f"data must have shape [N, D] with N, D >= 1, got shape {data.shape}")
+    N, D = data.shape
+    dtype = jnp.result_type(data.dtype, jnp.float64)
+    data = data.astype(dtype)
+    if weights is None:
+        w = jnp.ones((N,), dtype)
+    else:
+        w = jnp.asarray(weights)
+        if w.shape != (N,):
+            raise ValueError(f"weights must have shape ({N},) to match data {data.shape}, got {w.shape}")
+        w = w.astype(dtype)
+    valid = w > 0
+    w = jnp.where(valid, w, 0.0)
+    x = jnp.where(valid[:, None], data, 0.0)
+    return x, w, valid, dtype
+
+
+def _responsibilities_of(init: GMM, z, w, active, center, scale):
+    """The first M-step's responsibilities from a mixture in the data's units (warm start)."""
+    K, D = active.shape[0], z.shape[1]
+    if init.means.shape != (K, D):
+        raise ValueError(f"init has means of shape {init.means.shape}, expected {(K, D)}")
+    zm = (init.means - center) / scale
+    zc = init.covs / (scale[:, None] * scale[None, :])  # a fit's covs carry their ridge
+    pi0 = jnp.where(active, init.weights, 0.0)
+    r0, _ = _e_step(z, w, pi0 / jnp.maximum(jnp.sum(pi0), _tiny(z)), zm, zc)
+    return r0
+
+
+def _em(u, z, w, r0, active, num_active, ridge, global_cov, num_iters: int, tol: float):
+    """EM from the responsibilities r0 (standardized units) -> (pi, means, covs, loglik:
+    [num_iters], iterations); see fit_gmm."""
+    K, D = active.shape[0], z.shape[1]
+    dtype = z.dtype
 
     def step(carry):
         r, _, _, _, ll, k = carry
@@ -318,11 +349,4 @@ def fit_gmm(
         _, pi, means, covs, ll, iters = lax.while_loop(go, step, carry)
     else:  # a scan of known length: cheaper to compile and to differentiate
         _, pi, means, covs, ll, iters = lax.fori_loop(0, num_iters, lambda _, c: step(c), carry)
-    gmm = GMM(
-        weights=pi,
-        means=center + means * scale,
-        covs=covs * scale[:, None] * scale[None, :],
-    )
-    # Density in the data's units: divide by the Jacobian of the standardization.
-    ll = ll - jnp.sum(jnp.log(scale))
-    return (gmm, ll, iters) if return_iterations else (gmm, ll)
+    return pi, means, covs, ll, iters

@@ -58,8 +58,6 @@ Choices:
 from __future__ import annotations
 
 import dataclasses
-import math
-import numbers
 
 from flax import struct
 import jax
@@ -67,6 +65,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import cho_factor, cho_solve
 from jax.scipy.special import logsumexp
 
+from gpsjax.config import check_bools, check_choice, check_ints, check_numbers, check_optional_ints
 from gpsjax.dynamics.gmm import (
     GMM,
     _safe_log,
@@ -119,34 +118,13 @@ class DynamicsConfig:
     kmeans_iters: int = 10
 
     def __post_init__(self):
-        def fail(name, value, why):
-            raise ValueError(f"DynamicsConfig.{name} {why}, got {value!r}")
-
-        def integer(name, low):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
-                fail(name, v, f"must be an integer >= {low}")
-
-        def real(name, positive):
-            v = getattr(self, name)
-            ok = not isinstance(v, bool) and isinstance(v, numbers.Real) and math.isfinite(v)
-            if not ok or not (v > 0 if positive else v >= 0):
-                fail(name, v, f"must be a finite real {'> 0' if positive else '>= 0'}")
-
-        integer("num_components", 1)
-        integer("em_iters", 1)
-        integer("em_iters_warm", 1)
-        integer("kmeans_iters", 0)
-        for name in ("gmm_ridge", "sigma_ridge", "m", "n0"):
-            real(name, positive=True)
-        real("min_samples_per_component", positive=False)
-        real("em_tol", positive=False)
-        if not isinstance(self.shared_prior, bool):
-            fail("shared_prior", self.shared_prior, "must be a bool")
-        if self.prior_weighting not in PRIOR_WEIGHTINGS:
-            fail("prior_weighting", self.prior_weighting, f"must be one of {PRIOR_WEIGHTINGS}")
-        if self.max_gmm_points is not None:
-            integer("max_gmm_points", 1)
+        check_ints(self, ("num_components", "em_iters", "em_iters_warm"))
+        check_ints(self, ("kmeans_iters",), lo=0)
+        check_numbers(self, ("gmm_ridge", "sigma_ridge", "m", "n0"))
+        check_numbers(self, ("min_samples_per_component", "em_tol"), positive=False)
+        check_bools(self, ("shared_prior",))
+        check_choice(self, "prior_weighting", PRIOR_WEIGHTINGS)
+        check_optional_ints(self, ("max_gmm_points",))
 
 
 @struct.dataclass

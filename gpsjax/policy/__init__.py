@@ -1,4 +1,4 @@
-"""gpsjax.policy: the paper's gated ReLU policy and its regression onto the iLQG controllers."""
+"""gpsjax.policy: the paper's gated ReLU policy (other networks by config, NETWORKS) and its regression onto the iLQG controllers."""
 
 from gpsjax.policy.fit import (
     PolicyFitConfig,
@@ -10,10 +10,13 @@ from gpsjax.policy.fit import (
     regress_policy,
     training_set,
 )
-from gpsjax.policy.network import GatedReLU, PolicyParams, init_policy, policy_apply, policy_linearize
+from gpsjax.policy.network import (MLP, NETWORKS, GatedReLU, PolicyParams, init_policy, network_of, policy_apply,
+                                   policy_linearize)
 
 __all__ = [
     "GatedReLU",
+    "MLP",
+    "NETWORKS",
     "PolicyFitConfig",
     "PolicyParams",
     "draw_samples",
@@ -22,6 +25,7 @@ __all__ = [
     "init_opt_state",
     "init_policy",
     "make_optimizer",
+    "network_of",
     "policy_apply",
     "policy_linearize",
     "regress_policy",

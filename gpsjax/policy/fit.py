@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import optax
 
 from gpsjax.control.controller import LinearGaussianController, Trajectory
+from gpsjax.config import check_bools, check_choice, check_ints, check_numbers, check_optional_ints
 from gpsjax.policy.network import PolicyParams, policy_apply
 
 _OPTIMIZERS = ("adam", "sgd")
@@ -74,27 +75,13 @@ class PolicyFitConfig:
     batch_size: int | None = 1024
 
     def __post_init__(self):
-        def is_int(v):
-            return isinstance(v, int) and not isinstance(v, bool)
-
-        if not is_int(self.num_steps) or self.num_steps < 1:
-            raise ValueError(f"num_steps must be an int >= 1, got {self.num_steps!r}")
-        if not isinstance(self.learning_rate, (int, float)) or isinstance(self.learning_rate, bool) or not (
-            math.isfinite(self.learning_rate) and self.learning_rate > 0
-        ):
-            raise ValueError(f"learning_rate must be a finite number > 0, got {self.learning_rate!r}")
-        if not is_int(self.samples_per_point) or self.samples_per_point < 0:
-            raise ValueError(f"samples_per_point must be an int >= 0, got {self.samples_per_point!r}")
-        if not isinstance(self.sample_scale, (int, float)) or isinstance(self.sample_scale, bool) or not (
-            math.isfinite(self.sample_scale) and self.sample_scale >= 0
-        ):
-            raise ValueError(f"sample_scale must be a finite number >= 0, got {self.sample_scale!r}")
-        if not isinstance(self.use_precision, bool):
-            raise ValueError(f"use_precision must be a bool, got {self.use_precision!r}")
-        if self.optimizer not in _OPTIMIZERS:
-            raise ValueError(f"optimizer must be one of {_OPTIMIZERS}, got {self.optimizer!r}")
-        if self.batch_size is not None and (not is_int(self.batch_size) or self.batch_size < 1):
-            raise ValueError(f"batch_size must be None or an int >= 1, got {self.batch_size!r}")
+        check_ints(self, ("num_steps",))
+        check_ints(self, ("samples_per_point",), lo=0)
+        check_numbers(self, ("learning_rate",))
+        check_numbers(self, ("sample_scale",), positive=False)
+        check_bools(self, ("use_precision",))
+        check_choice(self, "optimizer", _OPTIMIZERS)
+        check_optional_ints(self, ("batch_size",))
 
 
 def make_optimizer(config: PolicyFitConfig) -> optax.GradientTransformation:

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 from flax import linen as nn
 from flax import struct
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -53,6 +55,27 @@ class GatedReLU(nn.Module):
         return nn.Dense(self.du, param_dtype=self.param_dtype, name="out")(h * z)
 
 
+class MLP(nn.Module):
+    """z: [..., dx] (normalized) -> y: [..., du] (normalized): a tanh multilayer perceptron.
+
+    The other network of the policy seam (``GPSConfig.network = "mlp"``): a new network is
+    one module here and one entry of NETWORKS.
+    """
+
+    du: int
+    hidden: tuple = (32, 32)
+    param_dtype: jnp.dtype = jnp.float64
+
+    @nn.compact
+    def __call__(self, z: jax.Array) -> jax.Array:
+        for i, width in enumerate(self.hidden):
+            z = nn.tanh(nn.Dense(width, param_dtype=self.param_dtype, name=f"hidden_{i}")(z))
+        return nn.Dense(self.du, param_dtype=self.param_dtype, name="out")(z)
+
+
+NETWORKS = {"gated_relu": GatedReLU, "mlp": MLP}
+
+
 @struct.dataclass
 class PolicyParams:
     """A gated ReLU policy that runs on raw states.
@@ -61,6 +84,7 @@ class PolicyParams:
     'out': {'kernel': [dx, du], 'bias': [du]}}}`` (the only trained part);
     x_mean, x_std: [dx]; u_mean, u_std: [du] (fixed at init).
     hidden_bias: static; whether the hidden layer has a bias.
+    network: static; the key of the network in NETWORKS (net's layout is that module's).
     Leading batch axes (seeds) come from vmap.
     """
 
@@ -70,6 +94,7 @@ class PolicyParams:
     u_mean: jax.Array
     u_std: jax.Array
     hidden_bias: bool = struct.field(pytree_node=False, default=True)
+    network: str = struct.field(pytree_node=False, default="gated_relu")
 
     @property
     def dx(self) -> int:
@@ -80,8 +105,10 @@ class PolicyParams:
         return self.u_mean.shape[-1]
 
     @property
-    def module(self) -> GatedReLU:
-        return GatedReLU(du=self.du, hidden_bias=self.hidden_bias, param_dtype=self.x_mean.dtype)
+    def module(self) -> nn.Module:
+        if self.network == "gated_relu":
+            return GatedReLU(du=self.du, hidden_bias=self.hidden_bias, param_dtype=self.x_mean.dtype)
+        return NETWORKS[self.network](du=self.du, param_dtype=self.x_mean.dtype)
 
 
 def _mean_std(A: jax.Array, floor: float) -> tuple[jax.Array, jax.Array]:
@@ -98,6 +125,7 @@ def init_policy(
     hidden_bias: bool = True,
     kernel_scale: float = 0.1,
     bias_init: float = 1.0,
+    network: str = "gated_relu",
 ) -> PolicyParams:
     """A fresh policy, its normalization taken from data.
 
@@ -112,7 +140,11 @@ def init_policy(
     is fitted to. (Flax's default init, unit-variance weights and zero biases,
     switches half the units off on any input and fits a linear controller
     about ten times worse in the same number of steps.)
+    network: a key of NETWORKS; the other networks take Flax's default init (kernel_scale,
+    bias_init and hidden_bias are the gated ReLU's).
     """
+    if network not in NETWORKS:
+        raise ValueError(f"network={network!r}: must be one of {tuple(NETWORKS)}")
     if X.ndim < 1 or U.ndim < 1 or X.shape[-1] < 1 or U.shape[-1] < 1:
         raise ValueError(f"X and U need a last axis of size >= 1, got X {X.shape}, U {U.shape}")
     if X.shape[:-1] != U.shape[:-1] or X.size == 0:
@@ -125,11 +157,22 @@ def init_policy(
     U = jnp.asarray(U, dtype=jnp.float64)
     x_mean, x_std = _mean_std(X, std_floor)
     u_mean, u_std = _mean_std(U, std_floor)
-    module = GatedReLU(
-        du=U.shape[-1], hidden_bias=hidden_bias, param_dtype=X.dtype, kernel_scale=kernel_scale, bias_init=bias_init
-    )
+    if network == "gated_relu":
+        module = GatedReLU(
+            du=U.shape[-1], hidden_bias=hidden_bias, param_dtype=X.dtype, kernel_scale=kernel_scale, bias_init=bias_init
+        )
+    else:
+        module = NETWORKS[network](du=U.shape[-1], param_dtype=X.dtype)
     net = module.init(key, jnp.zeros(X.shape[-1], X.dtype))
-    return PolicyParams(net=net, x_mean=x_mean, x_std=x_std, u_mean=u_mean, u_std=u_std, hidden_bias=hidden_bias)
+    return PolicyParams(net=net, x_mean=x_mean, x_std=x_std, u_mean=u_mean, u_std=u_std, hidden_bias=hidden_bias,
+                        network=network)
+
+
+def network_of(name: str):
+    """init_policy for the network NETWORKS[name] (init_policy itself for the gated ReLU)."""
+    if name not in NETWORKS:
+        raise ValueError(f"network={name!r}: must be one of {tuple(NETWORKS)}")
+    return init_policy if name == "gated_relu" else functools.partial(init_policy, network=name)
 
 
 def policy_apply(params: PolicyParams, x: jax.Array) -> jax.Array:

@@ -1,4 +1,4 @@
-"""Baseline controllers on the delayed scale reading, in the rig's policy form.
+"""The pouring task's baseline controllers on the delayed scale reading, in the rig's policy form.
 
 A policy is `policy(carry, s: [4], t, key) -> (carry, u: [1])` (see
 `gpsjax.rig.rig.rollout`); each baseline here is a frozen config with an
@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gpsjax.config import check_numbers
 from gpsjax.rig import water
 
 
@@ -36,9 +37,7 @@ class PID:
     max_velocity: float = 1.0
 
     def __post_init__(self):
-        for name in ("dt", "max_velocity"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name}={getattr(self, name)!r}: must be positive")
+        check_numbers(self, ("dt", "max_velocity"))
         # noise_std may be an array, traced (one PID per vmapped lane): checked when concrete
         if not isinstance(self.noise_std, jax.core.Tracer) and not np.all(np.asarray(self.noise_std) >= 0):
             raise ValueError(f"noise_std={self.noise_std!r}: must be non-negative")

@@ -1,5 +1,7 @@
-"""Small glue shared by the notebooks in ``notebooks/``: settings, labels, one-step
-predictions of a fitted model, the scale's lag, and an offscreen picture of the rig.
+"""Small glue shared by the notebooks in this folder and the tests that run them: settings,
+labels, one-step predictions of a fitted model, the scale's lag, and running a notebook.
+Not part of the library (the notebooks import it from their own folder; the tests add
+notebooks/ to sys.path). The rig's picture is gpsjax.rig.render.render_rig.
 
 Nothing here is part of the method; the notebooks use it to stay short. The
 settings: with ``GPSJAX_NB_SMALL=1`` in the environment (the test suite sets it)
@@ -9,20 +11,17 @@ few inner steps), otherwise the paper's.
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import os
-import subprocess
 import sys
-import tempfile
 
 import jax.numpy as jnp
 import numpy as np
 
 from gpsjax.config import RigConfig, TaskConfig
-from gpsjax.dynamics import DynamicsConfig, LinearGaussianDynamics
+from gpsjax.dynamics import LinearGaussianDynamics
 from gpsjax.gps import GPSConfig
-from gpsjax.policy import PolicyFitConfig
+from gpsjax.rig.render import render_rig  # noqa: F401  (the notebooks' nbu.render_rig)
+from gpsjax.tasks.pouring import tiny_configs
 
 SMALL_ENV = "GPSJAX_NB_SMALL"
 RIG_STATE_NAMES = ("angle (rad)", "remaining (g)", "change (g)", "cup (g)")
@@ -42,17 +41,7 @@ def gps_configs(small: bool | None = None) -> tuple[RigConfig, TaskConfig, GPSCo
     the same programs and share them through the persistent compilation cache.
     """
     small = small_settings() if small is None else small
-    rig = RigConfig()
-    if not small:
-        return rig, TaskConfig(), GPSConfig()
-    task = TaskConfig(horizon=10, num_conditions=3, fill_min_g=200.0, fill_max_g=400.0, history=2)
-    gps = GPSConfig(
-        history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, policy_rollouts=2, max_rollouts=8,
-        eval_draws=2,
-        policy_fit=PolicyFitConfig(num_steps=20, samples_per_point=5),
-        dynamics=DynamicsConfig(em_iters=10, num_components=2, kmeans_iters=3),
-    )
-    return rig, task, gps
+    return tiny_configs() if small else (RigConfig(), TaskConfig(), GPSConfig())
 
 
 def rollouts_since(before, after):
@@ -126,74 +115,6 @@ def scale_lag(poured, reading, dt: float, max_lag_s: float = 3.0, resolution_s: 
     return float(shifts[np.argmin(mse)]), shifts, mse
 
 
-_RENDER_SCRIPT = r"""
-import json, sys
-import numpy as np
-import mujoco
-from gpsjax.config import RigConfig
-from gpsjax.rig import wrist
-args = json.loads(sys.argv[1])
-model = wrist.mj_model(RigConfig(**args["rig"]))
-data = mujoco.MjData(model)
-cam = mujoco.MjvCamera()
-cam.lookat[:] = args["lookat"]
-cam.distance, cam.azimuth, cam.elevation = args["distance"], args["azimuth"], args["elevation"]
-cup = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "cup")
-r, half_h = model.geom_size[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "cup")][:2]
-frames = []
-with mujoco.Renderer(model, args["height"], args["width"]) as renderer:
-    for a in args["angles"]:
-        data.qpos[0] = a
-        mujoco.mj_forward(model, data)
-        renderer.update_scene(data, camera=cam)
-        # the cup's mouth, drawn in blue (the geom is a closed cylinder)
-        scene, R = renderer.scene, data.xmat[cup].reshape(3, 3)
-        if scene.ngeom < scene.maxgeom:
-            mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_CYLINDER,
-                                np.array([r, 0.002, 0.0]), data.xpos[cup] + R[:, 2] * (half_h + 0.002),
-                                R.reshape(-1), np.array([0.2, 0.4, 1.0, 1.0], np.float32))
-            scene.ngeom += 1
-        frames.append(renderer.render().copy())
-np.save(args["out"], np.stack(frames))
-"""
-
-
-def render_rig(rig_cfg: RigConfig, angles, *, width: int = 320, height: int = 240,
-               backends=("egl", "osmesa"), timeout_s: float = 120.0):
-    """Pictures of the cup and wrist (gpsjax.rig.wrist.mj_model) at wrist angles: [A] (rad).
-
-    MuJoCo picks its GL backend once per process (MUJOCO_GL), so each backend is
-    tried in a fresh Python process, in order. Returns (frames: [A, height, width, 3]
-    uint8, message) with the backend that worked, or (None, message) saying why
-    none did.
-    """
-    angles = [float(a) for a in np.atleast_1d(np.asarray(angles, np.float64))]
-    if not angles or width < 1 or height < 1:
-        raise ValueError(f"render_rig wants angles and a positive size; got {len(angles)} angles, "
-                         f"{width}x{height}")
-    failures = []
-    with tempfile.TemporaryDirectory() as tmp:
-        out = os.path.join(tmp, "frames.npy")
-        args = {"rig": dataclasses.asdict(rig_cfg), "angles": angles, "width": width,
-                "height": height, "out": out, "lookat": [0.05, 0.0, 0.26], "distance": 0.7,
-                "azimuth": 90.0, "elevation": -15.0}
-        for backend in backends:
-            env = dict(os.environ, MUJOCO_GL=backend)
-            if backend == "osmesa":
-                env.setdefault("PYOPENGL_PLATFORM", "osmesa")
-            try:
-                p = subprocess.run([sys.executable, "-c", _RENDER_SCRIPT, json.dumps(args)], env=env,
-                                   capture_output=True, text=True, timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                failures.append(f"{backend}: timed out after {timeout_s:.0f} s")
-                continue
-            if p.returncode == 0 and os.path.exists(out):
-                return np.load(out), f"rendered with MUJOCO_GL={backend}"
-            last = (p.stderr.strip().splitlines() or ["no error message"])[-1]
-            failures.append(f"{backend}: {last}")
-    return None, "no OpenGL backend available, picture skipped (" + "; ".join(failures) + ")"
-
-
 def execute_notebook(path, cwd, *, env=None, timeout_s: float = 900.0, prepend=()):
     """Run a notebook top to bottom in a fresh python3 kernel (nbclient; a dev dependency).
 
@@ -209,6 +130,10 @@ def execute_notebook(path, cwd, *, env=None, timeout_s: float = 900.0, prepend=(
     from nbclient import NotebookClient
 
     nb = nbformat.read(os.fspath(path), as_version=4)
+    # the notebooks import this module from their folder, wherever the kernel runs
+    here = os.path.dirname(os.path.abspath(__file__))
+    env = {**(env or {}), "PYTHONPATH": os.pathsep.join(
+        p for p in (here, (env or {}).get("PYTHONPATH", os.environ.get("PYTHONPATH", ""))) if p)}
     nb.cells[0:0] = [nbformat.v4.new_code_cell(src) for src in prepend]
     client = NotebookClient(nb, timeout=timeout_s, kernel_name="python3",
                             resources={"metadata": {"path": os.fspath(cwd)}})

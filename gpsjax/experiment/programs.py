@@ -1,0 +1,144 @@
+"""The compiled programs of a run: init, iteration and evaluation of the pouring task's GPS,
+vmapped over seeds (and split over devices), compiled ahead of time and cached per config."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gpsjax import sharding as sh
+from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.experiment.configs import validate
+from gpsjax.gps import GPSConfig, make_gps
+from gpsjax.tasks.pouring import make_pouring
+
+
+@dataclasses.dataclass(frozen=True)
+class Programs:
+    """The compiled programs of one configuration and seed count K.
+
+    init(keys: [K, 2] of seed_keys) -> GPSState [K, ...]; iteration(state) -> (state,
+    metrics [K, ...]); evaluate(E) -> the compiled (params [K, ...], fills: [E],
+    keys: [K, 2]) -> errors [K, E], compiled on first use per E. state_shape: the
+    GPSState's ShapeDtypeStructs, with their shardings (to restore checkpoints);
+    compile_s: init + iteration. mesh: the seeds' `gpsjax.sharding` mesh, or None on
+    one device; call :meth:`place` on inputs made outside these programs (keys).
+    """
+
+    init: Any
+    iteration: Any
+    evaluate_fn: Any
+    state_shape: Any
+    compile_s: float
+    mesh: Any = None
+    _evaluate: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
+
+    def place(self, tree):
+        """tree ([K, ...] leaves) laid out as the programs expect: over the mesh, if any."""
+        return tree if self.mesh is None else sh.shard_states(tree, self.mesh)
+
+    def evaluate(self, E: int):
+        """-> (compiled evaluation for E fills, its compile time (0 when cached))."""
+        if E in self._evaluate:
+            return self._evaluate[E], 0.0
+        K = jax.tree.leaves(self.state_shape)[0].shape[0]
+        key = self.state_shape.key
+        fn = jax.vmap(self.evaluate_fn, in_axes=(0, None, 0))
+        if self.mesh is None:
+            jitted = jax.jit(fn)
+        else:  # the fills whole on every device, params, keys and errors split by seed
+            split, whole = sh.seeds_sharding(self.mesh), sh.NamedSharding(self.mesh, sh.P())
+            jitted = jax.jit(fn, in_shardings=(split, whole, split), out_shardings=split)
+        c, t = _compiled(jitted, self.state_shape.params,
+                         jax.ShapeDtypeStruct((E,), jnp.float64),
+                         _sds((K,) + key.shape[1:], key.dtype, self.mesh))
+        self._evaluate[E] = c
+        return c, t
+
+
+def _sds(shape, dtype, mesh):
+    """A ShapeDtypeStruct, split over the mesh's seeds axis when there is a mesh."""
+    return jax.ShapeDtypeStruct(shape, dtype, sharding=None if mesh is None else sh.seeds_sharding(mesh))
+
+
+def _compiled(jitted, *args):
+    """AOT-compile the jitted function for args (arrays or ShapeDtypeStructs) -> (compiled, seconds)."""
+    t0 = time.perf_counter()
+    c = jitted.lower(*args).compile()
+    return c, time.perf_counter() - t0
+
+
+def seed_devices(seeds: int, devices: Optional[int] = None) -> int:
+    """How many devices a run of `seeds` seeds spreads them over: `devices` (it must divide
+    seeds and be at most len(jax.devices())), or by default the most devices that divide
+    seeds (1 for a single seed). ValueError naming the bad value."""
+    available = len(jax.devices())
+    if devices is None:
+        return max(d for d in range(1, available + 1) if seeds % d == 0)
+    if isinstance(devices, bool) or not isinstance(devices, (int, np.integer)) or devices < 1:
+        raise ValueError(f"devices={devices!r}: must be an integer >= 1")
+    if devices > available:
+        raise ValueError(f"devices={devices}: JAX sees only {available} device(s) "
+                         f"({jax.devices()[0].platform})")
+    if seeds % devices:
+        raise ValueError(f"devices={devices}: must divide seeds={seeds} (each device runs "
+                         f"seeds / devices of them)")
+    return int(devices)
+
+
+def build_programs(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, seeds: int,
+                   devices: Optional[int] = None) -> Programs:
+    """Compile init and iteration of make_gps, vmapped over `seeds`, on `devices` devices
+    (:func:`seed_devices`; the seeds split over a `gpsjax.sharding` mesh of the first ones
+    when more than 1); cached by the (frozen, hashable) configs, the seed count and the
+    device count, so every run of a process with them reuses the programs."""
+    validate(rig_cfg, task_cfg, gps_cfg, seeds=seeds)
+    return _build_programs(rig_cfg, task_cfg, gps_cfg, int(seeds), seed_devices(seeds, devices))
+
+
+@functools.lru_cache(maxsize=8)
+def _gps_functions(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int):
+    """(mesh, traced vmapped init, jitted vmapped iteration, evaluate, keys' and state's
+    ShapeDtypeStructs): nothing compiled."""
+    mesh = sh.seed_mesh(jax.devices()[:devices]) if devices > 1 else None
+    gps = make_gps(make_pouring(rig_cfg, task_cfg, gps_cfg).problem, gps_cfg)
+    iteration, evaluate = gps.iteration, gps.evaluate
+    k = jax.eval_shape(lambda: jax.random.PRNGKey(0))
+    keys = _sds((seeds,) + k.shape, k.dtype, mesh)
+
+    def gps_init(key):  # the key only: lam and eta start at their config values
+        return gps.init(key)
+
+    if mesh is None:
+        vinit, viter = jax.jit(jax.vmap(gps_init)), jax.jit(jax.vmap(iteration))
+    else:  # shard_map: every device runs the vmapped program on its own seeds
+        vinit = sh.sharded_init(gps_init, mesh).jitted
+        viter = sh.sharded_iteration(iteration, mesh).jitted
+    vinit = vinit.trace(keys)  # traced once: its output is the state's shape, its .lower() the program
+    state_shape = jax.tree.map(lambda a: _sds(a.shape, a.dtype, mesh), vinit.out_info)
+    return mesh, vinit, viter, evaluate, keys, state_shape
+
+
+def state_shape(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, seeds: int,
+                devices: Optional[int] = None):
+    """The GPSState's ShapeDtypeStructs (with their shardings) of a run, without compiling:
+    what a checkpoint must restore to."""
+    return _gps_functions(rig_cfg, task_cfg, gps_cfg, int(seeds), seed_devices(seeds, devices))[-1]
+
+
+@functools.lru_cache(maxsize=8)
+def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int) -> Programs:
+    mesh, vinit, viter, evaluate, keys, state_shape = _gps_functions(rig_cfg, task_cfg, gps_cfg,
+                                                                     seeds, devices)
+    t0 = time.perf_counter()
+    init_c = vinit.lower().compile()
+    t_init = time.perf_counter() - t0
+    iter_c, t_iter = _compiled(viter, state_shape)
+    return Programs(init=init_c, iteration=iter_c, evaluate_fn=evaluate, state_shape=state_shape,
+                    compile_s=t_init + t_iter, mesh=mesh)

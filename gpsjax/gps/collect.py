@@ -1,0 +1,94 @@
+"""collect: the rollouts of one iteration, all conditions and lanes in one vmapped batch.
+
+On a simulator (``problem.rollout``) every rollout of an iteration is one batch of
+lanes per condition; on a robot the same dict comes from ``gpsjax.gps.host``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from gpsjax import history
+from gpsjax.gps.config import GPSConfig
+from gpsjax.gps.problem import Problem, rig_policy, rollout_cost
+
+
+def roll(problem: Problem, n: int, policy_of, lanes, carry0, conditions, keys):
+    """One rollout per (condition, lane), all in one vmapped program.
+
+    conditions: [N]; lanes: a pytree with leading axis [L], lane l running the policy
+    policy_of(lanes[l]) from carry0; keys: [N, L] -> X: [N, L, T+1, dx] (augmented with
+    history n), U: [N, L, T, du], errors: [N, L]. One trace of the rig for every lane: the
+    rig's step is most of the compiled program, so rollouts of several policies share one
+    batch.
+    """
+    one = lambda lane, f, k: problem.rollout(policy_of(lane), carry0, f, k)
+    r = jax.vmap(lambda f, ks: jax.vmap(lambda lane, k: one(lane, f, k))(lanes, ks))(conditions, keys)
+    X = jax.vmap(jax.vmap(lambda S: history.augment(S, n)))(r.S)
+    return X, r.U, r.error
+
+
+def eval_keys(problem: Problem, config: GPSConfig, eval_key):
+    """The rig keys of the D eval draws: [N, D] (the same for every iteration)."""
+    return jax.random.split(eval_key, (problem.num_conditions, config.eval_draws))
+
+
+def collect_lanes(problem: Problem, config: GPSConfig, params, key, old_params=None, eval_key=None):
+    """The lanes of an iteration's rollouts -> ((params [L, ...], noise [L]), keys [N, L]):
+    params' noise-free rollout and samples_per_iteration noisy ones (fresh rig keys); with
+    old_params, old_params' noise-free rollout under the first one's rig keys (common
+    random numbers); with eval_key, params' noise-free rollouts on the D eval draws."""
+    N, S, D = problem.num_conditions, config.samples_per_iteration, config.eval_draws
+    k_eval, k_noisy = jax.random.split(key)
+    ke = jax.random.split(k_eval, (N, 1))
+    kn = jax.random.split(k_noisy, (N, S))
+    pols, noise, keys = [params] * (1 + S), [0.0] + [config.explore_std] * S, [ke, kn]
+    if old_params is not None:
+        pols, noise, keys = pols + [old_params], noise + [0.0], keys + [ke]
+    if eval_key is not None:
+        pols, noise, keys = pols + [params] * D, noise + [0.0] * D, keys + [eval_keys(problem, config, eval_key)]
+    lanes = (jax.tree.map(lambda *a: jnp.stack(a), *pols), jnp.asarray(noise))
+    return lanes, jnp.concatenate(keys, axis=1)
+
+
+def split_lanes(problem: Problem, config: GPSConfig, X, U, err, old: bool, evaluated: bool) -> dict:
+    """The rollouts of collect_lanes' lanes (X: [N, L, T+1, dx], U, err: [N, L]) as collect's dict."""
+    S = config.samples_per_iteration
+    out = {"X": X[:, :1 + S], "U": U[:, :1 + S], "errors": err[:, 0], "old": None,
+           "eval_errors": None, "eval_cost": None}
+    i = 1 + S
+    if old:
+        out["old"] = (X[:, i:i + 1], U[:, i:i + 1], err[:, i])
+        i += 1
+    if evaluated:
+        out["eval_errors"] = err[:, i:]
+        out["eval_cost"] = rollout_cost(problem, X[:, i:], U[:, i:])
+    return out
+
+
+def collect(problem: Problem, config: GPSConfig, params, key, old_params=None, eval_key=None) -> dict:
+    """Every rollout of an iteration in one batch of lanes (see collect_lanes), on
+    problem.rollout.
+    -> dict: X [N, 1+S, T+1, dx], U [N, 1+S, T, du], errors [N] (the noise-free one);
+    old: (X [N, 1, T+1, dx], U, errors [N]) or None; eval_errors [N, D], eval_cost
+    [N, D] (the cost of each eval rollout) or None.
+    """
+    n = config.history
+    lanes, keys = collect_lanes(problem, config, params, key, old_params, eval_key)
+    s0 = jnp.zeros((n, problem.obs_dim))
+    apply = problem.policy.apply
+    X, U, err = roll(problem, n, lambda lane: rig_policy(lane[0], n, lane[1], apply), lanes, s0,
+                     problem.conditions, keys)
+    return split_lanes(problem, config, X, U, err, old_params is not None, eval_key is not None)
+
+
+def evaluate(problem: Problem, config: GPSConfig, params, conditions, key):
+    """Noise-free policy rollouts on other conditions: [E] -> errors: [E]."""
+    n = config.history
+    conditions = jnp.asarray(conditions, jnp.float64)
+    s0 = jnp.zeros((n, problem.obs_dim))
+    apply = problem.policy.apply
+    _, _, err = roll(problem, n, lambda sd: rig_policy(params, n, sd, apply), jnp.zeros(1), s0,
+                     conditions, jax.random.split(key, (conditions.shape[0], 1)))
+    return err[:, 0]

@@ -1,0 +1,143 @@
+"""GPSConfig: the algorithm's settings (the task and the rig are configured apart)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from gpsjax.config import check_bools, check_choice, check_instances, check_ints, check_numbers
+from gpsjax.control.ilqg import ILQGConfig
+from gpsjax.dynamics import DynamicsConfig
+from gpsjax.policy import NETWORKS, PolicyFitConfig
+
+STEP_RULES = ("kl", "legacy")
+
+
+@dataclasses.dataclass(frozen=True)
+class GPSConfig:
+    """The algorithm's settings (the task and the rig are configured apart).
+
+    step_rule: how far each iteration moves and what it keeps.
+        "legacy" (default): eta_c x / eta_factor after each accepted iteration by
+        whether condition c's cost fell, the paper's lam term and inner loop, the whole
+        iteration rejected when its summed cost rose (reject_worse; see eta below).
+        "kl" (experimental, RESULTS.md; MDGPS, Montgomery & Levine 2016, with the step adjustment of
+        Levine & Abbeel 2014 as in cbfinn/gps): on every condition c the iLQG step is
+        the one whose trajectory stays within a KL bound eps_c of the policy that
+        collected the data, KL = mean_t ||u_t - pi_old(x_t)||^2 / (2 explore_std^2)
+        along the model's predicted trajectory (the KL of two policies with the shared
+        covariance explore_std^2), the weight eta_c of eta_c ||u - pi_old(x)||^2
+        found by bisection in log eta over [eta_min, eta_max]. eps_c = kl_step *
+        step_mult_c, and step_mult_c moves by predicted / (2 (predicted - actual))
+        (clipped to [0.1, 5]) within [step_mult_min, step_mult_max], where predicted
+        is the model's improvement of the task cost along the trajectory and actual
+        the measured one: the mean cost over the eval_draws fixed scale-delay draws
+        of the new policy against the old one's on the same draws. A step whose model
+        was right grows the next; one that was not shrinks it. Meant with inner_steps
+        1, lam 0, reject_worse off, eta_min 1e-2, eta_max 1e6 (MDGPS's C- and S-step).
+    kl_step: the base bound, per timestep (2: an RMS change of 2 explore_std).
+    eval_draws: D, the fixed scale-delay draws on which every iteration evaluates the
+        new policy on every condition (reported: the held policy's errors there) (the same keys for the whole run, so that
+        iteration compares with iteration); also what "actual" improvement means.
+    compare_on_eval: legacy rule: compare new and old policy (reject_worse, the eta
+        rule) by their mean cost over the eval draws instead of one common draw.
+    inner_steps: iLQG step + policy fit pairs per iteration (the paper: 10; MDGPS: 1).
+    lam: the weight of the paper's policy term lam ||u - pi(x)||^2 (rad/s)^-2, which
+        pulls every iLQG step toward the policy as the inner loop refits it (0 with the
+        KL rule: the bound to pi_old is the step's only tie).
+    eta, eta_min, eta_max, eta_factor: the trust region, per condition: the weight of
+        eta_c ||u - pi_old(x)||^2, where pi_old is the policy that collected the
+        data (frozen for the iteration). For policies with one shared covariance
+        this is the KL divergence to the old policy, MDGPS's step constraint. The
+        lam term alone does not bound a step: pi moves with the trajectory over the
+        inner steps, so the pair can walk far from where the model was fitted.
+        eta_c shrinks by eta_factor after an accepted iteration in which condition c's
+        rollout cost fell and grows by eta_factor otherwise (symmetric: near the optimum the
+        comparisons are coin flips, and an asymmetric rule ratchets eta_c to its cap,
+        where learning stops). Most iterations are still rejected (the policy fit's own
+        noise makes a tiny step worse about as often as better), so eta_c spends most
+        of a run at eta_max: its value sets the step size late in a run. 1e3 rather
+        than 1e4: with 5 seeds on the CPU, 4 rather than 3 had all 10 conditions
+        within 10 g by iteration 33 (RESULTS.md; one run each, a small sample). Old and new policy are
+        rolled out with the same rig keys (the same scale delay and noise), so the
+        comparison measures the policies, not the draw of the delay.
+    reject_worse: keep the old policy when the new one's summed cost over all
+        conditions (same rig keys; with the KL rule, the eval draws) is higher; the step is retried next iteration
+        with the larger eta_c and the new rollouts as extra data. Without it one bad
+        step can tip every condition into never pouring, where the local models
+        see no flow and give no way back.
+    initial_rollouts: noisy PID rollouts per condition that seed the data.
+    pid_noise: their exploration noise (rad/s).
+    samples_per_iteration: noisy policy rollouts per condition and iteration,
+        beside the noise-free evaluation rollout (also kept as data).
+    explore_std: their exploration noise (rad/s).
+    max_rollouts: rollouts kept per condition; the oldest go first.
+    warm_start_prior: start each iteration's EM from the last iteration's mixture (it
+        changes little: a sixth of the buffer is new), not from k-means++; with
+        DynamicsConfig.em_tol it then stops after a few iterations instead of em_iters.
+    network: the policy network, a key of gpsjax.policy.NETWORKS ("gated_relu", the
+        paper's; "mlp").
+    fit_recent: how many of a condition's newest rollouts the per-timestep NIW fits
+        use; the GMM prior is fitted over all that are kept. A time-varying
+        linear model is only valid near the trajectory it linearizes; old rollouts
+        of other controllers visit other states at the same t and would blur it
+        (cbfinn/gps fits the current samples with the prior over a buffer, too).
+    """
+
+    history: int = 4
+    step_rule: str = "legacy"
+    kl_step: float = 2.0
+    step_mult_min: float = 0.1
+    step_mult_max: float = 10.0
+    eval_draws: int = 8
+    compare_on_eval: bool = False
+    inner_steps: int = 10
+    lam: float = 100.0
+    eta: float = 100.0
+    eta_min: float = 1.0
+    eta_max: float = 1e3
+    eta_factor: float = 2.0
+    reject_worse: bool = True
+    initial_rollouts: int = 5
+    pid_noise: float = 0.1
+    samples_per_iteration: int = 4
+    explore_std: float = 0.05
+    max_rollouts: int = 30
+    warm_start_prior: bool = True
+    fit_recent: int = 5
+    policy_rollouts: int = 5
+    network: str = "gated_relu"
+    dynamics: DynamicsConfig = DynamicsConfig()
+    ilqg: ILQGConfig = ILQGConfig()
+    policy_fit: PolicyFitConfig = PolicyFitConfig()
+
+    def __post_init__(self):
+        check_choice(self, "step_rule", STEP_RULES)
+        check_choice(self, "network", NETWORKS)
+        check_ints(self, ("history", "inner_steps", "initial_rollouts", "max_rollouts", "fit_recent",
+                          "eval_draws"))
+        check_numbers(self, ("kl_step", "step_mult_min", "step_mult_max"))
+        if not self.step_mult_min <= 1.0 <= self.step_mult_max:
+            raise ValueError(f"step_mult_min={self.step_mult_min!r}, step_mult_max={self.step_mult_max!r}: "
+                             f"must bracket 1 (the first step is kl_step)")
+        check_ints(self, ("samples_per_iteration", "policy_rollouts"), lo=0)
+        check_numbers(self, ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max"), positive=False)
+        check_numbers(self, ("eta_factor",))
+        check_bools(self, ("reject_worse", "warm_start_prior", "compare_on_eval"))
+        check_instances(self, dynamics=DynamicsConfig, ilqg=ILQGConfig,
+                        policy_fit=PolicyFitConfig)
+        if not self.eta_factor >= 1.0:
+            raise ValueError(f"eta_factor={self.eta_factor!r}: must be >= 1")
+        if not self.eta_min <= self.eta <= self.eta_max:
+            raise ValueError(f"eta={self.eta!r}: must lie in [eta_min, eta_max] = "
+                             f"[{self.eta_min}, {self.eta_max}]")
+        v = self.policy_rollouts
+        top = min(self.fit_recent, self.initial_rollouts + 1)
+        if v > top:
+            raise ValueError(f"policy_rollouts={v!r}: must be an integer in [0, {top}] "
+                             f"(at most fit_recent and the initial rollouts + 1, so that every "
+                             f"one is a real rollout from the first iteration on)")
+        if self.max_rollouts < self.initial_rollouts + 1:
+            raise ValueError(f"max_rollouts={self.max_rollouts!r}: must hold the initial data "
+                             f"(initial_rollouts + 1 = {self.initial_rollouts + 1})")
+
+

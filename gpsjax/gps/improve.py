@@ -1,0 +1,197 @@
+"""improve: the dynamics fit and the inner loop (iLQG steps and policy fits) of one iteration.
+
+Pure functions of a :class:`~gpsjax.gps.problem.Problem`, a GPSConfig and a GPSState,
+all conditions at once (vmapped over the leading [N]).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from gpsjax.control.controller import LinearGaussianController, Trajectory
+from gpsjax.control.cost import policy_deviation_cost, total_cost
+from gpsjax.control.ilqg import ilqg_step
+from gpsjax.dynamics import GMM, fit_dynamics_from_gmm, fit_prior_gmm, fit_shared_prior
+from gpsjax.gps.config import GPSConfig
+from gpsjax.gps.problem import Problem, rollout_cost
+from gpsjax.gps.state import GPSState, newest_rollouts, recent_mask
+from gpsjax.policy import PolicyFitConfig, fit_policy, fit_policy_to_controllers
+
+_ETA_BISECTION_STEPS = 10  # halves log eta's bracket (of [1e-2, 1e6] by default) to 2 %
+
+
+def controller_training_points(traj: Trajectory, ctrl: LinearGaussianController, X_visited,
+                               max_velocity: float):
+    """The policy's regression centres: the iLQG points and the visited states.
+
+    traj: X [N, T+1, dx], U [N, T, du]; ctrl: K [N, T, du, dx], inv_cov [N, T, du, du];
+    X_visited: [N, R, T, dx]. Returns (X_c [N (1+R), T, dx], U_c [N (1+R), T, du],
+    K_c [N (1+R), T, du, dx], P_c [N (1+R), T, du, du]) with the labels
+    U_c = u_hat + K (x - x_hat) clipped to +-max_velocity (the rig executes no more).
+    """
+    x_hat = traj.X[:, None, :-1]
+    Xc = jnp.concatenate([x_hat, X_visited], axis=1)  # [N, 1+R, T, dx]
+    Uc = traj.U[:, None] + jnp.einsum("ntux,nrtx->nrtu", ctrl.K, Xc - x_hat)
+    Uc = jnp.clip(Uc, -max_velocity, max_velocity)
+    R1 = Xc.shape[1]
+    rep = lambda a: jnp.broadcast_to(a[:, None], (a.shape[0], R1) + a.shape[1:]).reshape(
+        (-1,) + a.shape[1:])
+    flat = lambda a: a.reshape((-1,) + a.shape[2:])
+    return flat(Xc), flat(Uc), rep(ctrl.K), rep(ctrl.inv_cov)
+
+
+def fit_policy_step(params, opt_state, traj: Trajectory, ctrl: LinearGaussianController,
+                    X_visited, key, config: PolicyFitConfig, max_velocity: float):
+    """The inner loop's policy fit: regress pi onto the controllers at their training points.
+
+    traj: X [N, T+1, dx], U [N, T, du]; ctrl: K [N, T, du, dx], inv_cov [N, T, du, du];
+    X_visited: [N, R, T, dx] (the newest rollouts' states, see controller_training_points)
+    or None for the paper's set (the iLQG points and samples around them only).
+    -> (params, opt_state, metrics) as :func:`gpsjax.policy.fit_policy`.
+    """
+    if X_visited is None:
+        return fit_policy_to_controllers(params, opt_state, traj, ctrl, key, config)
+    Xc, Uc, Kc, Pc = controller_training_points(traj, ctrl, X_visited, max_velocity)
+    return fit_policy(params, opt_state, Xc, Uc, Kc, key, config, Pc if config.use_precision else None)
+
+
+def fit_local_dynamics(X, U, valid, count, key, config: "GPSConfig", prior: GMM | None = None):
+    """Every condition's dynamics: NIW on the newest `fit_recent` rollouts, GMM prior on all kept.
+
+    X: [N, M, T+1, dx], U: [N, M, T, du], valid: [N, M], count: [N]; prior: the mixtures
+    of the last fit (leading [N]; or one mixture with config.dynamics.shared_prior) to
+    warm-start EM from, None for k-means++. With a shared prior the one mixture is fitted
+    over the recent rollouts of all conditions.
+    Returns (dynamics: LinearGaussianDynamics with a leading [N], the mixtures, EM
+    iterations run: [N] (or [] shared)).
+    """
+    dyn = config.dynamics
+    recent = recent_mask(valid, count, config.fit_recent)
+    if dyn.shared_prior:
+        gmm, _, iters = fit_shared_prior(X, U, recent, key, dyn, prior)
+        fit = lambda X, U, r: fit_dynamics_from_gmm(X, U, r, gmm, dyn)
+        return jax.vmap(fit)(X, U, recent), gmm, iters
+
+    def one(X, U, v, r, k, p):
+        gmm, _, iters = fit_prior_gmm(X, U, v, k, dyn, p)
+        return fit_dynamics_from_gmm(X, U, r, gmm, dyn), gmm, iters
+
+    keys = jax.random.split(key, X.shape[0])
+    if prior is None:
+        return jax.vmap(lambda *a: one(*a, None))(X, U, valid, recent, keys)
+    return jax.vmap(one)(X, U, valid, recent, keys, prior)
+
+
+
+def fit_dynamics(config: GPSConfig, state: GPSState, key):
+    """The iteration's dynamics fit on state's rollouts -> (dynamics, prior mixtures, EM
+    iterations): see fit_local_dynamics (warm-started from state.prior when
+    config.warm_start_prior)."""
+    warm = state.prior if config.warm_start_prior else None
+    return fit_local_dynamics(state.X, state.U, state.valid, state.count, key, config, warm)
+
+
+def _kl(problem: Problem, config: GPSConfig, pi_old, tr):
+    """mean_t ||u_t - pi_old(x_t)||^2 / (2 explore_std^2) along tr: []."""
+    dev = tr.U - jax.vmap(pi_old)(tr.X[:-1], jnp.arange(problem.T))
+    return jnp.mean(jnp.sum(dev**2, -1)) / (2.0 * config.explore_std**2)
+
+
+def _ilqg(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, eta):
+    """One iLQG step of one condition on l + lam ||u - pi||^2 + eta ||u - pi_old||^2."""
+    anchored = policy_deviation_cost(problem.cost, pi_old, eta, problem.T)
+    return ilqg_step(d, anchored, tr, pi, lam, config.ilqg)
+
+
+def _bounded_step(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, bound):
+    """The iLQG step with the smallest eta in [eta_min, eta_max] whose trajectory's KL to
+    pi_old is within bound (bisection in log eta; KL falls as eta grows); eta_max when
+    none is."""
+    step = lambda d, tr, lam, eta: _ilqg(problem, config, pi_old, pi, d, tr, lam, eta)
+    kl_at = lambda log_eta: _kl(problem, config, pi_old, step(d, tr, lam, jnp.exp(log_eta))[0])
+
+    def bisect(_, lo_hi):
+        lo, hi = lo_hi
+        mid = 0.5 * (lo + hi)
+        over = kl_at(mid) > bound
+        return jnp.where(over, mid, lo), jnp.where(over, hi, mid)
+
+    lo, hi = jnp.log(config.eta_min), jnp.log(config.eta_max)
+    _, hi = jax.lax.fori_loop(0, _ETA_BISECTION_STEPS, bisect, (lo, hi))
+    eta = jnp.where(kl_at(lo) <= bound, config.eta_min, jnp.exp(hi))
+    # the model's own forecast of staying with pi_old (the step at eta_max):
+    # the predicted improvement compares two forecasts of one model
+    stay = step(d, tr, lam, config.eta_max)[0]
+    tr, ctrl, info = step(d, tr, lam, eta)
+    return tr, ctrl, {**info, "eta": eta, "kl": _kl(problem, config, pi_old, tr),
+                      "model_cost_old": total_cost(problem.cost, stay.X, stay.U)}
+
+
+def _eta_step(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, eta):
+    """The legacy rule's iLQG step at the trust-region weight eta."""
+    old = total_cost(problem.cost, tr.X, tr.U)  # the nominal's (the old policy's rollout)
+    tr, ctrl, info = _ilqg(problem, config, pi_old, pi, d, tr, lam, eta)
+    return tr, ctrl, {**info, "eta": eta, "kl": _kl(problem, config, pi_old, tr), "model_cost_old": old}
+
+
+def inner_loop(problem: Problem, config: GPSConfig, state: GPSState, dynamics, key):
+    """inner_steps x (iLQG step on every condition, one policy fit)
+    -> (trajectory, controller, params, opt_state, infos, fits), infos and fits stacked
+    over the inner steps."""
+    R = config.policy_rollouts
+    X_visited = newest_rollouts(state.X, state.count, R)[:, :, :-1] if R else None
+    apply = problem.policy.apply
+    pi_old = lambda x, t: apply(state.params, x)
+
+    def inner(carry, inp):
+        traj, params, opt_state = carry
+        j, k = inp
+        pi = lambda x, t: apply(params, x)
+        if config.step_rule == "kl":
+            bound = config.kl_step * state.step_mult
+            step = lambda d, tr, lam, b: _bounded_step(problem, config, pi_old, pi, d, tr, lam, b)
+            traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam, bound)
+        else:
+            step = lambda d, tr, lam, eta: _eta_step(problem, config, pi_old, pi, d, tr, lam, eta)
+            traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam, state.eta)
+        params, opt_state, fit = fit_policy_step(params, opt_state, traj, ctrl, X_visited, k,
+                                                 config.policy_fit, problem.max_command)
+        return (traj, params, opt_state), (ctrl, info, fit)
+
+    (traj, params, opt_state), (ctrls, infos, fits) = jax.lax.scan(
+        inner, (state.nominal, state.params, state.opt_state),
+        (jnp.arange(config.inner_steps), jax.random.split(key, config.inner_steps)))
+    ctrl = jax.tree.map(lambda a: a[-1], ctrls)
+    return traj, ctrl, params, opt_state, infos, fits
+
+
+class Improvement(NamedTuple):
+    """improve's result: the dynamics fit (dynamics, prior, em_iterations: [N]), the last
+    inner step's trajectory and controller, the fitted policy (params, opt_state), the
+    inner steps' stacked infos and fits, and predicted_improvement: [N] (of the task
+    cost, under the model)."""
+
+    dynamics: Any
+    prior: Any
+    em_iterations: Any
+    trajectory: Trajectory
+    controller: LinearGaussianController
+    params: Any
+    opt_state: Any
+    infos: dict
+    fits: dict
+    predicted_improvement: jax.Array
+
+
+def improve(problem: Problem, config: GPSConfig, state: GPSState, k_dyn, k_fit) -> Improvement:
+    """The dynamics fit (key k_dyn) and the inner loop (key k_fit) from state."""
+    dynamics, prior, em_iterations = fit_dynamics(config, state, k_dyn)
+    traj, ctrl, params, opt_state, infos, fits = inner_loop(problem, config, state, dynamics, k_fit)
+    # kl: the model's forecast for pi_old against its forecast for the step; legacy:
+    # the nominal rollout's cost against the forecast
+    predicted = infos["model_cost_old"][0] - rollout_cost(problem, traj.X[:, None], traj.U[:, None])[:, 0]
+    return Improvement(dynamics, prior, em_iterations, traj, ctrl, params, opt_state, infos, fits,
+                       predicted)

@@ -1,0 +1,126 @@
+"""The step rule: keep the new policy or not, the next step's size, and the data buffer.
+
+Pure functions of the iteration's state, its improvement (``gpsjax.gps.improve``) and its
+rollouts (``gpsjax.gps.collect``'s dict, from the simulator or from the host).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from gpsjax import health
+from gpsjax.control.controller import Trajectory
+from gpsjax.gps.config import GPSConfig
+from gpsjax.gps.improve import Improvement
+from gpsjax.gps.problem import Problem, rollout_cost
+from gpsjax.gps.state import GPSState, insert_rollouts
+
+
+def adjust_step(step_mult, predicted, actual, lo: float, hi: float):
+    """The step multiplier after an iteration (Levine & Abbeel 2014; cbfinn/gps's MDGPS):
+    x predicted / (2 (predicted - actual)), that factor clipped to [0.1, 5], the result to
+    [lo, hi]. For a quadratic model that is exact the factor is 1/2 only where the step
+    overshot its optimum (actual = 0 at twice the best step); a step that did as the model
+    said (actual = predicted) grows by 5, one that made things worse (actual < 0) shrinks.
+    All [N] (or scalars)."""
+    mult = predicted / (2.0 * jnp.maximum(predicted - actual, 1e-4))
+    return jnp.clip(step_mult * jnp.clip(mult, 0.1, 5.0), lo, hi)
+
+
+def compares_on_one_draw(config: GPSConfig) -> bool:
+    """Whether old and new policy are compared on one common draw (the legacy rule without
+    compare_on_eval): then collect also rolls the old policy out."""
+    return config.step_rule == "legacy" and not config.compare_on_eval
+
+
+def decide(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvement, r: dict) -> dict:
+    """Keep or not, and the next step's size -> dict of accept [], eta [N], step_mult [N],
+    new_cost, old_cost, eval_cost, actual [N]."""
+    Xn, Un = r["X"], r["U"]
+    new_cost = rollout_cost(problem, Xn[:, :1], Un[:, :1])[:, 0]
+    eval_cost = jnp.mean(r["eval_cost"], axis=1)  # [N] over the D fixed draws
+    first = state.iteration == 0  # the held policy has no eval cost yet
+    held = jnp.where(first, eval_cost, state.held_cost)  # [N] on the eval draws
+    actual = held - eval_cost  # [N] measured improvement (0 in the first: not measured)
+    if config.step_rule == "legacy":
+        if compares_on_one_draw(config):
+            Xo, Uo, err_o = r["old"]
+            cmp_new, old_cost = new_cost, rollout_cost(problem, Xo, Uo)[:, 0]
+        else:
+            cmp_new, old_cost = eval_cost, held
+        accept = (jnp.sum(cmp_new) <= jnp.sum(old_cost)) | (not config.reject_worse)
+        # a rejected step failed as a whole: every condition's next step is smaller
+        better = (cmp_new < old_cost) & accept
+        eta = jnp.clip(jnp.where(better, state.eta / config.eta_factor, state.eta * config.eta_factor),
+                       config.eta_min, config.eta_max)
+        step_mult = state.step_mult
+    else:
+        old_cost = held
+        accept = (jnp.sum(eval_cost) <= jnp.sum(old_cost)) | (not config.reject_worse)
+        eta = imp.infos["eta"][-1]
+        step_mult = jnp.where(first, state.step_mult,
+                              adjust_step(state.step_mult, imp.predicted_improvement, actual,
+                                          config.step_mult_min, config.step_mult_max))
+    return {"accept": accept, "eta": eta, "step_mult": step_mult, "new_cost": new_cost,
+            "old_cost": old_cost, "eval_cost": eval_cost, "actual": actual}
+
+
+def step_rule(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvement, r: dict, key):
+    """The next state (key: its key) and the iteration's metrics, from the improvement imp
+    and the rollouts r (collect's dict)."""
+    d = decide(problem, config, state, imp, r)
+    accept = d["accept"]
+    Xn, Un, errors = r["X"], r["U"], r["errors"]
+    pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(accept, x, y), a, b)
+    params, opt_state = pick((imp.params, imp.opt_state), (state.params, state.opt_state))
+    if compares_on_one_draw(config):
+        Xo, Uo, err_o = r["old"]
+        nominal = pick(Trajectory(X=Xn[:, 0], U=Un[:, 0]), Trajectory(X=Xo[:, 0], U=Uo[:, 0]))
+        errors = jnp.where(accept, errors, err_o)
+        X_in, U_in = jnp.concatenate([Xo, Xn], 1), jnp.concatenate([Uo, Un], 1)
+    else:  # a rejected step keeps the old nominal; the new rollouts are data either way
+        nominal = pick(Trajectory(X=Xn[:, 0], U=Un[:, 0]), state.nominal)
+        X_in, U_in = Xn, Un
+    held_cost = jnp.where(accept, d["eval_cost"], state.held_cost)  # on the eval draws
+    held_eval_errors = jnp.where(accept, r["eval_errors"], state.held_eval_errors)
+    # newest last: the new policy's rollouts are what fit_recent sees first
+    bX, bU, valid, count = insert_rollouts(state.X, state.U, state.valid, state.count, X_in, U_in)
+    new = state.replace(X=bX, U=bU, valid=valid, count=count,
+                        nominal=nominal, dynamics=imp.dynamics, prior=imp.prior,
+                        trajectory=imp.trajectory, controller=imp.controller, eta=d["eta"],
+                        step_mult=d["step_mult"], held_cost=held_cost,
+                        held_eval_errors=held_eval_errors, params=params, opt_state=opt_state,
+                        key=key, iteration=state.iteration + 1)
+    return new, iteration_metrics(config, state, imp, r, d, errors, held_eval_errors)
+
+
+def iteration_metrics(config: GPSConfig, state: GPSState, imp: Improvement, r: dict, d: dict, errors,
+                      held_eval_errors) -> dict:
+    """The iteration's metrics (all arrays; see the comments) and its health."""
+    single = compares_on_one_draw(config)
+    accept, new_cost, old_cost, infos = d["accept"], d["new_cost"], d["old_cost"], imp.infos
+    metrics = {
+        "errors_g": errors,  # [N] true grams poured - target, one noise-free rollout (fresh draw)
+        "eval_errors_g": held_eval_errors,  # [N, D] the held policy on the run's fixed eval draws
+        "candidate_eval_errors_g": r["eval_errors"],  # [N, D] the new policy's, kept or not
+        "cost": jnp.mean(jnp.where(accept, new_cost, old_cost) if single else new_cost),  # errors_g's
+        "cost_old": jnp.mean(old_cost),  # the old policy's: same rig keys, or on the eval draws
+        "eval_cost": d["eval_cost"],  # [N] the new policy's mean cost over the eval draws
+        "accepted": accept,  # [] whether the new policy replaced the old one
+        "predicted_improvement": imp.predicted_improvement,  # [N] of the task cost, under the model
+        "actual_improvement": d["actual"],  # [N] on the eval draws (0 in the first: not measured)
+        "step_mult": d["step_mult"],  # [N] the KL rule's multipliers for the next iteration
+        "kl": infos["kl"][-1],  # [N] the last step's KL to pi_old along its trajectory
+        "ilqg_cost_before": infos["cost_before"][0],  # [N], under the model, first inner step
+        "ilqg_cost_after": infos["cost_after"][-1],  # [N], last inner step
+        "ilqg_status": jnp.max(infos["status"], axis=0),  # [N] worst status over inner steps
+        "policy_loss": imp.fits["final_loss"][-1],
+        "eta": d["eta"],  # [N] trust-region weights (kl: solved this iteration; legacy: for the next)
+        "em_iterations": imp.em_iterations,  # [N] EM iterations of the prior fits ([] if shared)
+    }
+    metrics.update(health.iteration_health(  # statuses and the non-finite quantities
+        state=state, dynamics=imp.dynamics, trajectory=imp.trajectory, controller=imp.controller,
+        params=imp.params, fits=imp.fits, costs=(new_cost, old_cost, d["eval_cost"]),
+        errors=(errors, r["eval_errors"])))
+    return metrics

@@ -1,0 +1,124 @@
+"""The package's import boundaries, read from its source (ast), so a new import that
+crosses one fails here.
+
+- the learner (dynamics/, control/, policy/, gps/, history.py, health.py) imports nothing
+  of the rig, the tasks or the layers on top, and no MuJoCo: it is written against
+  ``gpsjax.gps.Problem``;
+- the rig imports nothing of the learner or the tasks;
+- nothing in gpsjax/ imports experiments/, and nothing but the CLI module imports the
+  CLI packages (typer, tqdm) when it is imported.
+"""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+PKG = Path(__file__).resolve().parent.parent / "gpsjax"
+LEARNER = ("gpsjax.dynamics", "gpsjax.control", "gpsjax.policy", "gpsjax.gps", "gpsjax.history",
+           "gpsjax.health")
+RIG = ("gpsjax.rig",)
+CLI_PACKAGES = ("typer", "tqdm", "click", "rich")
+CLI_MODULES = ("gpsjax.experiment.cli",)  # the command line itself
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(PKG.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def imports(path: Path, top_level_only: bool = False, here: str | None = None) -> list[tuple[str, int]]:
+    """(module imported, line) of every import in path, the module `here` (default: its
+    name in gpsjax/), relative ones resolved; with top_level_only, those that run when the
+    module is imported (not in functions)."""
+    tree = ast.parse(path.read_text(), str(path))
+    here = here or module_name(path)
+    package = here if path.name == "__init__.py" else here.rpartition(".")[0]
+    nodes = list(ast.walk(tree))
+    if top_level_only:
+        nodes, todo = [], list(tree.body)
+        while todo:
+            node = todo.pop(0)
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+                continue
+            nodes.append(node)
+            todo.extend(ast.iter_child_nodes(node))
+    out = []
+    for node in nodes:
+        if isinstance(node, ast.Import):
+            out += [(a.name, node.lineno) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = package.split(".")[:len(package.split(".")) - node.level + 1]
+                base = ".".join(up + ([base] if base else []))
+            out += [(base, node.lineno)] + [(f"{base}.{a.name}", node.lineno) for a in node.names]
+    return out
+
+
+def within(name: str, prefixes) -> bool:
+    return any(name == p or name.startswith(p + ".") for p in prefixes)
+
+
+MODULES = {module_name(p): p for p in sorted(PKG.rglob("*.py"))}
+
+
+def violations(allowed, banned=(), modules=None) -> list[str]:
+    """Imports by the modules within `allowed` of gpsjax modules outside it (but the shared
+    ones) and of the banned third-party packages."""
+    bad = []
+    for name, path in (modules or MODULES).items():
+        if not within(name, allowed):
+            continue
+        for imp, line in imports(path, here=name):
+            crossing = imp.startswith("gpsjax") and not (within(imp, allowed) or imp == "gpsjax"
+                                                         or within(imp, ("gpsjax.config",)))
+            if crossing or within(imp, banned):
+                bad.append(f"{name}:{line} imports {imp}")
+    return bad
+
+
+def test_the_learner_imports_only_itself():
+    assert violations(LEARNER, banned=("mujoco",)) == []
+
+
+def test_the_rig_imports_neither_the_learner_nor_a_task():
+    assert violations(RIG) == []
+
+
+def test_the_library_imports_no_experiments_and_no_cli_package():
+    bad = []
+    for name, path in MODULES.items():
+        for imp, line in imports(path):
+            if within(imp, ("experiments",)):
+                bad.append(f"{name}:{line} imports {imp}")
+        if name in CLI_MODULES:
+            continue
+        for imp, line in imports(path, top_level_only=True):
+            if within(imp, CLI_PACKAGES):
+                bad.append(f"{name}:{line} imports {imp} when imported")
+    assert bad == []
+
+
+def test_the_checks_catch_a_crossing(tmp_path):
+    """The reader finds what a crossing import looks like (absolute, relative, in a function)."""
+    p = tmp_path / "probe.py"
+    p.write_text("import gpsjax.rig.rig\nfrom ..tasks import pouring\ndef f():\n    import typer\n")
+    found = [imp for imp, _ in imports(p, here="gpsjax.gps.probe")]
+    assert found == ["gpsjax.rig.rig", "gpsjax.tasks", "gpsjax.tasks.pouring", "typer"]
+    assert [imp for imp, _ in imports(p, True, "gpsjax.gps.probe")] == found[:3]
+    assert len(violations(LEARNER, modules={"gpsjax.gps.probe": p})) == 3
+
+
+@pytest.mark.parametrize("package", CLI_PACKAGES[:2])
+def test_importing_the_library_loads_no_cli_package(package):
+    names = [n for n in MODULES if n not in CLI_MODULES]
+    code = ("import sys\n" + "".join(f"import {n}\n" for n in names)
+            + f"print({package!r} in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=PKG.parent, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "False"
