@@ -58,7 +58,8 @@ def main():
             f"[{l:g},{et:g},{s}]{np.abs(e[j]).mean():.0f}/{np.abs(e[j]).max():.0f}"
             for j, (l, et, s) in enumerate(combos)), flush=True)
 
-    run_loop(it, st, range(1, a.iterations + 1), progress_fn)  # the experiment's loop
+    synced = lambda state: jax.block_until_ready(it(state))  # wall_s: the iteration's own time
+    run_loop(synced, st, range(1, a.iterations + 1), progress_fn)  # the experiment's loop
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps({"combos": combos, "errors": hist}))
 
