@@ -121,6 +121,17 @@ class GPSConfig:
         linear model is only valid near the trajectory it linearizes; old rollouts
         of other controllers visit other states at the same t and would blur it
         (cbfinn/gps fits the current samples with the prior over a buffer, too).
+    sample_held: legacy rule: draw samples_per_iteration noisy rollouts of the held policy
+        too (beside its noise-free one, on the candidate's rig keys), and add to the data
+        only the 1 + samples_per_iteration rollouts of the policy that is kept. The next
+        dynamics fit (fit_recent newest) then lies around the next iteration's pi_old and
+        nominal; otherwise a rejected candidate's rollouts are what it fits, while iLQG
+        linearizes around the held policy's, which may be far from them (RESULTS.md).
+    exact_history: the dynamics fit models only the newest observation's transition,
+        s_{t+1} | [x_t, u_t]; the older copies in x_{t+1} are x_t's shifted, exactly
+        (gpsjax.dynamics.niw.expand_history). Fitted freely (False, the paper's), those
+        3/4 of the rows come out only near the shift from 5 rollouts, and their errors
+        compound in iLQG's forecasts (RESULTS.md).
     """
 
     history: int = 4
@@ -144,6 +155,8 @@ class GPSConfig:
     max_rollouts: int = 30
     warm_start_prior: bool = True
     fit_recent: int = 5
+    sample_held: bool = False
+    exact_history: bool = False
     policy_rollouts: int = 5
     cost: PouringCost = PouringCost()
     dynamics: DynamicsConfig = DynamicsConfig()
@@ -162,7 +175,8 @@ class GPSConfig:
         check_ints(self, ("samples_per_iteration", "policy_rollouts"), lo=0)
         check_numbers(self, ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max"), positive=False)
         check_numbers(self, ("eta_factor",))
-        check_bools(self, ("reject_worse", "warm_start_prior", "compare_on_eval"))
+        check_bools(self, ("reject_worse", "warm_start_prior", "compare_on_eval", "sample_held",
+                                 "exact_history"))
         check_instances(self, cost=PouringCost, dynamics=DynamicsConfig, ilqg=ILQGConfig,
                         policy_fit=PolicyFitConfig)
         if not self.eta_factor >= 1.0:
@@ -327,14 +341,15 @@ def fit_local_dynamics(X, U, valid, count, key, config: "GPSConfig", prior: GMM 
     """
     dyn = config.dynamics
     recent = recent_mask(valid, count, config.fit_recent)
+    block = X.shape[-1] // config.history if config.exact_history and config.history > 1 else None
     if dyn.shared_prior:
-        gmm, _, iters = fit_shared_prior(X, U, recent, key, dyn, prior)
-        fit = lambda X, U, r: fit_dynamics_from_gmm(X, U, r, gmm, dyn)
+        gmm, _, iters = fit_shared_prior(X, U, recent, key, dyn, prior, block)
+        fit = lambda X, U, r: fit_dynamics_from_gmm(X, U, r, gmm, dyn, block)
         return jax.vmap(fit)(X, U, recent), gmm, iters
 
     def one(X, U, v, r, k, p):
-        gmm, _, iters = fit_prior_gmm(X, U, v, k, dyn, p)
-        return fit_dynamics_from_gmm(X, U, r, gmm, dyn), gmm, iters
+        gmm, _, iters = fit_prior_gmm(X, U, v, k, dyn, p, block)
+        return fit_dynamics_from_gmm(X, U, r, gmm, dyn, block), gmm, iters
 
     keys = jax.random.split(key, X.shape[0])
     if prior is None:
@@ -379,7 +394,7 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
 
     D = config.eval_draws
 
-    def collect(params, key, old_params=None, eval_key=None):
+    def collect(params, key, old_params=None, eval_key=None, old_samples=False):
         """Every rollout of an iteration in one batch of lanes, per condition: params'
         noise-free rollout and samples_per_iteration noisy ones (fresh rig keys); with
         old_params, old_params' noise-free rollout under the first one's rig keys (common
@@ -394,6 +409,8 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         pols, noise, keys = [params] * (1 + S_noisy), [0.0] + [config.explore_std] * S_noisy, [ke, kn]
         if old_params is not None:
             pols, noise, keys = pols + [old_params], noise + [0.0], keys + [ke]
+            if old_samples:  # the held policy's noisy samples on the candidate's keys
+                pols, noise, keys = pols + [old_params] * S_noisy, noise + [config.explore_std] * S_noisy, keys + [kn]
         if eval_key is not None:
             pols, noise, keys = pols + [params] * D, noise + [0.0] * D, keys + [eval_keys(eval_key)]
         lanes = (jax.tree.map(lambda *a: jnp.stack(a), *pols), jnp.asarray(noise))
@@ -403,8 +420,9 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
                "eval_errors": None, "eval_cost": None}
         i = 1 + S_noisy
         if old_params is not None:
-            out["old"] = (X[:, i:i + 1], U[:, i:i + 1], err[:, i])
-            i += 1
+            w = 1 + S_noisy if old_samples else 1
+            out["old"] = (X[:, i:i + w], U[:, i:i + w], err[:, i])
+            i += w
         if eval_key is not None:
             out["eval_errors"] = err[:, i:]
             out["eval_cost"] = rollout_cost(X[:, i:], U[:, i:])
@@ -547,7 +565,8 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
 
         legacy = config.step_rule == "legacy"
         single = legacy and not config.compare_on_eval  # old and new on one common draw
-        r = collect(params, k_roll, state.params if single else None, state.eval_key)
+        r = collect(params, k_roll, state.params if single else None, state.eval_key,
+                    old_samples=single and config.sample_held)
         Xn, Un, errors = r["X"], r["U"], r["errors"]
         new_cost = rollout_cost(Xn[:, :1], Un[:, :1])[:, 0]
         eval_cost = jnp.mean(r["eval_cost"], axis=1)  # [N] over the D fixed draws
@@ -557,7 +576,7 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         if legacy:
             if single:
                 Xo, Uo, err_o = r["old"]
-                cmp_new, old_cost = new_cost, rollout_cost(Xo, Uo)[:, 0]
+                cmp_new, old_cost = new_cost, rollout_cost(Xo[:, :1], Uo[:, :1])[:, 0]
             else:
                 cmp_new, old_cost = eval_cost, held
             accept = (jnp.sum(cmp_new) <= jnp.sum(old_cost)) | (not config.reject_worse)
@@ -578,7 +597,10 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
         if single:
             nominal = pick(Trajectory(X=Xn[:, 0], U=Un[:, 0]), Trajectory(X=Xo[:, 0], U=Uo[:, 0]))
             errors = jnp.where(accept, errors, err_o)
-            X_in, U_in = jnp.concatenate([Xo, Xn], 1), jnp.concatenate([Uo, Un], 1)
+            if config.sample_held:  # only the kept policy's rollouts: the next fit is around it
+                X_in, U_in = pick(Xn, Xo), pick(Un, Uo)
+            else:
+                X_in, U_in = jnp.concatenate([Xo, Xn], 1), jnp.concatenate([Uo, Un], 1)
         else:  # a rejected step keeps the old nominal; the new rollouts are data either way
             nominal = pick(Trajectory(X=Xn[:, 0], U=Un[:, 0]), state.nominal)
             X_in, U_in = Xn, Un

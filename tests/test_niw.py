@@ -62,15 +62,16 @@ def _np_logpdf(x, mean, cov):
     return -0.5 * np.einsum("nd,nd->n", d, np.linalg.solve(cov, d.T).T) - 0.5 * (logdet + len(mean) * np.log(2 * np.pi))
 
 
-def _reference(X, U, mask, gmm, cfg):
-    """Float64 NumPy/SciPy reference written from the formulas, looping over t."""
+def _reference(X, U, mask, gmm, cfg, block=None):
+    """Float64 NumPy/SciPy reference written from the formulas, looping over t. block: fit
+    only x_{t+1}[:block], the rest shifts exactly (niw.expand_history)."""
     w_all = np.asarray(mask, float)
     keep = w_all > 0
     X, U, w = np.asarray(X)[keep], np.asarray(U)[keep], w_all[keep]
     dx, du = X.shape[-1], U.shape[-1]
     p = dx + du
     T = U.shape[1]
-    Z = np.concatenate([X[:, :-1], U, X[:, 1:]], axis=-1)
+    Z = np.concatenate([X[:, :-1], U, X[:, 1:, :block]], axis=-1)
     D = Z.shape[-1]
     pts, pw = Z.reshape(-1, D), np.repeat(w, T)
     mean = np.average(pts, axis=0, weights=pw)
@@ -111,7 +112,17 @@ def _reference(X, U, mask, gmm, cfg):
     x0m = np.average(X[:, 0], axis=0, weights=w)
     d0 = X[:, 0] - x0m
     x0c = (w[:, None] * d0).T @ d0 / W + np.diag(ridge[:dx])
-    return np.stack(F), np.stack(f), np.stack(S), x0m, x0c
+    F, f, S = np.stack(F), np.stack(f), np.stack(S)
+    if block is not None and block < dx:  # x_{t+1}[block:] = x_t[:dx - block], no noise
+        k = block
+        shift = np.zeros((T, dx - k, p))
+        shift[:, np.arange(dx - k), np.arange(dx - k)] = 1.0
+        F = np.concatenate([F, shift], axis=1)
+        f = np.concatenate([f, np.zeros((T, dx - k))], axis=1)
+        S_full = np.zeros((T, dx, dx))
+        S_full[:, :k, :k] = S
+        S = S_full
+    return F, f, S, x0m, x0c
 
 
 @pytest.fixture(scope="module")
@@ -368,3 +379,46 @@ def test_fit_status_flags_nonfinite_rollouts_and_negative_weights(small_problem)
     assert int(fit_one(X, U, w, key, config=SMALL).status) == niw.STATUS_NEGATIVE_WEIGHTS
     all_ = fit_all(np.stack([X, Xb]), np.stack([U, U]), np.stack([mask, mask]), key, config=SMALL)
     assert all_.status.tolist() == [niw.STATUS_OK, niw.STATUS_NONFINITE]
+
+
+def _stacked(rng, T, k, n, du, M):
+    """Rollouts of a random system on s: [k], as history-stacked states x = [s_t, ..., s_{t-n+1}]
+    (the first padded with s_0, as gpsjax.history does) -> X: [M, T+1, k n], U: [M, T, du]."""
+    A, B, c = _random_system(rng, T + n, k, du)
+    S, U = _rollouts(rng, A, B, c, M, np.zeros(k), 1.0, 0.1)
+    S = S[:, :T + 1] * np.array([1.0, 50.0][:k] + [1.0] * max(0, k - 2))
+    pad = np.concatenate([np.repeat(S[:, :1], n - 1, axis=1), S], axis=1)  # [M, T+n, k]
+    X = np.concatenate([pad[:, n - 1 - j:n - 1 - j + T + 1] for j in range(n)], axis=-1)
+    return X, U[:, :T]
+
+
+def test_history_block_fit_equals_numpy_reference():
+    """block: only the newest observation's transition is fitted (the NIW posterior over
+    [x_t, u_t, s_{t+1}]); the older blocks are the exact shift, with no noise."""
+    rng = np.random.default_rng(3)
+    k, n, du, T, M = 2, 3, 1, 8, 9
+    X, U = _stacked(rng, T, k, n, du, M)
+    mask = np.ones(M, bool)
+    mask[4] = False
+    cfg = dataclasses.replace(SMALL, m=0.5, n0=2.0)
+    gmm, *_ = jax.jit(fit_prior_gmm, static_argnames=("config", "block"))(
+        X, U, mask, jax.random.key(2), config=cfg, block=k)
+    assert gmm.means.shape[-1] == k * n + du + k
+    dyn = jax.jit(fit_dynamics_from_gmm, static_argnames=("config", "block"))(X, U, mask, gmm, config=cfg, block=k)
+    ref = _reference(X, U, mask, gmm, cfg, block=k)
+    for got, want in zip((dyn.F, dyn.f, dyn.Sigma, dyn.x0_mean, dyn.x0_cov), ref):
+        np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-8 * np.abs(want).max())
+    # the shift rows are exact: on the data the older blocks are predicted without error
+    XU = np.concatenate([X[:, :-1], U], -1)
+    pred = np.einsum("tij,mtj->mti", np.asarray(dyn.F), XU) + np.asarray(dyn.f)
+    np.testing.assert_array_equal(pred[..., k:], X[:, 1:, k:])
+    np.testing.assert_array_equal(np.asarray(dyn.Sigma)[:, k:, :], 0.0)
+    np.testing.assert_allclose(np.asarray(dyn.F)[:, :k], np.asarray(
+        fit_dynamics_from_gmm(X, U, mask, gmm, cfg, block=k).F)[:, :k], rtol=1e-12, atol=1e-12)
+
+
+def test_history_block_must_divide_dx(small_problem):
+    X, U, mask = small_problem
+    gmm, *_ = prior_gmm(X, U, mask, jax.random.key(1), config=SMALL)
+    with pytest.raises(ValueError, match="block=2"):
+        fit_dynamics_from_gmm(X, U, mask, gmm, SMALL, block=2)

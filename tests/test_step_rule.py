@@ -1,9 +1,10 @@
 """The KL step rule (gps.step_rule="kl"): the step adjustment by hand, the bound on the
-tiny configuration (apart from test_experiment.py so that pytest-xdist's loadfile can run
+tiny configuration; sample_held's data (apart from test_experiment.py so that pytest-xdist's loadfile can run
 the two files on different workers)."""
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -57,3 +58,36 @@ def test_kl_rule_step_stays_within_its_bound():
     want = gps.adjust_step(s1.step_mult[0], m2["predicted_improvement"][0], m2["actual_improvement"][0],
                            cfg.step_mult_min, cfg.step_mult_max)
     np.testing.assert_allclose(np.asarray(s2.step_mult[0]), np.asarray(want), rtol=1e-12)
+
+
+# ----------------------------------------------------------------------------- the data of the fit
+
+def test_sample_held_adds_only_the_kept_policys_rollouts():
+    """sample_held: every iteration adds 1 + S rollouts, all of the policy it keeps (the
+    candidate if accepted, the held one if not): the newest noise-free one is that
+    policy's own rollout (its commands are the kept network at its states) and the nominal,
+    so the next dynamics fit lies around the next pi_old. The rejected candidates are the
+    case that matters (an accepted one's rollouts were added before, too): some occur."""
+    from gpsjax.policy import policy_apply
+
+    cfg = dataclasses.replace(GPS, sample_held=True)
+    S = cfg.samples_per_iteration
+    progs = ex.build_programs(RIG, TASK, cfg, 1)
+    st = progs.init(ex.seed_keys(0, 1))
+    seen = set()
+    for _ in range(3):
+        new, m = progs.iteration(st)
+        seen.add(bool(m["accepted"][0]))
+        assert np.all(np.asarray(new.count[0] - st.count[0]) == 1 + S)
+        newest = gps.newest_rollouts(new.X[0], new.count[0], 1 + S)  # [N, 1+S, T+1, dx], newest first
+        newest_U = gps.newest_rollouts(new.U[0], new.count[0], 1 + S)
+        X0, U0 = newest[:, S], newest_U[:, S]  # the noise-free one is written first
+        np.testing.assert_array_equal(np.asarray(X0), np.asarray(new.nominal.X[0]))
+        params = jax.tree.map(lambda a: a[0], new.params)
+        want = np.clip(np.asarray(jax.vmap(jax.vmap(lambda x: policy_apply(params, x)))(X0[:, :-1])),
+                       -RIG.max_velocity, RIG.max_velocity)
+        np.testing.assert_allclose(np.asarray(U0), want, rtol=0, atol=1e-9)
+        # the noisy ones are the same policy's, with noise: their commands differ from it
+        assert np.abs(np.asarray(newest_U[:, :S]) - want[:, None]).max() > 1e-3
+        st = new
+    assert False in seen, seen

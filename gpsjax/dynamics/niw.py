@@ -159,9 +159,28 @@ class NIWPrior:
     n0: jax.Array
 
 
-def transition_points(X: jax.Array, U: jax.Array) -> jax.Array:
-    """Z[j, t] = [x_t, u_t, x_{t+1}] of rollout j. X: [M, T+1, dx], U: [M, T, du] -> [M, T, 2dx+du]."""
-    return jnp.concatenate([X[:, :-1], U, X[:, 1:]], axis=-1)
+def transition_points(X: jax.Array, U: jax.Array, block: int | None = None) -> jax.Array:
+    """Z[j, t] = [x_t, u_t, x_{t+1}] of rollout j. X: [M, T+1, dx], U: [M, T, du] -> [M, T, 2dx+du].
+
+    block: for a history-stacked state (see :func:`expand_history`) only the newest block
+    x_{t+1}[:block] is a transition to fit -> [M, T, dx+du+block]."""
+    nxt = X[:, 1:] if block is None else X[:, 1:, :block]
+    return jnp.concatenate([X[:, :-1], U, nxt], axis=-1)
+
+
+def expand_history(F: jax.Array, f: jax.Array, S: jax.Array, dx: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The dynamics of a history-stacked state x = [s_t, s_{t-1}, ...] (newest first, blocks
+    of k) from those of its newest block: x_{t+1}[:k] ~ N(F [x; u] + f, S) and the older
+    blocks shift exactly, x_{t+1}[k:] = x_t[:dx-k] (no noise).
+
+    F: [T, k, dx+du], f: [T, k], S: [T, k, k] -> F: [T, dx, dx+du], f: [T, dx], Sigma: [T, dx, dx].
+    """
+    T, k, dxu = F.shape
+    shift = jnp.broadcast_to(jnp.eye(dx - k, dxu, dtype=F.dtype), (T, dx - k, dxu))
+    F = jnp.concatenate([F, shift], axis=1)
+    f = jnp.concatenate([f, jnp.zeros((T, dx - k), f.dtype)], axis=1)
+    Sigma = jnp.zeros((T, dx, dx), S.dtype).at[:, :k, :k].set(S)
+    return F, f, Sigma
 
 
 def prior_log_weights(gmm: GMM, Zt: jax.Array, w: jax.Array, config: DynamicsConfig) -> jax.Array:
@@ -292,26 +311,32 @@ def fit_gmm_on_points(points: jax.Array, pw: jax.Array, key: jax.Array, config: 
 
 
 def fit_prior_gmm(X: jax.Array, U: jax.Array, mask: jax.Array, key: jax.Array, config: DynamicsConfig,
-                  init: GMM | None = None):
+                  init: GMM | None = None, block: int | None = None):
     """The mixture ``fit_dynamics`` uses for one condition. X: [M, T+1, dx], U: [M, T, du], mask: [M].
 
-    init: a mixture to warm-start EM from (see fit_gmm). Returns (GMM, loglik: [em_iters],
-    EM iterations run: []).
+    init: a mixture to warm-start EM from (see fit_gmm); block: see transition_points.
+    Returns (GMM, loglik: [em_iters], EM iterations run: []).
     """
     X, U, w = _check_condition(X, U, mask, batch=False)
-    return fit_gmm_on_points(*_gmm_points(transition_points(X, U), w), key, config, init)
+    return fit_gmm_on_points(*_gmm_points(transition_points(X, U, block), w), key, config, init)
 
 
 def fit_dynamics_from_gmm(
-    X: jax.Array, U: jax.Array, mask: jax.Array, gmm: GMM, config: DynamicsConfig
+    X: jax.Array, U: jax.Array, mask: jax.Array, gmm: GMM, config: DynamicsConfig,
+    block: int | None = None,
 ) -> LinearGaussianDynamics:
     """Per-timestep NIW fits of one condition given the prior mixture.
 
     X: [M, T+1, dx], U: [M, T, du], mask: [M] -> LinearGaussianDynamics (F: [T, dx, dx+du], ...).
+    block: the state is history-stacked in blocks of this size; only the newest block's
+    transition is fitted, the older blocks shift exactly (:func:`expand_history`); the
+    mixture gmm is then over the points of transition_points(X, U, block).
     """
     X, U, w = _check_condition(X, U, mask, batch=False)
     dx, du = X.shape[-1], U.shape[-1]
-    Z = transition_points(X, U)  # [M, T, D]
+    if block is not None and not (isinstance(block, int) and 0 < block <= dx and dx % block == 0):
+        raise ValueError(f"block={block!r}: must be a positive int that divides dx={dx}")
+    Z = transition_points(X, U, block)  # [M, T, D]
     points, pw = _gmm_points(Z, w)
     if gmm.means.shape[-1] != Z.shape[-1]:
         raise ValueError(f"gmm has dimension {gmm.means.shape[-1]}, transition points have {Z.shape[-1]}")
@@ -327,6 +352,8 @@ def fit_dynamics_from_gmm(
         return condition_on_xu(mu, Sigma, dx + du)
 
     F, f, Sigma = jax.vmap(one_step, in_axes=(1, 1))(Z, logN)
+    if block is not None and block < dx:
+        F, f, Sigma = expand_history(F, f, Sigma, dx)
     x0_mean, x0_cov = weighted_mean_cov(X[:, 0], w)
     x0_cov = x0_cov + jnp.diag(ridge[:dx])
     dyn = LinearGaussianDynamics(F=F, f=f, Sigma=Sigma, x0_mean=x0_mean, x0_cov=x0_cov)
@@ -360,14 +387,14 @@ def fit_dynamics(
 
 
 def fit_shared_prior(X: jax.Array, U: jax.Array, mask: jax.Array, key: jax.Array, config: DynamicsConfig,
-                     init: GMM | None = None):
+                     init: GMM | None = None, block: int | None = None):
     """One mixture over the points of every condition (config.shared_prior).
 
     X: [N, M, T+1, dx]; U: [N, M, T, du]; mask: [N, M]; init: a mixture to warm-start
     EM from -> (GMM, loglik: [em_iters], EM iterations run: []).
     """
     X, U, w = _check_condition(X, U, mask, batch=True)
-    return fit_gmm_on_points(*_gmm_points(transition_points_all(X, U), w), key, config, init)
+    return fit_gmm_on_points(*_gmm_points(transition_points_all(X, U, block), w), key, config, init)
 
 
 def fit_dynamics_all(
@@ -393,6 +420,6 @@ def fit_dynamics_all(
                                         dyn.status).astype(jnp.int32))
 
 
-def transition_points_all(X: jax.Array, U: jax.Array) -> jax.Array:
+def transition_points_all(X: jax.Array, U: jax.Array, block: int | None = None) -> jax.Array:
     """transition_points over a leading condition axis. X: [N, M, T+1, dx] -> [N, M, T, D]."""
-    return jax.vmap(transition_points)(X, U)
+    return jax.vmap(lambda X, U: transition_points(X, U, block))(X, U)
