@@ -184,10 +184,6 @@ class GPSConfig:
         if not self.eta_min <= self.eta <= self.eta_max:
             raise ValueError(f"eta={self.eta!r}: must lie in [eta_min, eta_max] = "
                              f"[{self.eta_min}, {self.eta_max}]")
-        if self.sample_held and (self.step_rule != "legacy" or self.compare_on_eval):
-            raise ValueError(f"sample_held=True: only with step_rule='legacy' and compare_on_eval=False "
-                             f"(got step_rule={self.step_rule!r}, compare_on_eval={self.compare_on_eval!r}): "
-                             f"the held policy's samples are drawn beside its common-draw rollout")
         v = self.policy_rollouts
         top = min(self.fit_recent, self.initial_rollouts + 1)
         if v > top:
