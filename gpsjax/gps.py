@@ -121,8 +121,9 @@ class GPSConfig:
         linear model is only valid near the trajectory it linearizes; old rollouts
         of other controllers visit other states at the same t and would blur it
         (cbfinn/gps fits the current samples with the prior over a buffer, too).
-    sample_held: legacy rule: draw samples_per_iteration noisy rollouts of the held policy
-        too (beside its noise-free one, on the candidate's rig keys), and add to the data
+    sample_held: legacy rule with the common-draw comparison (no effect with the KL rule or
+        compare_on_eval, which add the candidate's rollouts only): draw samples_per_iteration
+        noisy rollouts of the held policy too (beside its noise-free one, on the candidate's rig keys), and add to the data
         only the 1 + samples_per_iteration rollouts of the policy that is kept. The next
         dynamics fit (fit_recent newest) then lies around the next iteration's pi_old and
         nominal; otherwise a rejected candidate's rollouts are what it fits, while iLQG
