@@ -47,7 +47,7 @@ from gpsjax.control.pid import PID
 from gpsjax.dynamics import (GMM, DynamicsConfig, LinearGaussianDynamics, fit_dynamics_from_gmm,
                              fit_prior_gmm, fit_shared_prior)
 from gpsjax.policy import (PolicyFitConfig, PolicyParams, fit_policy, fit_policy_to_controllers,
-                           init_opt_state, init_policy, policy_apply, regress_policy)
+                           init_opt_state, init_policy, policy_apply, policy_linearize, regress_policy)
 
 
 STEP_RULES = ("kl", "legacy")
@@ -65,9 +65,11 @@ class GPSConfig:
         "kl" (experimental, RESULTS.md; MDGPS, Montgomery & Levine 2016, with the step adjustment of
         Levine & Abbeel 2014 as in cbfinn/gps): on every condition c the iLQG step is
         the one whose trajectory stays within a KL bound eps_c of the policy that
-        collected the data, KL = mean_t ||u_t - pi_old(x_t)||^2 / (2 explore_std^2)
+        collected the data, KL = mean_t ||u_t - pi_lin(x_t)||^2 / (2 explore_std^2)
         along the model's predicted trajectory (the KL of two policies with the shared
-        covariance explore_std^2), the weight eta_c of eta_c ||u - pi_old(x)||^2
+        covariance explore_std^2; pi_lin: pi_old linearized around the step's expansion
+        point, as the eta term's Gauss-Newton cost sees it, so that the KL goes to 0 as
+        eta grows whatever the forecast does), the weight eta_c of eta_c ||u - pi_old(x)||^2
         found by bisection in log eta over [eta_min, eta_max]. eps_c = kl_step *
         step_mult_c, and step_mult_c moves by predicted / (2 (predicted - actual))
         (clipped to [0.1, 5]) within [step_mult_min, step_mult_max], where predicted
@@ -495,10 +497,19 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
 
         pi_old = lambda x, t: policy_apply(state.params, x)
 
-        def kl(tr):
-            """mean_t ||u_t - pi_old(x_t)||^2 / (2 explore_std^2) along tr: []."""
-            dev = tr.U - jax.vmap(pi_old)(tr.X[:-1], jnp.arange(T))
-            return jnp.mean(jnp.sum(dev**2, -1)) / (2.0 * config.explore_std**2)
+        def kl_to(ref):
+            """The KL to pi_old linearized around ref (the step's expansion point, Gauss-Newton
+            as the eta term's cost): tr -> mean_t ||u_t - pi_lin(x_t)||^2 / (2 explore_std^2),
+            pi_lin(x) = pi_old(x_hat) + J (x - x_hat). It is what the eta term bounds: as eta
+            grows iLQG's step goes to pi_lin and this to 0, whatever the model's forecast does
+            (with the network itself, a forecast that leaves x_hat keeps it large)."""
+            u_hat, J = jax.vmap(lambda x: policy_linearize(state.params, x))(ref.X[:-1])
+
+            def kl(tr):
+                lin = u_hat + jnp.einsum("tux,tx->tu", J, tr.X[:-1] - ref.X[:-1])
+                return jnp.mean(jnp.sum((tr.U - lin) ** 2, -1)) / (2.0 * config.explore_std**2)
+
+            return kl
 
         def inner(carry, inp):
             traj, params, opt_state = carry
@@ -513,6 +524,7 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
                 """The iLQG step with the smallest eta in [eta_min, eta_max] whose
                 trajectory's KL to pi_old is within bound (bisection in log eta; KL falls
                 as eta grows); eta_max when none is."""
+                kl = kl_to(tr)
                 kl_at = lambda log_eta: kl(step(d, tr, lam, jnp.exp(log_eta))[0])
 
                 def bisect(_, lo_hi):
@@ -532,6 +544,7 @@ def make_gps_parts(config: GPSConfig, rollout_fn: Callable, fills, *, T: int, dt
 
             def eta_step(d, tr, lam, eta):
                 old = total_cost(cost, tr.X, tr.U)  # the nominal's (the old policy's rollout)
+                kl = kl_to(tr)
                 tr, ctrl, info = step(d, tr, lam, eta)
                 return tr, ctrl, {**info, "eta": eta, "kl": kl(tr), "model_cost_old": old}
 
