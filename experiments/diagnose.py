@@ -1,0 +1,131 @@
+"""What the local models predict against what the rig does, from a run's checkpoint.
+
+    python experiments/diagnose.py runs/pour [--step 40] [--draws 8]
+
+For every seed of the run, at checkpoint `step` (default the latest):
+
+* **controllers on the rig**: each condition's last linear-Gaussian controller (the
+  iLQG result the policy was fitted to; its mean, as `history_policy` runs it) rolled out on
+  the rig under `--draws` delay draws, beside the held policy on the same draws, and the
+  final error the model predicted for that controller (-r_T of its forecast);
+* **the model on data**: the one-step error of the newest grams-remaining entry r of the
+  fitted dynamics, on the rollouts the fit used and on the rollouts collected after it
+  (the iteration's own), against the model's own standard deviation sqrt(Sigma_rr).
+
+Without sample_held the fit used the 5 newest rollouts before the iteration's 1 + 1 + S
+(held noise-free, candidate noise-free and noisy) were added; with it, the 1 + S before the
+iteration's 1 + S. A model is fit for use when its error on the new rollouts is near its own
+standard deviation; a controller is when its rig error is near the model's prediction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import typer
+
+import gpsjax  # noqa: F401  (float64)
+from gpsjax import experiment as ex
+from gpsjax import gps
+from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.control.controller import controller_mean
+from gpsjax.evaluate import draw_keys
+from gpsjax.gps import GPSConfig
+from gpsjax.rig.rig import make_rig, rollout
+
+app = typer.Typer(add_completion=False, rich_markup_mode=None)
+
+
+def one_step_r_error(dyn, X, U):
+    """RMS over rollouts and t of the model's one-step error on r (x[1]). X: [R, T+1, dx]."""
+    XU = jnp.concatenate([X[:, :-1], U], -1)
+    pred = jnp.einsum("tij,rtj->rti", dyn.F, XU) + dyn.f
+    return jnp.sqrt(jnp.mean((X[:, 1:, 1] - pred[..., 1]) ** 2))
+
+
+def config_from_json(cls, d: dict):
+    """A frozen config dataclass from its results.json / experiment_config.json dict (nested
+    sections by their default's class; fields the dict lacks keep their defaults)."""
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in d:
+            continue
+        default = getattr(cls(), f.name)
+        v = d[f.name]
+        kw[f.name] = config_from_json(type(default), v) if dataclasses.is_dataclass(default) else \
+            (tuple(v) if isinstance(v, list) else v)
+    return cls(**kw)
+
+
+def load(run_dir: Path, step: Optional[int]):
+    """(rig_cfg, task_cfg, gps_cfg, state [K, ...], step) of a run's checkpoint."""
+    from gpsjax.trained import run_config
+
+    cfg = run_config(run_dir)
+    rig_cfg, task_cfg = config_from_json(RigConfig, cfg["rig"]), config_from_json(TaskConfig, cfg["task"])
+    gps_cfg = config_from_json(GPSConfig, cfg["gps"])
+    steps = ex.checkpoint_steps(run_dir / "checkpoints")
+    step = steps[-1] if step is None else step
+    K = int(cfg["experiment"]["seeds"])
+    state, _ = ex._restore(ex._manager(run_dir / "checkpoints", 1000), step,
+                           ex.state_shape(rig_cfg, task_cfg, gps_cfg, K))
+    return rig_cfg, task_cfg, gps_cfg, state, step
+
+
+@app.command()
+def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
+         step: Optional[int] = typer.Option(None, min=1, help="Checkpoint (default: the latest)."),
+         draws: int = typer.Option(8, min=1, help="Delay draws per condition."),
+         key_seed: int = typer.Option(123, min=0, help="Seed of the delay draws.")) -> None:
+    """Print, per seed: policy and controllers on the rig, the model's prediction, and the
+    model's one-step error on the rollouts it fitted and on the new ones."""
+    rig_cfg, task_cfg, gps_cfg, state, step = load(run_dir, step)
+    rig, n, T = make_rig(rig_cfg, task_cfg), gps_cfg.history, task_cfg.horizon
+    fills = jnp.asarray(task_cfg.fills)
+    keys = jnp.swapaxes(draw_keys(key_seed, draws, len(task_cfg.fills)), 0, 1)  # [N, D, 2]
+    S = gps_cfg.samples_per_iteration
+    new_count = 1 + S if gps_cfg.sample_held else 2 + S
+
+    def errs(policy, f, ks):
+        return jax.vmap(lambda k: rollout(rig, policy, jnp.zeros((n, 4)), f, k).error)(ks)
+
+    @jax.jit
+    def per_seed(st):
+        pol = jax.vmap(lambda f, ks: errs(gps.rig_policy(st.params, n), f, ks))(fills, keys)
+
+        def ctrl_c(ctrl, f, ks):
+            return errs(gps.history_policy(lambda x, t: controller_mean(ctrl, x, t), n), f, ks)
+
+        ctl = jax.vmap(ctrl_c)(st.controller, fills, keys)
+        newest = lambda A, R: gps.newest_rollouts(A, st.count, R)
+        R = gps_cfg.fit_recent
+        fitted_X, fitted_U = newest(st.X, R + new_count)[:, new_count:], newest(st.U, R + new_count)[:, new_count:]
+        fresh_X, fresh_U = newest(st.X, new_count), newest(st.U, new_count)
+        e_fit = jax.vmap(one_step_r_error)(st.dynamics, fitted_X, fitted_U)
+        e_new = jax.vmap(one_step_r_error)(st.dynamics, fresh_X, fresh_U)
+        sd = jnp.sqrt(jnp.mean(st.dynamics.Sigma[:, :, 1, 1], axis=1))
+        return pol, ctl, -st.trajectory.X[:, T, 1], e_fit, e_new, sd
+
+    typer.echo(f"{run_dir}, iteration {step}, {draws} delay draws per condition; mean |error| (g)\n")
+    typer.echo("| seed | held policy on the rig | controllers on the rig | controllers, model's prediction | "
+               "model's 1-step error on r: fitted rollouts | new rollouts | model's own sd |")
+    typer.echo("|---:|---:|---:|---:|---:|---:|---:|")
+    rows = []
+    for s in range(jax.tree.leaves(state)[0].shape[0]):
+        out = [np.asarray(a) for a in per_seed(jax.tree.map(lambda a: a[s], state))]
+        pol, ctl, pred, e_fit, e_new, sd = out
+        row = [np.abs(pol).mean(), np.abs(ctl).mean(), np.abs(pred).mean(), np.sqrt(np.mean(e_fit**2)),
+               np.sqrt(np.mean(e_new**2)), np.sqrt(np.mean(sd**2))]
+        rows.append(row)
+        typer.echo(f"| {s} | " + " | ".join(f"{v:.2f}" for v in row) + " |")
+    m = np.mean(rows, axis=0)
+    typer.echo("| **mean** | " + " | ".join(f"**{v:.2f}**" for v in m) + " |")
+
+
+if __name__ == "__main__":
+    app()
