@@ -16,6 +16,12 @@ Without sample_held the fit used the 5 newest rollouts before the iteration's 1 
 (held noise-free, candidate noise-free and noisy) were added; with it, the 1 + S before the
 iteration's 1 + S. A model is fit for use when its error on the new rollouts is near its own
 standard deviation; a controller is when its rig error is near the model's prediction.
+
+    python experiments/diagnose.py runs/pour --refit gps.fit_recent=5,10,25
+
+refits the checkpoint's dynamics (the fit the iteration made, from the same buffer and prior
+mixture) with each value of one gps field instead, and prints the one-step error on r on
+the rollouts fitted and on the new ones, as the mean over seeds: which fit generalizes.
 """
 
 from __future__ import annotations
@@ -77,19 +83,50 @@ def load(run_dir: Path, step: Optional[int]):
     return rig_cfg, task_cfg, gps_cfg, state, step
 
 
+def refit_errors(state, gps_cfg, new: int):
+    """Refit every seed's dynamics as the iteration did (the buffer without its `new` newest
+    rollouts, the run's prior mixture) with gps_cfg -> [K, 2] one-step r errors (RMS) on the
+    fit_recent rollouts fitted and on the `new` newest."""
+    @jax.jit
+    def one(st):
+        M = st.valid.shape[1]
+        age = (st.count[:, None] - 1 - jnp.arange(M)[None]) % M
+        dyn, _, _ = gps.fit_local_dynamics(st.X, st.U, st.valid & (age >= new), st.count - new,
+                                           jax.random.PRNGKey(0), gps_cfg, st.prior)
+        nx = lambda A, R, off: gps.newest_rollouts(A, st.count, R + off)[:, off:]
+        R = gps_cfg.fit_recent
+        e_fit = jax.vmap(one_step_r_error)(dyn, nx(st.X, R, new), nx(st.U, R, new))
+        e_new = jax.vmap(one_step_r_error)(dyn, nx(st.X, new, 0), nx(st.U, new, 0))
+        return jnp.stack([jnp.sqrt(jnp.mean(e_fit**2)), jnp.sqrt(jnp.mean(e_new**2))])
+    K = jax.tree.leaves(state)[0].shape[0]
+    return np.stack([np.asarray(one(jax.tree.map(lambda a: a[s], state))) for s in range(K)])
+
+
 @app.command()
 def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
          step: Optional[int] = typer.Option(None, min=1, help="Checkpoint (default: the latest)."),
          draws: int = typer.Option(8, min=1, help="Delay draws per condition."),
-         key_seed: int = typer.Option(123, min=0, help="Seed of the delay draws.")) -> None:
+         key_seed: int = typer.Option(123, min=0, help="Seed of the delay draws."),
+         refit: Optional[str] = typer.Option(None, metavar="gps.FIELD=V1,V2,...",
+                                             help="Refit with each value of one gps field instead.")) -> None:
     """Print, per seed: policy and controllers on the rig, the model's prediction, and the
     model's one-step error on the rollouts it fitted and on the new ones."""
     rig_cfg, task_cfg, gps_cfg, state, step = load(run_dir, step)
+    new = 1 + gps_cfg.samples_per_iteration + (0 if gps_cfg.sample_held else 1)
+    if refit is not None:
+        path, _, values = refit.partition("=")
+        if not path.startswith("gps.") or not values:
+            raise typer.BadParameter(f"{refit!r}: expected gps.FIELD=V1,V2,...", param_hint="'--refit'")
+        typer.echo(f"| {path} | one-step error on r (g): fitted rollouts | new rollouts |\n|---|---:|---:|")
+        for v in values.split(","):
+            _, _, cfg_v = ex.apply_overrides(rig_cfg, task_cfg, gps_cfg, [f"{path}={v}"])
+            e = np.sqrt(np.mean(refit_errors(state, cfg_v, new) ** 2, axis=0))
+            typer.echo(f"| {v} | {e[0]:.2f} | {e[1]:.2f} |")
+        return
     rig, n, T = make_rig(rig_cfg, task_cfg), gps_cfg.history, task_cfg.horizon
     fills = jnp.asarray(task_cfg.fills)
     keys = jnp.swapaxes(draw_keys(key_seed, draws, len(task_cfg.fills)), 0, 1)  # [N, D, 2]
-    S = gps_cfg.samples_per_iteration
-    new_count = 1 + S if gps_cfg.sample_held else 2 + S
+    new_count = new
 
     def errs(policy, f, ks):
         return jax.vmap(lambda k: rollout(rig, policy, jnp.zeros((n, 4)), f, k).error)(ks)
