@@ -74,7 +74,7 @@ def load(run_dir: Path, step: Optional[int]):
 
     cfg = run_config(run_dir)
     rig_cfg, task_cfg = config_from_json(RigConfig, cfg["rig"]), config_from_json(TaskConfig, cfg["task"])
-    gps_cfg = config_from_json(GPSConfig, cfg["gps"])
+    gps_cfg = config_from_json(GPSConfig, {**gps.ABSENT_FIELDS, **cfg["gps"]})
     steps = ex.checkpoint_steps(run_dir / "checkpoints")
     step = steps[-1] if step is None else step
     K = int(cfg["experiment"]["seeds"])

@@ -51,6 +51,9 @@ from gpsjax.policy import (PolicyFitConfig, PolicyParams, fit_policy, fit_policy
 
 
 STEP_RULES = ("kl", "legacy")
+# What a run's config means where it lacks these fields: it was made before they existed,
+# when the algorithm ran without them (read by scripts that rebuild a GPSConfig from JSON).
+ABSENT_FIELDS = {"sample_held": False, "exact_history": False}
 _ETA_BISECTION_STEPS = 10  # halves log eta's bracket (of [1e-2, 1e6] by default) to 2 %
 
 
@@ -123,18 +126,22 @@ class GPSConfig:
         linear model is only valid near the trajectory it linearizes; old rollouts
         of other controllers visit other states at the same t and would blur it
         (cbfinn/gps fits the current samples with the prior over a buffer, too).
-    sample_held: legacy rule with the common-draw comparison (no effect with the KL rule or
-        compare_on_eval, which add the candidate's rollouts only): draw samples_per_iteration
-        noisy rollouts of the held policy too (beside its noise-free one, on the candidate's rig keys), and add to the data
-        only the 1 + samples_per_iteration rollouts of the policy that is kept. The next
-        dynamics fit (fit_recent newest) then lies around the next iteration's pi_old and
-        nominal; otherwise a rejected candidate's rollouts are what it fits, while iLQG
-        linearizes around the held policy's, which may be far from them (RESULTS.md).
+    sample_held: the legacy rule with its common-draw comparison (no effect with the KL rule
+        or compare_on_eval, which add the candidate's rollouts only) draws
+        samples_per_iteration noisy rollouts of the held policy too, beside its noise-free
+        one and on the candidate's rig keys, and adds to the data only the 1 +
+        samples_per_iteration rollouts of the policy it keeps. The next dynamics fit
+        (fit_recent newest) then lies around the next iteration's pi_old and nominal.
+        Without it (the paper's) a rejected candidate's rollouts are what the next fit
+        sees, while iLQG linearizes around the held policy, up to 1 rad of wrist angle
+        away: the model's one-step error on new rollouts was 8x its own sd (RESULTS.md;
+        on by default since its 10-seed study: the same final error, reached in half the
+        iterations; on a long-delay rig 7.5 against 13 g after 30).
     exact_history: the dynamics fit models only the newest observation's transition,
         s_{t+1} | [x_t, u_t]; the older copies in x_{t+1} are x_t's shifted, exactly
-        (gpsjax.dynamics.niw.expand_history). Fitted freely (False, the paper's), those
-        3/4 of the rows come out only near the shift from 5 rollouts, and their errors
-        compound in iLQG's forecasts (RESULTS.md).
+        (gpsjax.dynamics.niw.expand_history), with no noise. Fitted freely (False, the
+        paper's), those 3/4 of the rows are only near the shift after 5 rollouts and their
+        errors compound in iLQG's forecasts; the mixture is over 21 dimensions, not 33.
     """
 
     history: int = 4
@@ -158,8 +165,8 @@ class GPSConfig:
     max_rollouts: int = 30
     warm_start_prior: bool = True
     fit_recent: int = 5
-    sample_held: bool = False
-    exact_history: bool = False
+    sample_held: bool = True
+    exact_history: bool = True
     policy_rollouts: int = 5
     cost: PouringCost = PouringCost()
     dynamics: DynamicsConfig = DynamicsConfig()
