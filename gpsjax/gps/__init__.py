@@ -24,7 +24,7 @@ learner knows of the task: ``gpsjax.tasks.pouring`` builds the pouring one.
 """
 
 from gpsjax.gps.collect import collect, evaluate
-from gpsjax.gps.config import STEP_RULES, GPSConfig
+from gpsjax.gps.config import ABSENT_FIELDS, STEP_RULES, GPSConfig
 from gpsjax.gps.core import GPSFunctions, init, iteration, iteration_keys, make_gps
 from gpsjax.gps.improve import (Improvement, controller_training_points, fit_dynamics,
                                 fit_local_dynamics, fit_policy_step, improve, inner_loop)
@@ -33,7 +33,8 @@ from gpsjax.gps.state import GPSState, insert_rollouts, newest_rollouts, recent_
 from gpsjax.gps.step_rule import adjust_step, step_rule
 
 __all__ = [
-    "GPSConfig", "GPSFunctions", "GPSState", "Improvement", "PolicyNetwork", "Problem", "STEP_RULES",
+    "ABSENT_FIELDS", "GPSConfig", "GPSFunctions", "GPSState", "Improvement", "PolicyNetwork", "Problem",
+    "STEP_RULES",
     "adjust_step", "collect", "controller_training_points", "evaluate", "fit_dynamics",
     "fit_local_dynamics", "fit_policy_step", "history_policy", "improve", "init", "insert_rollouts",
     "inner_loop", "iteration", "iteration_keys", "make_gps", "newest_rollouts", "recent_mask",

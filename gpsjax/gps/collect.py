@@ -38,7 +38,8 @@ def collect_lanes(problem: Problem, config: GPSConfig, params, key, old_params=N
     """The lanes of an iteration's rollouts -> ((params [L, ...], noise [L]), keys [N, L]):
     params' noise-free rollout and samples_per_iteration noisy ones (fresh rig keys); with
     old_params, old_params' noise-free rollout under the first one's rig keys (common
-    random numbers); with eval_key, params' noise-free rollouts on the D eval draws."""
+    random numbers), and with config.sample_held its samples_per_iteration noisy ones under
+    the noisy ones' keys; with eval_key, params' noise-free rollouts on the D eval draws."""
     N, S, D = problem.num_conditions, config.samples_per_iteration, config.eval_draws
     k_eval, k_noisy = jax.random.split(key)
     ke = jax.random.split(k_eval, (N, 1))
@@ -46,6 +47,8 @@ def collect_lanes(problem: Problem, config: GPSConfig, params, key, old_params=N
     pols, noise, keys = [params] * (1 + S), [0.0] + [config.explore_std] * S, [ke, kn]
     if old_params is not None:
         pols, noise, keys = pols + [old_params], noise + [0.0], keys + [ke]
+        if config.sample_held:  # the held policy's noisy samples, on the candidate's keys
+            pols, noise, keys = pols + [old_params] * S, noise + [config.explore_std] * S, keys + [kn]
     if eval_key is not None:
         pols, noise, keys = pols + [params] * D, noise + [0.0] * D, keys + [eval_keys(problem, config, eval_key)]
     lanes = (jax.tree.map(lambda *a: jnp.stack(a), *pols), jnp.asarray(noise))
@@ -59,8 +62,9 @@ def split_lanes(problem: Problem, config: GPSConfig, X, U, err, old: bool, evalu
            "eval_errors": None, "eval_cost": None}
     i = 1 + S
     if old:
-        out["old"] = (X[:, i:i + 1], U[:, i:i + 1], err[:, i])
-        i += 1
+        w = 1 + S if config.sample_held else 1
+        out["old"] = (X[:, i:i + w], U[:, i:i + w], err[:, i])
+        i += w
     if evaluated:
         out["eval_errors"] = err[:, i:]
         out["eval_cost"] = rollout_cost(problem, X[:, i:], U[:, i:])
@@ -71,7 +75,7 @@ def collect(problem: Problem, config: GPSConfig, params, key, old_params=None, e
     """Every rollout of an iteration in one batch of lanes (see collect_lanes), on
     problem.rollout.
     -> dict: X [N, 1+S, T+1, dx], U [N, 1+S, T, du], errors [N] (the noise-free one);
-    old: (X [N, 1, T+1, dx], U, errors [N]) or None; eval_errors [N, D], eval_cost
+    old: (X [N, 1 (+S with sample_held), T+1, dx], U, errors [N] (the noise-free one)) or None; eval_errors [N, D], eval_cost
     [N, D] (the cost of each eval rollout) or None.
     """
     n = config.history

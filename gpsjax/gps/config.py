@@ -10,6 +10,9 @@ from gpsjax.dynamics import DynamicsConfig
 from gpsjax.policy import NETWORKS, PolicyFitConfig
 
 STEP_RULES = ("kl", "legacy")
+# What a run's config means where it lacks these fields: it was made before they existed,
+# when the algorithm ran without them (read by scripts that rebuild a GPSConfig from JSON).
+ABSENT_FIELDS = {"sample_held": False, "exact_history": False}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -23,9 +26,11 @@ class GPSConfig:
         "kl" (experimental, RESULTS.md; MDGPS, Montgomery & Levine 2016, with the step adjustment of
         Levine & Abbeel 2014 as in cbfinn/gps): on every condition c the iLQG step is
         the one whose trajectory stays within a KL bound eps_c of the policy that
-        collected the data, KL = mean_t ||u_t - pi_old(x_t)||^2 / (2 explore_std^2)
+        collected the data, KL = mean_t ||u_t - pi_lin(x_t)||^2 / (2 explore_std^2)
         along the model's predicted trajectory (the KL of two policies with the shared
-        covariance explore_std^2), the weight eta_c of eta_c ||u - pi_old(x)||^2
+        covariance explore_std^2; pi_lin: pi_old linearized around the step's expansion
+        point, as the eta term's Gauss-Newton cost sees it, so that the KL goes to 0 as
+        eta grows whatever the forecast does), the weight eta_c of eta_c ||u - pi_old(x)||^2
         found by bisection in log eta over [eta_min, eta_max]. eps_c = kl_step *
         step_mult_c, and step_mult_c moves by predicted / (2 (predicted - actual))
         (clipped to [0.1, 5]) within [step_mult_min, step_mult_max], where predicted
@@ -81,6 +86,22 @@ class GPSConfig:
         linear model is only valid near the trajectory it linearizes; old rollouts
         of other controllers visit other states at the same t and would blur it
         (cbfinn/gps fits the current samples with the prior over a buffer, too).
+    sample_held: the legacy rule with its common-draw comparison (no effect with the KL rule
+        or compare_on_eval, which add the candidate's rollouts only) draws
+        samples_per_iteration noisy rollouts of the held policy too, beside its noise-free
+        one and on the candidate's rig keys, and adds to the data only the 1 +
+        samples_per_iteration rollouts of the policy it keeps. The next dynamics fit
+        (fit_recent newest) then lies around the next iteration's pi_old and nominal.
+        Without it (the paper's) a rejected candidate's rollouts are what the next fit
+        sees, while iLQG linearizes around the held policy, up to 1 rad of wrist angle
+        away: the model's one-step error on new rollouts was 8x its own sd (RESULTS.md;
+        on by default since its 10-seed study: the same final error, reached in half the
+        iterations; on a long-delay rig 7.5 against 13 g after 30).
+    exact_history: the dynamics fit models only the newest observation's transition,
+        s_{t+1} | [x_t, u_t]; the older copies in x_{t+1} are x_t's shifted, exactly
+        (gpsjax.dynamics.niw.expand_history), with no noise. Fitted freely (False, the
+        paper's), those 3/4 of the rows are only near the shift after 5 rollouts and their
+        errors compound in iLQG's forecasts; the mixture is over 21 dimensions, not 33.
     """
 
     history: int = 4
@@ -104,6 +125,8 @@ class GPSConfig:
     max_rollouts: int = 30
     warm_start_prior: bool = True
     fit_recent: int = 5
+    sample_held: bool = True
+    exact_history: bool = True
     policy_rollouts: int = 5
     network: str = "gated_relu"
     dynamics: DynamicsConfig = DynamicsConfig()
@@ -122,7 +145,8 @@ class GPSConfig:
         check_ints(self, ("samples_per_iteration", "policy_rollouts"), lo=0)
         check_numbers(self, ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max"), positive=False)
         check_numbers(self, ("eta_factor",))
-        check_bools(self, ("reject_worse", "warm_start_prior", "compare_on_eval"))
+        check_bools(self, ("reject_worse", "warm_start_prior", "compare_on_eval", "sample_held",
+                           "exact_history"))
         check_instances(self, dynamics=DynamicsConfig, ilqg=ILQGConfig,
                         policy_fit=PolicyFitConfig)
         if not self.eta_factor >= 1.0:

@@ -70,14 +70,16 @@ def fit_local_dynamics(X, U, valid, count, key, config: "GPSConfig", prior: GMM 
     """
     dyn = config.dynamics
     recent = recent_mask(valid, count, config.fit_recent)
+    # exact_history: the state is history-stacked in blocks of dx / n, newest first
+    block = X.shape[-1] // config.history if config.exact_history and config.history > 1 else None
     if dyn.shared_prior:
-        gmm, _, iters = fit_shared_prior(X, U, recent, key, dyn, prior)
-        fit = lambda X, U, r: fit_dynamics_from_gmm(X, U, r, gmm, dyn)
+        gmm, _, iters = fit_shared_prior(X, U, recent, key, dyn, prior, block)
+        fit = lambda X, U, r: fit_dynamics_from_gmm(X, U, r, gmm, dyn, block)
         return jax.vmap(fit)(X, U, recent), gmm, iters
 
     def one(X, U, v, r, k, p):
-        gmm, _, iters = fit_prior_gmm(X, U, v, k, dyn, p)
-        return fit_dynamics_from_gmm(X, U, r, gmm, dyn), gmm, iters
+        gmm, _, iters = fit_prior_gmm(X, U, v, k, dyn, p, block)
+        return fit_dynamics_from_gmm(X, U, r, gmm, dyn, block), gmm, iters
 
     keys = jax.random.split(key, X.shape[0])
     if prior is None:
@@ -94,10 +96,21 @@ def fit_dynamics(config: GPSConfig, state: GPSState, key):
     return fit_local_dynamics(state.X, state.U, state.valid, state.count, key, config, warm)
 
 
-def _kl(problem: Problem, config: GPSConfig, pi_old, tr):
-    """mean_t ||u_t - pi_old(x_t)||^2 / (2 explore_std^2) along tr: []."""
-    dev = tr.U - jax.vmap(pi_old)(tr.X[:-1], jnp.arange(problem.T))
-    return jnp.mean(jnp.sum(dev**2, -1)) / (2.0 * config.explore_std**2)
+def _kl_to(config: GPSConfig, pi_old, ref):
+    """The KL to pi_old linearized around ref (the step's expansion point; Gauss-Newton, as
+    the eta term's cost): tr -> mean_t ||u_t - pi_lin(x_t)||^2 / (2 explore_std^2) with
+    pi_lin(x) = pi_old(x_hat) + J (x - x_hat). It is what the eta term bounds: as eta grows
+    iLQG's step goes to pi_lin and this to 0, whatever the model's forecast does (with the
+    network itself, a forecast that leaves x_hat keeps it large)."""
+    T = ref.U.shape[0]
+    u_hat, J = jax.vmap(lambda x, t: (pi_old(x, t), jax.jacfwd(lambda y: pi_old(y, t))(x)))(
+        ref.X[:-1], jnp.arange(T))
+
+    def kl(tr):
+        lin = u_hat + jnp.einsum("tux,tx->tu", J, tr.X[:-1] - ref.X[:-1])
+        return jnp.mean(jnp.sum((tr.U - lin) ** 2, -1)) / (2.0 * config.explore_std**2)
+
+    return kl
 
 
 def _ilqg(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, eta):
@@ -111,7 +124,8 @@ def _bounded_step(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, b
     pi_old is within bound (bisection in log eta; KL falls as eta grows); eta_max when
     none is."""
     step = lambda d, tr, lam, eta: _ilqg(problem, config, pi_old, pi, d, tr, lam, eta)
-    kl_at = lambda log_eta: _kl(problem, config, pi_old, step(d, tr, lam, jnp.exp(log_eta))[0])
+    kl = _kl_to(config, pi_old, tr)
+    kl_at = lambda log_eta: kl(step(d, tr, lam, jnp.exp(log_eta))[0])
 
     def bisect(_, lo_hi):
         lo, hi = lo_hi
@@ -126,15 +140,16 @@ def _bounded_step(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, b
     # the predicted improvement compares two forecasts of one model
     stay = step(d, tr, lam, config.eta_max)[0]
     tr, ctrl, info = step(d, tr, lam, eta)
-    return tr, ctrl, {**info, "eta": eta, "kl": _kl(problem, config, pi_old, tr),
+    return tr, ctrl, {**info, "eta": eta, "kl": kl(tr),
                       "model_cost_old": total_cost(problem.cost, stay.X, stay.U)}
 
 
 def _eta_step(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, eta):
     """The legacy rule's iLQG step at the trust-region weight eta."""
     old = total_cost(problem.cost, tr.X, tr.U)  # the nominal's (the old policy's rollout)
+    kl = _kl_to(config, pi_old, tr)
     tr, ctrl, info = _ilqg(problem, config, pi_old, pi, d, tr, lam, eta)
-    return tr, ctrl, {**info, "eta": eta, "kl": _kl(problem, config, pi_old, tr), "model_cost_old": old}
+    return tr, ctrl, {**info, "eta": eta, "kl": kl(tr), "model_cost_old": old}
 
 
 def inner_loop(problem: Problem, config: GPSConfig, state: GPSState, dynamics, key):

@@ -46,7 +46,7 @@ def decide(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvemen
     if config.step_rule == "legacy":
         if compares_on_one_draw(config):
             Xo, Uo, err_o = r["old"]
-            cmp_new, old_cost = new_cost, rollout_cost(problem, Xo, Uo)[:, 0]
+            cmp_new, old_cost = new_cost, rollout_cost(problem, Xo[:, :1], Uo[:, :1])[:, 0]
         else:
             cmp_new, old_cost = eval_cost, held
         accept = (jnp.sum(cmp_new) <= jnp.sum(old_cost)) | (not config.reject_worse)
@@ -78,7 +78,10 @@ def step_rule(problem: Problem, config: GPSConfig, state: GPSState, imp: Improve
         Xo, Uo, err_o = r["old"]
         nominal = pick(Trajectory(X=Xn[:, 0], U=Un[:, 0]), Trajectory(X=Xo[:, 0], U=Uo[:, 0]))
         errors = jnp.where(accept, errors, err_o)
-        X_in, U_in = jnp.concatenate([Xo, Xn], 1), jnp.concatenate([Uo, Un], 1)
+        if config.sample_held:  # only the kept policy's rollouts: the next fit is around it
+            X_in, U_in = pick(Xn, Xo), pick(Un, Uo)
+        else:
+            X_in, U_in = jnp.concatenate([Xo, Xn], 1), jnp.concatenate([Uo, Un], 1)
     else:  # a rejected step keeps the old nominal; the new rollouts are data either way
         nominal = pick(Trajectory(X=Xn[:, 0], U=Un[:, 0]), state.nominal)
         X_in, U_in = Xn, Un
