@@ -103,8 +103,8 @@ def test_one_iteration_jitted_finite_and_lowers_the_cost():
     assert np.all(np.isfinite(m["eval_errors_g"])) == bool(m["accepted"][0])
     assert np.all(np.isnan(m["eval_errors_g"])) != bool(m["accepted"][0])
     assert int(state1.iteration[0]) == 1
-    # the old policy's evaluation rollout, the new one's and its noisy samples
-    assert np.all(np.asarray(state1.count) == np.asarray(state0.count) + 2 + GPS.samples_per_iteration)
+    # the kept policy's evaluation rollout and its noisy samples (sample_held)
+    assert np.all(np.asarray(state1.count) == np.asarray(state0.count) + 1 + GPS.samples_per_iteration)
     if not m["accepted"][0]:  # a rejected step leaves the policy as it was
         chex_equal = jax.tree.map(lambda a, b: np.array_equal(a, b), state1.params, state0.params)
         assert all(jax.tree.leaves(chex_equal))

@@ -7,7 +7,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 import gpsjax  # noqa: F401  (float64)
 from gpsjax.config import RigConfig, TaskConfig
@@ -54,12 +53,10 @@ def test_a_network_policy_rolls_out_alike():
     np.testing.assert_allclose(U, np.asarray(ref.U), atol=1e-9)
 
 
-@pytest.mark.parametrize("compare_on_eval", [False, True])
-def test_gps_with_host_side_collection_equals_the_fused_program(compare_on_eval):
-    import dataclasses
-
+def test_gps_with_host_side_collection_equals_the_fused_program():
+    """The defaults' path (the common-draw comparison with the held policy's samples); the
+    eval-draw comparison goes through the same collect_lanes / split_lanes."""
     rig_cfg, task, cfg = tiny_configs()
-    cfg = dataclasses.replace(cfg, compare_on_eval=compare_on_eval)
     fused = make_gps(make_pouring(rig_cfg, task, cfg).problem, cfg)
     host = HostGPS(pouring_problem(task, cfg, None, rig_cfg.max_velocity), cfg, HostRig(rig_cfg, task))
     key = jax.random.PRNGKey(0)

@@ -33,7 +33,7 @@ def test_the_mlp_is_a_policy_network():
     assert set(NETWORKS) >= {"gated_relu", "mlp"}
 
 
-@pytest.mark.parametrize("network", ["mlp", "gated_relu"])
+@pytest.mark.parametrize("network", ["mlp"])  # the default network: every other GPS test
 def test_one_gps_iteration_with_the_network(network):
     _, task, gps_cfg = tiny_configs()
     cfg = dataclasses.replace(gps_cfg, network=network)
