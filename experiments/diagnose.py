@@ -26,7 +26,6 @@ the rollouts fitted and on the new ones, as the mean over seeds: which fit gener
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Optional
 
@@ -38,7 +37,7 @@ import typer
 import gpsjax  # noqa: F401  (float64)
 from gpsjax import experiment as ex
 from gpsjax import gps
-from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.config import RigConfig, TaskConfig, from_json
 from gpsjax.control.controller import controller_mean
 from gpsjax.evaluate import draw_keys
 from gpsjax.gps import GPSConfig
@@ -54,27 +53,13 @@ def one_step_r_error(dyn, X, U):
     return jnp.sqrt(jnp.mean((X[:, 1:, 1] - pred[..., 1]) ** 2))
 
 
-def config_from_json(cls, d: dict):
-    """A frozen config dataclass from its results.json / experiment_config.json dict (nested
-    sections by their default's class; fields the dict lacks keep their defaults)."""
-    kw = {}
-    for f in dataclasses.fields(cls):
-        if f.name not in d:
-            continue
-        default = getattr(cls(), f.name)
-        v = d[f.name]
-        kw[f.name] = config_from_json(type(default), v) if dataclasses.is_dataclass(default) else \
-            (tuple(v) if isinstance(v, list) else v)
-    return cls(**kw)
-
-
 def load(run_dir: Path, step: Optional[int]):
     """(rig_cfg, task_cfg, gps_cfg, state [K, ...], step) of a run's checkpoint."""
     from gpsjax.trained import run_config
 
-    cfg = ex.upgrade_config(run_config(run_dir))
-    rig_cfg, task_cfg = config_from_json(RigConfig, cfg["rig"]), config_from_json(TaskConfig, cfg["task"])
-    gps_cfg = config_from_json(GPSConfig, cfg["gps"])
+    cfg = run_config(run_dir)  # in this version's layout (experiment.upgrade_config)
+    rig_cfg, task_cfg = from_json(RigConfig, cfg["rig"]), from_json(TaskConfig, cfg["task"])
+    gps_cfg = from_json(GPSConfig, cfg["gps"])
     steps = ex.checkpoint_steps(run_dir / "checkpoints")
     step = steps[-1] if step is None else step
     K = int(cfg["experiment"]["seeds"])

@@ -75,8 +75,8 @@ def collect(problem: Problem, config: GPSConfig, params, key, old_params=None, e
     """Every rollout of an iteration in one batch of lanes (see collect_lanes), on
     problem.rollout.
     -> dict: X [N, 1+S, T+1, dx], U [N, 1+S, T, du], errors [N] (the noise-free one);
-    old: (X [N, 1 (+S with sample_held), T+1, dx], U, errors [N] (the noise-free one)) or None; eval_errors [N, D], eval_cost
-    [N, D] (the cost of each eval rollout) or None.
+    old: (X [N, 1 (+S with sample_held), T+1, dx], U, errors [N] (the noise-free one)) or
+    None; eval_errors [N, D], eval_cost [N, D] (the cost of each eval rollout) or None.
     """
     n = config.history
     lanes, keys = collect_lanes(problem, config, params, key, old_params, eval_key)
