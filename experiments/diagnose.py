@@ -21,7 +21,11 @@ standard deviation; a controller is when its rig error is near the model's predi
 
 refits the checkpoint's dynamics (the fit the iteration made, from the same buffer and prior
 mixture) with each value of one gps field instead, and prints the one-step error on r on
-the rollouts fitted and on the new ones, as the mean over seeds: which fit generalizes.
+the rollouts fitted and on the new ones, as the mean over seeds: which fit generalizes;
+beside it the largest spectral radius of the state part of F_t over t (a fit whose
+forecasts explode has one far above 1) and the error of the model's T-step open-loop forecast
+of the final r of the rollouts it fitted, from their x_0 under their own controls (what a
+plan's predicted final error rests on), and of their mean.
 """
 
 from __future__ import annotations
@@ -68,10 +72,30 @@ def load(run_dir: Path, step: Optional[int]):
     return rig_cfg, task_cfg, gps_cfg, state, step
 
 
+def open_loop_forecast(dyn, x0, U):
+    """The model's forecast of a rollout from x0: [dx] under its own controls U: [T, du] -> [T, dx]."""
+    def step(x, tu):
+        t, u = tu
+        x = dyn.F[t] @ jnp.concatenate([x, u]) + dyn.f[t]
+        return x, x
+    return jax.lax.scan(step, x0, (jnp.arange(U.shape[0]), U))[1]
+
+
+def forecast_stats(dyn, X, U):
+    """dyn of one condition, its fitted rollouts X: [R, T+1, dx], U: [R, T, du] -> [3]: the
+    largest spectral radius over t of the state part of F_t; the mean |error| of the T-step
+    open-loop forecast of the final r, over the rollouts, and that of their mean."""
+    dx = X.shape[-1]
+    rho = jnp.max(jnp.abs(jnp.linalg.eigvals(dyn.F[..., :dx])))
+    pred = jax.vmap(lambda x, u: open_loop_forecast(dyn, x[0], u)[-1, 1])(X, U)
+    return jnp.stack([rho, jnp.mean(jnp.abs(pred - X[:, -1, 1])), jnp.abs(jnp.mean(pred - X[:, -1, 1]))])
+
+
 def refit_errors(state, gps_cfg, new: int):
     """Refit every seed's dynamics as the iteration did (the buffer without its `new` newest
-    rollouts, the run's prior mixture) with gps_cfg -> [K, 2] one-step r errors (RMS) on the
-    fit_recent rollouts fitted and on the `new` newest."""
+    rollouts, the run's prior mixture) with gps_cfg -> [K, 5]: the one-step r errors (RMS) on
+    the fit_recent rollouts fitted and on the `new` newest, and forecast_stats on the fitted
+    ones (the spectral radius as the median over conditions, the errors as their mean)."""
     @jax.jit
     def one(st):
         M = st.valid.shape[1]
@@ -82,7 +106,9 @@ def refit_errors(state, gps_cfg, new: int):
         R = gps_cfg.fit_recent
         e_fit = jax.vmap(one_step_r_error)(dyn, nx(st.X, R, new), nx(st.U, R, new))
         e_new = jax.vmap(one_step_r_error)(dyn, nx(st.X, new, 0), nx(st.U, new, 0))
-        return jnp.stack([jnp.sqrt(jnp.mean(e_fit**2)), jnp.sqrt(jnp.mean(e_new**2))])
+        fc = jax.vmap(forecast_stats)(dyn, nx(st.X, R, new), nx(st.U, R, new))  # [N, 3]
+        return jnp.concatenate([jnp.stack([jnp.sqrt(jnp.mean(e_fit**2)), jnp.sqrt(jnp.mean(e_new**2)),
+                                           jnp.median(fc[:, 0])]), jnp.mean(fc[:, 1:], 0)])
     K = jax.tree.leaves(state)[0].shape[0]
     return np.stack([np.asarray(one(jax.tree.map(lambda a: a[s], state))) for s in range(K)])
 
@@ -102,11 +128,15 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
         path, _, values = refit.partition("=")
         if not path.startswith("gps.") or not values:
             raise typer.BadParameter(f"{refit!r}: expected gps.FIELD=V1,V2,...", param_hint="'--refit'")
-        typer.echo(f"| {path} | one-step error on r (g): fitted rollouts | new rollouts |\n|---|---:|---:|")
+        typer.echo(f"| {path} | one-step error on r (g): fitted rollouts | new rollouts | "
+                   "spectral radius of F_x (max over t) | open-loop forecast of the final r, "
+                   "error (g) | of the rollouts' mean |\n|---|---:|---:|---:|---:|---:|")
         for v in values.split(","):
             _, _, cfg_v = ex.apply_overrides(rig_cfg, task_cfg, gps_cfg, [f"{path}={v}"])
-            e = np.sqrt(np.mean(refit_errors(state, cfg_v, new) ** 2, axis=0))
-            typer.echo(f"| {v} | {e[0]:.2f} | {e[1]:.2f} |")
+            e = refit_errors(state, cfg_v, new)
+            rms = np.sqrt(np.mean(e[:, :2] ** 2, axis=0))
+            typer.echo(f"| {v} | {rms[0]:.2f} | {rms[1]:.2f} | {np.median(e[:, 2]):.2f} | "
+                       f"{e[:, 3].mean():.1f} | {e[:, 4].mean():.2f} |")
         return
     rig, n, T = make_rig(rig_cfg, task_cfg), gps_cfg.history, task_cfg.horizon
     fills = jnp.asarray(task_cfg.fills)

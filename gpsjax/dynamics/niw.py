@@ -77,6 +77,7 @@ from gpsjax.dynamics.gmm import (
 from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
 
 PRIOR_WEIGHTINGS = ("paper", "responsibility")
+MEANS = ("posterior", "empirical")
 
 STATUS_OK = 0  # finite data, finite fit
 STATUS_NEGATIVE_WEIGHTS = 1  # negative rollout weights, taken as 0
@@ -101,6 +102,11 @@ class DynamicsConfig:
     a handful of rollouts gets one global Gaussian prior; 0 = always all K.
     max_gmm_points: fit the mixture on a random subset of at most this many valid points
     (None = all). kmeans_iters: Lloyd iterations of the EM initialization.
+    mean: the Gaussian's mean that F, f are conditioned from: "posterior" (the paper's,
+    shrunk toward the prior's mu0 by m / (m + W)) or "empirical" (cbfinn/gps: the samples'
+    weighted mean; the prior still shapes the covariance, so F). With "empirical" the model
+    passes through the samples' mean at every t: its forecast of their mean trajectory
+    carries no bias from the prior.
     """
 
     num_components: int = 8
@@ -116,6 +122,7 @@ class DynamicsConfig:
     min_samples_per_component: float = 40.0
     max_gmm_points: int | None = None
     kmeans_iters: int = 10
+    mean: str = "posterior"
 
     def __post_init__(self):
         check_ints(self, ("num_components", "em_iters", "em_iters_warm"))
@@ -124,6 +131,7 @@ class DynamicsConfig:
         check_numbers(self, ("min_samples_per_component", "em_tol"), positive=False)
         check_bools(self, ("shared_prior",))
         check_choice(self, "prior_weighting", PRIOR_WEIGHTINGS)
+        check_choice(self, "mean", MEANS)
         check_optional_ints(self, ("max_gmm_points",))
 
 
@@ -201,15 +209,17 @@ def _prior_from_log_weights(gmm: GMM, lw: jax.Array, config: DynamicsConfig) -> 
     return NIWPrior(mu0=mu0, Phi=n0 * 0.5 * (Sigma + Sigma.T), m=jnp.asarray(config.m, dtype), n0=n0)
 
 
-def niw_posterior(Zt: jax.Array, w: jax.Array, prior: NIWPrior, ridge: jax.Array) -> tuple[jax.Array, jax.Array]:
+def niw_posterior(Zt: jax.Array, w: jax.Array, prior: NIWPrior, ridge: jax.Array,
+                  empirical_mean: bool = False) -> tuple[jax.Array, jax.Array]:
     """Posterior mean and covariance of one timestep's Gaussian.
 
     Zt: [M, D] (masked rows finite), w: [M], ridge: [D] added to the diagonal -> mu: [D], Sigma: [D, D].
+    empirical_mean: mu is the samples' weighted mean instead (DynamicsConfig.mean).
     """
     W = jnp.sum(w)
     mu_hat, Sigma_hat = weighted_mean_cov(Zt, w)
     d = mu_hat - prior.mu0
-    mu = (prior.m * prior.mu0 + W * mu_hat) / (prior.m + W)
+    mu = mu_hat if empirical_mean else (prior.m * prior.mu0 + W * mu_hat) / (prior.m + W)
     Sigma = (prior.Phi + W * Sigma_hat + (W * prior.m / (W + prior.m)) * jnp.outer(d, d)) / (W + prior.n0)
     Sigma = 0.5 * (Sigma + Sigma.T) + jnp.diag(ridge)
     return mu, Sigma
@@ -326,7 +336,7 @@ def fit_dynamics_from_gmm(
 
     def one_step(Zt, logNt):
         prior = _prior_from_log_weights(gmm, _log_weights(logNt, w, gmm.weights, config), config)
-        mu, Sigma = niw_posterior(Zt, w, prior, ridge)
+        mu, Sigma = niw_posterior(Zt, w, prior, ridge, config.mean == "empirical")
         return condition_on_xu(mu, Sigma, dx + du)
 
     F, f, Sigma = jax.vmap(one_step, in_axes=(1, 1))(Z, logN)
