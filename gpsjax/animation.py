@@ -150,29 +150,21 @@ def cup_frames(rig_cfg: RigConfig, angles, render: str = "auto"):
     return frames.reshape(angles.shape + frames.shape[1:]), note
 
 
-def animate_pours(rollouts, fills, path, rig_cfg: RigConfig, task_cfg: TaskConfig, *,
-                  fps: Optional[float] = None, frames=None, title: str = "", dpi: int = 72) -> Path:
-    """Write an animation of F pours to path (.gif, or .mp4 with ffmpeg) -> path.
-
-    rollouts: a gpsjax.rig.rig.Rollout (or a dict of its fields) with leading [F]: S
-    [F, T+1, 4], U [F, T, 1], poured, angle, cup_g [F, T+1]; fills: [F] grams. One frame
-    per control step: T + 1 frames, at fps (default twice the control rate, i.e. twice
-    real time). frames: MuJoCo pictures [F, T+1, h, w, 3] (:func:`cup_frames`) shown instead
-    of the drawn cup, or None.
-    """
-    r = _as_numpy(rollouts)
+def _check_pours(r: dict, fills, frames) -> np.ndarray:
+    """fills as [F] float64, after checking fills and frames against the rollouts' [F, T+1]."""
     fills = np.asarray(fills, np.float64).reshape(-1)
     F, T1 = r["angle"].shape
     if fills.shape != (F,):
         raise ValueError(f"fills: [{F}] for {F} rollouts, got {fills.shape}")
     if frames is not None and np.shape(frames)[:2] != (F, T1):
         raise ValueError(f"frames: [{F}, {T1}, h, w, 3], got {np.shape(frames)}")
-    path = Path(path)
-    writer = _writer(path, fps or 2.0 * task_cfg.rate_hz)
-    dt, target, vmax = task_cfg.dt, task_cfg.target_g, rig_cfg.max_velocity
-    t = np.arange(T1) * dt
-    reading = target - r["S"][:, :, 1]  # the observation's "remaining" is target - reading
+    return fills
 
+
+def _pour_figure(r: dict, t, reading, target: float, vmax: float, title: str):
+    """The figure of F pours: 3 rows (cup, grams, command) x F columns -> (fig, axes [3, F],
+    lines: per column the (true grams, scale reading, command) artists, empty until drawn)."""
+    F = r["angle"].shape[0]
     fig = Figure(figsize=(3.4 * F, 7.6))
     axes = fig.subplots(3, F, squeeze=False, gridspec_kw={"height_ratios": [1.4, 1, 0.7], "hspace": 0.35})
     if title:
@@ -195,29 +187,53 @@ def animate_pours(rollouts, fills, path, rig_cfg: RigConfig, task_cfg: TaskConfi
         if j == 0:
             ax.set_ylabel("command (rad/s)")
         lines.append((true, read, cmd))
+    return fig, axes, lines
 
-    def draw(k: int) -> None:
-        for j in range(F):
-            ax = axes[0, j]
-            ax.clear()
-            angle, cup_g = r["angle"][j, k], r["cup_g"][j, k]
-            if frames is None:
-                pouring = k + 1 < T1 and r["cup_g"][j, k + 1] < cup_g - 1e-6
-                _draw_cup(ax, angle, cup_g, pouring, rig_cfg)
-            else:
-                ax.imshow(frames[j][k])
-                ax.set_xticks([]), ax.set_yticks([])
-            ax.set_title(f"fill {fills[j]:.0f} g · t = {t[k]:.1f} s\ntilt {math.degrees(angle):.0f}°, "
-                         f"{cup_g:.0f} g in the cup", fontsize=9)
-            true, read, cmd = lines[j]
-            true.set_data(t[:k + 1], r["poured"][j, :k + 1])
-            read.set_data(t[:k + 1], reading[j, :k + 1])
-            u = r["U"][j, :k, 0]
-            cmd.set_data(t[:k + 1], np.concatenate([u, u[-1:]]) if k else [])
 
+def _draw_step(k: int, r: dict, fills, t, reading, axes, lines, frames, rig_cfg: RigConfig) -> None:
+    """Frame k of the animation: each column's cup (drawn, or frames' picture) and its
+    traces up to step k."""
+    T1 = r["angle"].shape[1]
+    for j in range(len(fills)):
+        ax = axes[0, j]
+        ax.clear()
+        angle, cup_g = r["angle"][j, k], r["cup_g"][j, k]
+        if frames is None:
+            pouring = k + 1 < T1 and r["cup_g"][j, k + 1] < cup_g - 1e-6
+            _draw_cup(ax, angle, cup_g, pouring, rig_cfg)
+        else:
+            ax.imshow(frames[j][k])
+            ax.set_xticks([]), ax.set_yticks([])
+        ax.set_title(f"fill {fills[j]:.0f} g · t = {t[k]:.1f} s\ntilt {math.degrees(angle):.0f}°, "
+                     f"{cup_g:.0f} g in the cup", fontsize=9)
+        true, read, cmd = lines[j]
+        true.set_data(t[:k + 1], r["poured"][j, :k + 1])
+        read.set_data(t[:k + 1], reading[j, :k + 1])
+        u = r["U"][j, :k, 0]
+        cmd.set_data(t[:k + 1], np.concatenate([u, u[-1:]]) if k else [])
+
+
+def animate_pours(rollouts, fills, path, rig_cfg: RigConfig, task_cfg: TaskConfig, *,
+                  fps: Optional[float] = None, frames=None, title: str = "", dpi: int = 72) -> Path:
+    """Write an animation of F pours to path (.gif, or .mp4 with ffmpeg) -> path.
+
+    rollouts: a gpsjax.rig.rig.Rollout (or a dict of its fields) with leading [F]: S
+    [F, T+1, 4], U [F, T, 1], poured, angle, cup_g [F, T+1]; fills: [F] grams. One frame
+    per control step: T + 1 frames, at fps (default twice the control rate, i.e. twice
+    real time). frames: MuJoCo pictures [F, T+1, h, w, 3] (:func:`cup_frames`) shown instead
+    of the drawn cup, or None.
+    """
+    r = _as_numpy(rollouts)
+    fills = _check_pours(r, fills, frames)
+    path = Path(path)
+    writer = _writer(path, fps or 2.0 * task_cfg.rate_hz)
+    T1 = r["angle"].shape[1]
+    t = np.arange(T1) * task_cfg.dt
+    reading = task_cfg.target_g - r["S"][:, :, 1]  # the observation's "remaining" is target - reading
+    fig, axes, lines = _pour_figure(r, t, reading, task_cfg.target_g, rig_cfg.max_velocity, title)
     with writer.saving(fig, str(path), dpi):
         for k in range(T1):
-            draw(k)
+            _draw_step(k, r, fills, t, reading, axes, lines, frames, rig_cfg)
             writer.grab_frame()
     return path
 

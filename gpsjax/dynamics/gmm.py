@@ -254,26 +254,11 @@ def fit_gmm(
     past an early stop holding the final value (loglik[-1] is that of the returned
     mixture); iterations: [] int32, the EM iterations run.
     """
-    _check_positive("num_components", num_components, integer=True)
-    _check_positive("num_iters", num_iters, integer=True)
-    _check_positive("ridge", ridge)
-    _check_positive("min_samples_per_component", min_samples_per_component, allow_zero=True)
-    _check_positive("kmeans_iters", kmeans_iters, integer=True, allow_zero=True)
-    _check_positive("tol", tol, allow_zero=True)
+    _check_hyperparameters(num_components, num_iters, ridge, min_samples_per_component, kmeans_iters, tol)
     x, w, valid, dtype = _weighted_data(data, weights)
-    N, D = x.shape
-    W = jnp.sum(w)
-
     K = num_components
-    msc = jnp.asarray(min_samples_per_component, dtype)
-    capped = jnp.clip(jnp.floor(W / jnp.where(msc > 0, msc, 1.0)), 1, K)
-    num_active = jnp.where(msc > 0, capped, K).astype(dtype)
-    active = jnp.arange(K) < num_active
-
-    center, scale = weighted_standardizer(x, w)
-    z = jnp.where(valid[:, None], (x - center) / scale, 0.0)
-    _, global_cov = weighted_mean_cov(z, w)
-    global_cov = global_cov + ridge * jnp.eye(D, dtype=dtype)
+    num_active, active = _active_components(jnp.sum(w), K, min_samples_per_component, dtype)
+    center, scale, z, global_cov = _standardized(x, w, valid, ridge)
 
     # All the randomness in one draw (each random-number call costs compile time).
     u = jax.random.uniform(key, (num_iters + 1, K), dtype)
@@ -290,6 +275,36 @@ def fit_gmm(
     # Density in the data's units: divide by the Jacobian of the standardization.
     ll = ll - jnp.sum(jnp.log(scale))
     return (gmm, ll, iters) if return_iterations else (gmm, ll)
+
+
+def _check_hyperparameters(num_components, num_iters, ridge, min_samples_per_component, kmeans_iters, tol):
+    """fit_gmm's hyperparameters checked (ValueError naming the bad one)."""
+    _check_positive("num_components", num_components, integer=True)
+    _check_positive("num_iters", num_iters, integer=True)
+    _check_positive("ridge", ridge)
+    _check_positive("min_samples_per_component", min_samples_per_component, allow_zero=True)
+    _check_positive("kmeans_iters", kmeans_iters, integer=True, allow_zero=True)
+    _check_positive("tol", tol, allow_zero=True)
+
+
+def _active_components(W, K: int, min_samples_per_component, dtype):
+    """The components the total weight W supports (see the module docstring) ->
+    (num_active: [] of dtype, active: [K] bool, the first num_active)."""
+    msc = jnp.asarray(min_samples_per_component, dtype)
+    capped = jnp.clip(jnp.floor(W / jnp.where(msc > 0, msc, 1.0)), 1, K)
+    num_active = jnp.where(msc > 0, capped, K).astype(dtype)
+    return num_active, jnp.arange(K) < num_active
+
+
+def _standardized(x, w, valid, ridge):
+    """The data in standardized units -> (center: [D], scale: [D], z: [N, D] with masked
+    rows 0, global_cov: [D, D] of z plus the ridge)."""
+    D = x.shape[1]
+    center, scale = weighted_standardizer(x, w)
+    z = jnp.where(valid[:, None], (x - center) / scale, 0.0)
+    _, global_cov = weighted_mean_cov(z, w)
+    global_cov = global_cov + ridge * jnp.eye(D, dtype=x.dtype)
+    return center, scale, z, global_cov
 
 
 def _weighted_data(data, weights):

@@ -46,59 +46,79 @@ def _bad(e: Exception) -> typer.BadParameter:
     return typer.BadParameter(msg, param_hint=f"'{hint}'" if hint else None)
 
 
+# option -> its help text (the signature of main below stays one line per option)
+_HELP = {
+    "iterations": "GPS iterations to run (in all, counting resumed ones).",
+    "seed": "Seed of the first run (PRNGKey(seed)).",
+    "seeds": "Independent runs, vmapped in one program; run k uses seed + k.",
+    "history": "n: states in the policy's and the dynamics' input (the current one + n - 1 previous).",
+    "conditions": "Training conditions: initial fills evenly spaced over [fill-min, fill-max].",
+    "target": "Grams to pour (below --fill-min).",
+    "fill_min": "Smallest initial fill (g).",
+    "fill_max": "Largest initial fill (g), at most the cup's capacity pi R^2 H.",
+    "horizon": "T: control steps per rollout.",
+    "rate_hz": "Control rate (Hz); a whole number of scale samples per step.",
+    "cup_radius": "Rig: the cup's radius (cm).",
+    "cup_height": "Rig: the cup's height (cm).",
+    "scale_window_min": "Rig: shortest moving-average window of the scale (s), drawn per rollout.",
+    "scale_window_max": "Rig: longest one (s).",
+    "scale_noise": "Rig: std of the scale's reading noise (g).",
+    "eval_fills": "Generalization: evaluate the final policy on this many fills drawn uniformly from "
+                  "[fill-min, fill-max] (fixed seed, no training condition); 0 skips it.",
+    "out": "Output directory: results.json, errors.csv, fig3a_errors.png, fig3b_mean_std.png, checkpoints/.",
+    "resume": "Continue from the latest checkpoint in OUT (which must come from the same config); "
+              "from scratch if there is none.",
+    "overwrite": "Delete the checkpoints in OUT and start afresh.",
+    "progress": "Show a progress bar (mean and max |error|).",
+    "figures": "Draw Figure 3 into OUT at the end.",
+    "animate": "Write OUT/pour.gif at the end: the final policy (seed SEED) pouring three fills "
+               "(gpsjax.animation.animate_run).",
+    "max_to_keep": "Checkpoints kept (the latest ones).",
+    "keep_going": "Run through iterations whose health check finds NaN or inf (recorded as null with a "
+                  "status in results.json); by default the run stops at the first one.",
+    "inner_steps": "iLQG + policy-fit pairs per iteration (default: GPSConfig's).",
+    "devices": "Devices to split the seeds over (each runs seeds / devices of them); must divide --seeds. "
+               "Default: the most of JAX's devices that divide --seeds.",
+    "compilation_cache": "Keep compiled programs in JAX's persistent cache (--cache-dir), so a rerun of a "
+                         "configuration starts at once.",
+    "cache_dir": "The compilation cache's folder (default $XDG_CACHE_HOME/gpsjax/jax, i.e. ~/.cache/gpsjax/jax).",
+    "overrides": "Advanced: override any config field, SECTION.FIELD=VALUE with SECTION rig, task or gps "
+                 "(nested: gps.policy_fit.num_steps=50), VALUE as JSON. Repeatable; applied after the "
+                 "other options.",
+}
+
+
 @app.command()
 def main(
-    iterations: int = typer.Option(40, help="GPS iterations to run (in all, counting resumed ones)."),
-    seed: int = typer.Option(0, help="Seed of the first run (PRNGKey(seed))."),
-    seeds: int = typer.Option(1, help="Independent runs, vmapped in one program; run k uses seed + k."),
-    history: int = typer.Option(_D_GPS.history, help="n: states in the policy's and the dynamics' "
-                                "input (the current one + n - 1 previous)."),
-    conditions: int = typer.Option(_D_TASK.num_conditions, help="Training conditions: initial fills "
-                                   "evenly spaced over [fill-min, fill-max]."),
-    target: float = typer.Option(_D_TASK.target_g, help="Grams to pour (below --fill-min)."),
-    fill_min: float = typer.Option(_D_TASK.fill_min_g, help="Smallest initial fill (g)."),
-    fill_max: float = typer.Option(_D_TASK.fill_max_g, help="Largest initial fill (g), at most the "
-                                   "cup's capacity pi R^2 H."),
-    horizon: int = typer.Option(_D_TASK.horizon, help="T: control steps per rollout."),
-    rate_hz: float = typer.Option(_D_TASK.rate_hz, help="Control rate (Hz); a whole number of "
-                                  "scale samples per step."),
-    cup_radius: float = typer.Option(_D_RIG.cup_radius_cm, help="Rig: the cup's radius (cm)."),
-    cup_height: float = typer.Option(_D_RIG.cup_height_cm, help="Rig: the cup's height (cm)."),
-    scale_window_min: float = typer.Option(_D_RIG.scale_window_min_s, help="Rig: shortest moving-"
-                                           "average window of the scale (s), drawn per rollout."),
-    scale_window_max: float = typer.Option(_D_RIG.scale_window_max_s, help="Rig: longest one (s)."),
-    scale_noise: float = typer.Option(_D_RIG.scale_noise_g, help="Rig: std of the scale's reading "
-                                      "noise (g)."),
-    eval_fills: int = typer.Option(50, help="Generalization: evaluate the final policy on this many "
-                                   "fills drawn uniformly from [fill-min, fill-max] (fixed seed, no "
-                                   "training condition); 0 skips it."),
-    out: Path = typer.Option(Path("runs/pour"), help="Output directory: results.json, errors.csv, "
-                             "fig3a_errors.png, fig3b_mean_std.png, checkpoints/."),
-    resume: bool = typer.Option(False, help="Continue from the latest checkpoint in OUT (which must "
-                                "come from the same config); from scratch if there is none."),
-    overwrite: bool = typer.Option(False, help="Delete the checkpoints in OUT and start afresh."),
-    progress: bool = typer.Option(True, help="Show a progress bar (mean and max |error|)."),
-    figures: bool = typer.Option(True, help="Draw Figure 3 into OUT at the end."),
-    animate: bool = typer.Option(False, help="Write OUT/pour.gif at the end: the final policy (seed "
-                                 "SEED) pouring three fills (gpsjax.animation.animate_run)."),
-    max_to_keep: int = typer.Option(3, help="Checkpoints kept (the latest ones)."),
-    keep_going: bool = typer.Option(False, "--keep-going", help="Run through iterations whose health "
-                                    "check finds NaN or inf (recorded as null with a status in "
-                                    "results.json); by default the run stops at the first one."),
-    inner_steps: Optional[int] = typer.Option(None, hidden=True, help="iLQG + policy-fit pairs per "
-                                              "iteration (default: GPSConfig's)."),
-    devices: Optional[int] = typer.Option(None, help="Devices to split the seeds over (each runs "
-                                          "seeds / devices of them); must divide --seeds. Default: "
-                                          "the most of JAX's devices that divide --seeds."),
-    compilation_cache: bool = typer.Option(True, help="Keep compiled programs in JAX's persistent "
-                                           "cache (--cache-dir), so a rerun of a configuration starts at once."),
-    cache_dir: Path = typer.Option(None, help="The compilation cache's folder (default "
-                                   "$XDG_CACHE_HOME/gpsjax/jax, i.e. ~/.cache/gpsjax/jax).",
-                                   show_default=False),
-    overrides: Optional[list[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="Advanced: override any config field, "
-                                        "SECTION.FIELD=VALUE with SECTION rig, task or gps (nested: "
-                                        "gps.policy_fit.num_steps=50), VALUE as JSON. Repeatable; "
-                                        "applied after the other options."),
+    iterations: int = typer.Option(40, help=_HELP["iterations"]),
+    seed: int = typer.Option(0, help=_HELP["seed"]),
+    seeds: int = typer.Option(1, help=_HELP["seeds"]),
+    history: int = typer.Option(_D_GPS.history, help=_HELP["history"]),
+    conditions: int = typer.Option(_D_TASK.num_conditions, help=_HELP["conditions"]),
+    target: float = typer.Option(_D_TASK.target_g, help=_HELP["target"]),
+    fill_min: float = typer.Option(_D_TASK.fill_min_g, help=_HELP["fill_min"]),
+    fill_max: float = typer.Option(_D_TASK.fill_max_g, help=_HELP["fill_max"]),
+    horizon: int = typer.Option(_D_TASK.horizon, help=_HELP["horizon"]),
+    rate_hz: float = typer.Option(_D_TASK.rate_hz, help=_HELP["rate_hz"]),
+    cup_radius: float = typer.Option(_D_RIG.cup_radius_cm, help=_HELP["cup_radius"]),
+    cup_height: float = typer.Option(_D_RIG.cup_height_cm, help=_HELP["cup_height"]),
+    scale_window_min: float = typer.Option(_D_RIG.scale_window_min_s, help=_HELP["scale_window_min"]),
+    scale_window_max: float = typer.Option(_D_RIG.scale_window_max_s, help=_HELP["scale_window_max"]),
+    scale_noise: float = typer.Option(_D_RIG.scale_noise_g, help=_HELP["scale_noise"]),
+    eval_fills: int = typer.Option(50, help=_HELP["eval_fills"]),
+    out: Path = typer.Option(Path("runs/pour"), help=_HELP["out"]),
+    resume: bool = typer.Option(False, help=_HELP["resume"]),
+    overwrite: bool = typer.Option(False, help=_HELP["overwrite"]),
+    progress: bool = typer.Option(True, help=_HELP["progress"]),
+    figures: bool = typer.Option(True, help=_HELP["figures"]),
+    animate: bool = typer.Option(False, help=_HELP["animate"]),
+    max_to_keep: int = typer.Option(3, help=_HELP["max_to_keep"]),
+    keep_going: bool = typer.Option(False, "--keep-going", help=_HELP["keep_going"]),
+    inner_steps: Optional[int] = typer.Option(None, hidden=True, help=_HELP["inner_steps"]),
+    devices: Optional[int] = typer.Option(None, help=_HELP["devices"]),
+    compilation_cache: bool = typer.Option(True, help=_HELP["compilation_cache"]),
+    cache_dir: Path = typer.Option(None, help=_HELP["cache_dir"], show_default=False),
+    overrides: Optional[list[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help=_HELP["overrides"]),
 ) -> None:
     """Run guided policy search on the pouring rig, write the results, the figures and
     checkpoints to OUT, and print a summary. Bad values fail before anything is written."""
