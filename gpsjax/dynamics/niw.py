@@ -75,6 +75,12 @@ from gpsjax.dynamics.gmm import (
     weighted_standardizer,
 )
 from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
+from gpsjax.dynamics.transitions import (  # moved there; re-exported, so niw.transition_points etc. still work
+    _gmm_points,
+    expand_history,
+    transition_points,
+    transition_points_all,
+)
 
 PRIOR_WEIGHTINGS = ("paper", "responsibility")
 
@@ -135,30 +141,6 @@ class NIWPrior:
     Phi: jax.Array
     m: jax.Array
     n0: jax.Array
-
-
-def transition_points(X: jax.Array, U: jax.Array, block: int | None = None) -> jax.Array:
-    """Z[j, t] = [x_t, u_t, x_{t+1}] of rollout j. X: [M, T+1, dx], U: [M, T, du] -> [M, T, 2dx+du].
-
-    block: for a history-stacked state (see :func:`expand_history`) only the newest block
-    x_{t+1}[:block] is a transition to fit -> [M, T, dx+du+block]."""
-    nxt = X[:, 1:] if block is None else X[:, 1:, :block]
-    return jnp.concatenate([X[:, :-1], U, nxt], axis=-1)
-
-
-def expand_history(F: jax.Array, f: jax.Array, S: jax.Array, dx: int) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The dynamics of a history-stacked state x = [s_t, s_{t-1}, ...] (newest first, blocks
-    of k) from those of its newest block: x_{t+1}[:k] ~ N(F [x; u] + f, S) and the older
-    blocks shift exactly, x_{t+1}[k:] = x_t[:dx-k] (no noise).
-
-    F: [T, k, dx+du], f: [T, k], S: [T, k, k] -> F: [T, dx, dx+du], f: [T, dx], Sigma: [T, dx, dx].
-    """
-    T, k, dxu = F.shape
-    shift = jnp.broadcast_to(jnp.eye(dx - k, dxu, dtype=F.dtype), (T, dx - k, dxu))
-    F = jnp.concatenate([F, shift], axis=1)
-    f = jnp.concatenate([f, jnp.zeros((T, dx - k), f.dtype)], axis=1)
-    Sigma = jnp.zeros((T, dx, dx), S.dtype).at[:, :k, :k].set(S)
-    return F, f, Sigma
 
 
 def prior_log_weights(gmm: GMM, Zt: jax.Array, w: jax.Array, config: DynamicsConfig) -> jax.Array:
@@ -253,12 +235,6 @@ def _check_condition(X, U, mask, *, batch: bool):
     w = jnp.where(w > 0, w, 0.0)
     valid = (w > 0)[..., None, None]
     return jnp.where(valid, X.astype(dtype), 0.0), jnp.where(valid, U.astype(dtype), 0.0), w
-
-
-def _gmm_points(Z: jax.Array, w: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """All transition points as rows. Z: [..., M, T, D], w: [..., M] -> [P, D], [P]."""
-    T, D = Z.shape[-2:]
-    return Z.reshape(-1, D), jnp.broadcast_to(w[..., None], Z.shape[:-1]).reshape(-1)
 
 
 def fit_gmm_on_points(points: jax.Array, pw: jax.Array, key: jax.Array, config: DynamicsConfig,
@@ -396,8 +372,3 @@ def fit_dynamics_all(
     negative = jnp.any(jnp.asarray(mask) < 0, axis=-1)
     return dyn.replace(status=jnp.where(negative & (dyn.status == STATUS_OK), STATUS_NEGATIVE_WEIGHTS,
                                         dyn.status).astype(jnp.int32))
-
-
-def transition_points_all(X: jax.Array, U: jax.Array, block: int | None = None) -> jax.Array:
-    """transition_points over a leading condition axis. X: [N, M, T+1, dx] -> [N, M, T, D]."""
-    return jax.vmap(lambda X, U: transition_points(X, U, block))(X, U)
