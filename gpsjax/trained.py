@@ -33,7 +33,7 @@ import gpsjax
 from gpsjax.config import RigConfig, TaskConfig, from_json
 from gpsjax.experiment import CONFIG_FILE, upgrade_config
 from gpsjax.gps import rig_policy
-from gpsjax.policy import PolicyParams, policy_apply
+from gpsjax.policy import NETWORKS, PolicyParams, policy_apply
 from gpsjax.policy import numpy_policy
 from gpsjax.rig.rig import OBS_DIM
 
@@ -106,15 +106,13 @@ class TrainedPolicy:
 
     # -- export
     def weights(self) -> dict:
-        """The arrays of the .npz export (numpy float64; see gpsjax.policy.numpy_policy)."""
+        """The arrays of the .npz export: every layer's parameters as ``{layer}_{kernel|bias}``
+        and the normalization (numpy float64), and ``network``, the network's name (a str; see
+        gpsjax.policy.numpy_policy)."""
         p = jax.device_get(self.params)
-        net = p.net["params"]
-        w = {"hidden_kernel": net["hidden"]["kernel"], "out_kernel": net["out"]["kernel"],
-             "out_bias": net["out"]["bias"], "x_mean": p.x_mean, "x_std": p.x_std,
-             "u_mean": p.u_mean, "u_std": p.u_std}
-        if p.hidden_bias:
-            w["hidden_bias"] = net["hidden"]["bias"]
-        return {k: np.asarray(v, np.float64) for k, v in w.items()}
+        w = {f"{layer}_{name}": a for layer, arrays in p.net["params"].items() for name, a in arrays.items()}
+        w.update(x_mean=p.x_mean, x_std=p.x_std, u_mean=p.u_mean, u_std=p.u_std)
+        return {**{k: np.asarray(v, np.float64) for k, v in w.items()}, "network": np.str_(p.network)}
 
     def export_npz(self, path) -> Path:
         """Write the weights, the normalization, n, the rig's max_velocity and the config to
@@ -206,33 +204,51 @@ def restore_state(run_dir, step: int) -> dict:
         mngr.close()
 
 
-def _params_of(state: dict, k: int, n: int, where: str) -> PolicyParams:
-    """Seed k's PolicyParams from a raw state dict, checking every array's shape."""
+def _net_shapes(network: str, dx: int, du: int, hidden_bias: bool) -> dict:
+    """{"layer.kernel": shape, ...} of the network's parameters for input dx and output du
+    (traced by jax.eval_shape: nothing is computed or compiled)."""
+    z = jax.numpy.zeros
+    module = PolicyParams(net={}, x_mean=z(dx), x_std=z(dx), u_mean=z(du), u_std=z(du),
+                          hidden_bias=hidden_bias, network=network).module
+    tree = jax.eval_shape(module.init, jax.ShapeDtypeStruct((2,), jax.numpy.uint32),
+                          jax.ShapeDtypeStruct((dx,), jax.numpy.float64))["params"]
+    return {f"{layer}.{name}": tuple(arrays[name].shape) for layer, arrays in tree.items()
+            for name in sorted(arrays, key=lambda name: (name != "kernel", name))}  # kernels first
+
+
+def _params_of(state: dict, k: int, n: int, where: str, network: str = "gated_relu") -> PolicyParams:
+    """Seed k's PolicyParams of the network from a raw state dict, checking every array's shape."""
+    norm_keys = ("x_mean", "x_std", "u_mean", "u_std")
     try:
         p = state["params"]
-        hidden, out = p["net"]["params"]["hidden"], p["net"]["params"]["out"]
-        arrays = {"hidden.kernel": hidden["kernel"], "out.kernel": out["kernel"], "out.bias": out["bias"],
-                  "x_mean": p["x_mean"], "x_std": p["x_std"], "u_mean": p["u_mean"], "u_std": p["u_std"]}
-    except (KeyError, TypeError) as e:
+        layers = p["net"]["params"]
+        arrays = {f"{layer}.{name}": a for layer, d in layers.items() for name, a in d.items()}
+        norm = {name: p[name] for name in norm_keys}
+    except (KeyError, TypeError, AttributeError) as e:
         raise IncompatibleCheckpoint(f"{where}: the checkpoint has no policy where this version of "
                                      f"gpsjax keeps it (missing {e})") from None
-    dx, du = OBS_DIM * n, np.shape(arrays["u_mean"])[-1]
-    want = {"hidden.kernel": (dx, dx), "out.kernel": (dx, du), "out.bias": (du,), "x_mean": (dx,),
-            "x_std": (dx,), "u_mean": (du,), "u_std": (du,)}
-    if "bias" in hidden:
-        arrays["hidden.bias"], want["hidden.bias"] = hidden["bias"], (dx,)
+    dx, du = OBS_DIM * n, np.shape(norm["u_mean"])[-1]
+    hidden_bias = network != "gated_relu" or "hidden.bias" in arrays
+    want = _net_shapes(network, dx, du, hidden_bias)
+    missing = [name for name in want if name not in arrays]
+    if missing:
+        raise IncompatibleCheckpoint(f"{where}: the checkpoint has no {network} policy where this "
+                                     f"version of gpsjax keeps it (missing {', '.join(missing)})")
+    arrays = {**{name: arrays[name] for name in want}, **norm}
+    want.update({name: (du if name.startswith("u_") else dx,) for name in norm_keys})
     for name, a in arrays.items():
         if np.ndim(a) < 1 or tuple(np.shape(a)[1:]) != want[name] or np.shape(a)[0] <= k:
             raise IncompatibleCheckpoint(f"{where}: params.{name} has shape {tuple(np.shape(a))}, "
                                          f"expected [seeds > {k}, {', '.join(map(str, want[name]))}] "
                                          f"for history n={n}")
-    one = lambda a: jax.numpy.asarray(np.asarray(a)[k], jax.numpy.float64)
-    net = {"params": {"hidden": {"kernel": one(hidden["kernel"])},
-                      "out": {"kernel": one(out["kernel"]), "bias": one(out["bias"])}}}
-    if "bias" in hidden:
-        net["params"]["hidden"]["bias"] = one(hidden["bias"])
-    return PolicyParams(net=net, x_mean=one(p["x_mean"]), x_std=one(p["x_std"]), u_mean=one(p["u_mean"]),
-                        u_std=one(p["u_std"]), hidden_bias="bias" in hidden)
+    one = {name: jax.numpy.asarray(np.asarray(a)[k], jax.numpy.float64) for name, a in arrays.items()}
+    net = {"params": {}}
+    for name in want:
+        if "." in name:
+            layer, param = name.split(".")
+            net["params"].setdefault(layer, {})[param] = one[name]
+    return PolicyParams(net=net, x_mean=one["x_mean"], x_std=one["x_std"], u_mean=one["u_mean"],
+                        u_std=one["u_std"], hidden_bias=hidden_bias, network=network)
 
 
 def load_policy(run_dir, seed: int = 0, step: Optional[int] = None) -> TrainedPolicy:
@@ -249,8 +265,11 @@ def load_policy(run_dir, seed: int = 0, step: Optional[int] = None) -> TrainedPo
     try:
         rig_cfg, task_cfg = from_json(RigConfig, config["rig"]), from_json(TaskConfig, config["task"])
         history = int(config["gps"]["history"])
+        network = str(config["gps"].get("network", "gated_relu"))
+        if network not in NETWORKS:
+            raise ValueError(f"gps.network={network!r}: this version knows {', '.join(NETWORKS)}")
     except (TypeError, ValueError, KeyError) as e:
-        raise IncompatibleCheckpoint(f"{where}: its rig or task config does not build in this "
+        raise IncompatibleCheckpoint(f"{where}: its rig, task or policy config does not build in this "
                                      f"version of gpsjax{_made_by(run_dir)}: {e}") from None
     s0, K = int(config["experiment"]["seed"]), int(config["experiment"]["seeds"])
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not s0 <= seed < s0 + K:
@@ -265,6 +284,6 @@ def load_policy(run_dir, seed: int = 0, step: Optional[int] = None) -> TrainedPo
         raise ValueError(f"step={step!r}: the run at {where} has checkpoints of iterations "
                          f"{', '.join(map(str, steps))}")
     state = restore_state(run_dir, step)
-    params = _params_of(state, seed - s0, history, f"{where}, checkpoint {step}")
+    params = _params_of(state, seed - s0, history, f"{where}, checkpoint {step}", network)
     return TrainedPolicy(params=params, history=history, iteration=int(step), seed=int(seed),
                          rig_cfg=rig_cfg, task_cfg=task_cfg, config=config, run_dir=run_dir)

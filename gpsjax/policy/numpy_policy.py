@@ -1,16 +1,26 @@
-"""The gated ReLU policy in plain NumPy, for deployment: no JAX, no Flax.
+"""The policy networks in plain NumPy, for deployment: no JAX, no Flax.
 
 This file imports only NumPy (and the standard library), so it can be copied on
 its own to a robot's computer beside the ``.npz`` that
 :func:`gpsjax.trained.export_npz` writes. It computes exactly what
-:func:`gpsjax.policy.network.policy_apply` computes (tested to 1e-12)::
+:func:`gpsjax.policy.network.policy_apply` computes (tested to 1e-12), for each network
+of ``gpsjax.policy.NETWORKS`` (the ``.npz``'s ``network``; absent: the gated ReLU)::
 
     z = (x - x_mean) / x_std                      x: [dx] raw augmented state
-    h = relu(z @ hidden_kernel + hidden_bias)     [dx] (no bias: hidden_bias absent)
-    y = (h * z) @ out_kernel + out_bias           [du]
+    y = net(z)                                    [du], the network below
     u = u_mean + u_std * y                        [du] raw command (rad/s)
 
-and :class:`NumpyPolicy` keeps the history of raw 4-D observations the way
+    gated_relu (the paper's):
+        h = relu(z @ hidden_kernel + hidden_bias)     [dx] (no bias: hidden_bias absent)
+        y = (h * z) @ out_kernel + out_bias
+    mlp (tanh layers hidden_0, hidden_1, ...):
+        h = tanh(h @ hidden_i_kernel + hidden_i_bias)  for i = 0, 1, ... (h = z first)
+        y = h @ out_kernel + out_bias
+
+The arrays are the Flax layers' parameters, named ``{layer}_{kernel|bias}``; a new
+network is one more function in :data:`NETWORK_FORWARDS`.
+
+:class:`NumpyPolicy` keeps the history of raw 4-D observations the way
 ``gpsjax.history`` and ``gpsjax.gps.history_policy`` do (newest first, padded at
 the first step with copies of s_0), so ``u = policy.act(s)`` once per control
 step is the policy as it ran on the simulated rig. Usage::
@@ -20,9 +30,9 @@ step is the policy as it ran on the simulated rig. Usage::
     policy.reset()                      # before every pour
     u = policy.act(s)                   # s: [4] the rig's observation, u: [1] rad/s
 
-The ``.npz`` holds the arrays above (float64) and ``history`` (n), ``obs_dim`` (4),
-``max_velocity`` (the rig's command limit, rad/s), ``format_version`` and ``config``
-(the run's config as a JSON string, for the record).
+The ``.npz`` holds the arrays above (float64), ``network`` (its name), ``history`` (n),
+``obs_dim`` (4), ``max_velocity`` (the rig's command limit, rad/s), ``format_version``
+and ``config`` (the run's config as a JSON string, for the record).
 """
 
 from __future__ import annotations
@@ -32,8 +42,39 @@ import json
 import numpy as np
 
 FORMAT_VERSION = 1
-WEIGHT_KEYS = ("hidden_kernel", "out_kernel", "out_bias", "x_mean", "x_std", "u_mean", "u_std")
+NORMALIZATION_KEYS = ("x_mean", "x_std", "u_mean", "u_std")
+WEIGHT_KEYS = ("hidden_kernel", "out_kernel", "out_bias") + NORMALIZATION_KEYS  # the gated ReLU's
 OPTIONAL_KEYS = ("hidden_bias",)
+
+
+def _gated_relu(weights, z):
+    """The gated ReLU on normalized z: [..., dx] -> y: [..., du]."""
+    pre = z @ weights["hidden_kernel"]
+    if "hidden_bias" in weights:
+        pre = pre + weights["hidden_bias"]
+    return (np.maximum(pre, 0.0) * z) @ weights["out_kernel"] + weights["out_bias"]
+
+
+def _mlp(weights, z):
+    """The tanh MLP on normalized z: [..., dx] -> y: [..., du] (layers hidden_0, hidden_1, ...)."""
+    h, i = z, 0
+    while f"hidden_{i}_kernel" in weights:
+        h = np.tanh(h @ weights[f"hidden_{i}_kernel"] + weights[f"hidden_{i}_bias"])
+        i += 1
+    return h @ weights["out_kernel"] + weights["out_bias"]
+
+
+# network name -> (its forward pass on normalized inputs, the arrays it needs)
+NETWORK_FORWARDS = {"gated_relu": (_gated_relu, ("hidden_kernel", "out_kernel", "out_bias")),
+                    "mlp": (_mlp, ("out_kernel", "out_bias"))}
+
+
+def network_name(weights) -> str:
+    """The network of an export's arrays (``network``; absent: "gated_relu", the first format)."""
+    name = str(weights["network"]) if "network" in weights else "gated_relu"
+    if name not in NETWORK_FORWARDS:
+        raise ValueError(f"network {name!r}: this reader knows {', '.join(NETWORK_FORWARDS)}")
+    return name
 
 
 def forward(weights, x):
@@ -43,10 +84,7 @@ def forward(weights, x):
     if x.ndim < 1 or x.shape[-1] != dx:
         raise ValueError(f"x must have last axis dx = {dx}, got shape {x.shape}")
     z = (x - weights["x_mean"]) / weights["x_std"]
-    pre = z @ weights["hidden_kernel"]
-    if "hidden_bias" in weights:
-        pre = pre + weights["hidden_bias"]
-    y = (np.maximum(pre, 0.0) * z) @ weights["out_kernel"] + weights["out_bias"]
+    y = NETWORK_FORWARDS[network_name(weights)][0](weights, z)
     return weights["u_mean"] + weights["u_std"] * y
 
 
@@ -54,12 +92,18 @@ def load_weights(path) -> dict:
     """The arrays of a policy .npz as a dict; ValueError if any is missing or the version differs."""
     with np.load(path, allow_pickle=False) as f:
         data = {k: f[k] for k in f.files}
-    missing = [k for k in WEIGHT_KEYS + ("history", "format_version") if k not in data]
+    missing = [k for k in NORMALIZATION_KEYS + ("history", "format_version") if k not in data]
+    if not missing:
+        if int(data["format_version"]) != FORMAT_VERSION:
+            raise ValueError(f"{path}: format_version {int(data['format_version'])}, this reader "
+                             f"reads {FORMAT_VERSION}")
+        try:
+            needs = NETWORK_FORWARDS[network_name(data)][1]
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
+        missing = [k for k in needs if k not in data]
     if missing:
         raise ValueError(f"{path}: not a gpsjax policy export (missing {', '.join(missing)})")
-    if int(data["format_version"]) != FORMAT_VERSION:
-        raise ValueError(f"{path}: format_version {int(data['format_version'])}, this reader "
-                         f"reads {FORMAT_VERSION}")
     return data
 
 
