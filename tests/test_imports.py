@@ -6,7 +6,8 @@ crosses one fails here.
   ``gpsjax.gps.Problem``;
 - the rig imports nothing of the learner or the tasks;
 - nothing in gpsjax/ imports experiments/, and nothing but the CLI module imports the
-  CLI packages (typer, tqdm) when it is imported.
+  CLI packages (typer, tqdm) when it is imported;
+- (read from the same source) no module over 400 lines, no function over 60.
 """
 
 from __future__ import annotations
@@ -112,6 +113,25 @@ def test_the_checks_catch_a_crossing(tmp_path):
     assert found == ["gpsjax.rig.rig", "gpsjax.tasks", "gpsjax.tasks.pouring", "typer"]
     assert [imp for imp, _ in imports(p, True, "gpsjax.gps.probe")] == found[:3]
     assert len(violations(LEARNER, modules={"gpsjax.gps.probe": p})) == 3
+
+
+MAX_FILE_LINES, MAX_FUNCTION_LINES = 400, 60
+
+
+def test_no_file_or_function_in_the_package_is_too_long():
+    """Every module of gpsjax/ within MAX_FILE_LINES and every function (its whole def,
+    docstring included) within MAX_FUNCTION_LINES: long ones are split into named parts."""
+    bad = []
+    for name, path in MODULES.items():
+        text = path.read_text()
+        if len(text.splitlines()) > MAX_FILE_LINES:
+            bad.append(f"{name}: {len(text.splitlines())} lines")
+        for node in ast.walk(ast.parse(text, str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    bad.append(f"{name}:{node.lineno} {node.name}: {n} lines")
+    assert bad == []
 
 
 @pytest.mark.parametrize("package", CLI_PACKAGES[:2])
