@@ -91,3 +91,88 @@ def test_sample_held_adds_only_the_kept_policys_rollouts():
         assert np.abs(np.asarray(newest_U[:, :S]) - want[:, None]).max() > 1e-3
         st = new
     assert False in seen, seen
+
+
+# ----------------------------------------------------------------------------- a known optimum
+
+
+def _lq_problem(seed, T=8, dx=3, du=2):
+    """A random linear system (exact model, no noise), a quadratic cost, a linear pi_old and
+    its nominal rollout, with the NumPy float64 Riccati optimum of the task cost from x0."""
+    from gpsjax.control.controller import Trajectory
+    from gpsjax.dynamics import LinearGaussianDynamics
+    from gpsjax.gps.problem import PolicyNetwork, Problem
+
+    rng = np.random.default_rng(seed)
+    A = np.eye(dx) + 0.3 * rng.standard_normal((dx, dx))
+    B = rng.standard_normal((dx, du))
+    Q, R = np.diag(rng.uniform(0.5, 2.0, dx)), np.diag(rng.uniform(0.1, 1.0, du))
+    Qf = 10.0 * Q
+    x0 = rng.standard_normal(dx)
+    K0 = 0.1 * rng.standard_normal((du, dx))  # pi_old(x) = K0 x
+
+    def cost(x, u, t):
+        run = x @ jnp.asarray(Q) @ x + u @ jnp.asarray(R) @ u
+        return jnp.where(t == T, x @ jnp.asarray(Qf) @ x, run)
+
+    def simulate(gain, offset):  # u_t = offset[t] + gain[t] x_t on the true system -> X, U
+        X, U = [x0], []
+        for t in range(T):
+            U.append(offset[t] + gain[t] @ X[-1])
+            X.append(A @ X[-1] + B @ U[-1])
+        return np.array(X), np.array(U)
+
+    def true_cost(X, U):
+        return sum(X[t] @ Q @ X[t] + U[t] @ R @ U[t] for t in range(T)) + X[T] @ Qf @ X[T]
+
+    P = Qf  # the Riccati recursion: J*(x0) = x0' P_0 x0
+    for _ in range(T):
+        K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        P = Q + A.T @ P @ (A + B @ K)
+    Xn, Un = simulate(np.repeat(K0[None], T, 0), np.zeros((T, du)))
+    F = jnp.asarray(np.repeat(np.concatenate([A, B], 1)[None], T, 0))
+    dyn = LinearGaussianDynamics(F=F, f=jnp.zeros((T, dx)), Sigma=jnp.repeat(1e-9 * jnp.eye(dx)[None], T, 0),
+                                 x0_mean=jnp.asarray(x0), x0_cov=1e-9 * jnp.eye(dx))
+    problem = Problem(cost=cost, conditions=jnp.zeros(1), T=T, du=du, obs_dim=dx, max_command=1e3,
+                      initial_controller=None, policy=PolicyNetwork())
+    pi_old = lambda x, t: jnp.asarray(K0) @ x
+    return dict(problem=problem, dyn=dyn, nominal=Trajectory(X=jnp.asarray(Xn), U=jnp.asarray(Un)),
+                pi_old=pi_old, simulate=simulate, true_cost=true_cost,
+                old_cost=true_cost(Xn, Un), optimum=x0 @ P @ x0)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_kl_step_on_a_linear_quadratic_system(seed):
+    """The KL rule's step (improve._bounded_step) on an exact linear model of a random linear
+    system: with a loose bound it reaches the float64 Riccati optimum; with a tight one the
+    bound holds and it improves less; in both its predicted improvement is the exact one (the
+    returned controller simulated on the true system in NumPy)."""
+    from gpsjax.gps.improve import _bounded_step
+
+    lq = _lq_problem(seed)
+    cfg = gps.GPSConfig(step_rule="kl", inner_steps=1, lam=0.0, reject_worse=False,
+                        eta_min=1e-9, eta=1e-9, eta_max=1e6, explore_std=0.05)
+    step = jax.jit(lambda bound: _bounded_step(lq["problem"], cfg, lq["pi_old"], lq["pi_old"],
+                                                       lq["dyn"], lq["nominal"], 0.0, bound))
+    gains = {}
+    for bound in (1e9, None):
+        if bound is None:  # a tenth of the unconstrained step's KL
+            bound = 0.1 * gains["free"][1]
+        tr, ctrl, info = step(jnp.asarray(bound))
+        K, k = np.asarray(ctrl.K), np.asarray(ctrl.k)
+        X, U = lq["simulate"](K, k)
+        actual = lq["old_cost"] - lq["true_cost"](X, U)
+        predicted = lq["old_cost"] - float(problem_cost(lq["problem"], tr))
+        np.testing.assert_allclose(np.asarray(tr.X), X, rtol=1e-8, atol=1e-8)  # forecast = truth
+        assert predicted == pytest.approx(actual, rel=1e-8, abs=1e-8)
+        kl = float(info["kl"])
+        assert kl <= bound * (1 + 1e-9)
+        gains["free" if bound == 1e9 else "tight"] = (actual, kl)
+    free, tight = gains["free"], gains["tight"]
+    assert lq["old_cost"] - free[0] == pytest.approx(lq["optimum"], rel=1e-6)  # the LQ optimum
+    assert 0.0 < tight[0] < free[0]  # a bounded step improves, less than the free one
+
+
+def problem_cost(problem, tr):
+    from gpsjax.control.cost import total_cost
+    return total_cost(problem.cost, tr.X, tr.U)
