@@ -804,3 +804,18 @@ def test_kill_9_at_four_points_resumes_to_the_uninterrupted_results(tmp, full):
     assert res["generalization"]["errors_g"] == full["generalization"]["errors_g"]
     assert (out / "errors.csv").read_bytes() == (tmp / "full" / "errors.csv").read_bytes()
     assert not (out / ex.LOCK_FILE).exists() and not list(out.glob(".*.tmp"))
+
+
+def test_upgrade_config_reads_absent_fields_as_before_them():
+    """A config recorded before gps.sample_held, gps.exact_history and gps.dynamics.mean
+    existed reads as the run did without them; recorded values are kept."""
+    old = {"rig": {}, "task": {"history": 2}, "gps": {"lam": 3.0, "dynamics": {"m": 2.0}}}
+    new = ex.upgrade_config(old)
+    assert new["gps"]["sample_held"] is False and new["gps"]["exact_history"] is False
+    assert new["gps"]["dynamics"] == {"m": 2.0, "mean": "posterior"}
+    assert new["gps"]["history"] == 2 and "history" not in new["task"]
+    assert old["gps"]["dynamics"] == {"m": 2.0}  # the input is not changed
+    kept = ex.upgrade_config({"task": {}, "gps": {"dynamics": {"mean": "empirical"}, "sample_held": True}})
+    assert kept["gps"]["dynamics"]["mean"] == "empirical" and kept["gps"]["sample_held"] is True
+    from gpsjax.config import from_json
+    assert from_json(gps.GPSConfig, new["gps"]).dynamics.mean == "posterior"

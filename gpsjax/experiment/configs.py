@@ -101,7 +101,11 @@ def upgrade_config(config: dict) -> dict:
             task.setdefault("cost", gps.pop("cost"))
         gps.setdefault("network", "gated_relu")
         for name, value in ABSENT_FIELDS.items():  # fields made later, off in older runs
-            gps.setdefault(name, value)
+            *parents, leaf = name.split(".")
+            section = gps
+            for p in parents:
+                section = section.setdefault(p, {})
+            section.setdefault(leaf, value)
     return config
 
 

@@ -12,7 +12,7 @@ from gpsjax.policy import NETWORKS, PolicyFitConfig
 STEP_RULES = ("kl", "legacy")
 # What a run's config means where it lacks these fields: it was made before they existed,
 # when the algorithm ran without them (read by scripts that rebuild a GPSConfig from JSON).
-ABSENT_FIELDS = {"sample_held": False, "exact_history": False}
+ABSENT_FIELDS = {"sample_held": False, "exact_history": False, "dynamics.mean": "posterior"}
 
 
 @dataclasses.dataclass(frozen=True)
