@@ -7,7 +7,10 @@ For every seed of the run, at checkpoint `step` (default the latest):
 * **controllers on the rig**: each condition's last linear-Gaussian controller (the
   iLQG result the policy was fitted to; its mean, as `history_policy` runs it) rolled out on
   the rig under `--draws` delay draws, beside the held policy on the same draws, and the
-  final error the model predicted for that controller (-r_T of its forecast);
+  final error the model predicted for that controller (-r_T of its forecast); each split
+  into its bias (per condition, the mean over the draws) and its spread over the draws; and
+  the plan's controls u_hat played open loop (no feedback, so the delay cannot move the
+  result: the rig's answer to the model's forecast);
 * **the model on data**: the one-step error of the newest grams-remaining entry r of the
   fitted dynamics, on the rollouts the fit used and on the rollouts collected after it
   (the iteration's own), against the model's own standard deviation sqrt(Sigma_rr).
@@ -113,6 +116,13 @@ def refit_errors(state, gps_cfg, new: int):
     return np.stack([np.asarray(one(jax.tree.map(lambda a: a[s], state))) for s in range(K)])
 
 
+def bias_spread(e):
+    """errors e: [N, D] (conditions x delay draws) -> (mean over conditions of |mean over draws|,
+    RMS over conditions of the sd over draws): the error the delay does not explain, and the
+    error it does."""
+    return np.abs(e.mean(1)).mean(), np.sqrt(np.mean(e.std(1) ** 2))
+
+
 @app.command()
 def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
          step: Optional[int] = typer.Option(None, min=1, help="Checkpoint (default: the latest)."),
@@ -153,7 +163,11 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
         def ctrl_c(ctrl, f, ks):
             return errs(gps.history_policy(lambda x, t: controller_mean(ctrl, x, t), n), f, ks)
 
+        def open_c(U, f, ks):  # the plan's controls, no feedback: what the model forecast
+            return errs(gps.history_policy(lambda x, t: U[t], n), f, ks)
+
         ctl = jax.vmap(ctrl_c)(st.controller, fills, keys)
+        ol = jax.vmap(open_c)(st.trajectory.U, fills, keys)
         newest = lambda A, R: gps.newest_rollouts(A, st.count, R)
         R = gps_cfg.fit_recent
         fitted_X, fitted_U = newest(st.X, R + new_count)[:, new_count:], newest(st.U, R + new_count)[:, new_count:]
@@ -161,18 +175,20 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
         e_fit = jax.vmap(one_step_r_error)(st.dynamics, fitted_X, fitted_U)
         e_new = jax.vmap(one_step_r_error)(st.dynamics, fresh_X, fresh_U)
         sd = jnp.sqrt(jnp.mean(st.dynamics.Sigma[:, :, 1, 1], axis=1))
-        return pol, ctl, -st.trajectory.X[:, T, 1], e_fit, e_new, sd
+        return pol, ctl, ol, -st.trajectory.X[:, T, 1], e_fit, e_new, sd
 
     typer.echo(f"{run_dir}, iteration {step}, {draws} delay draws per condition; mean |error| (g)\n")
-    typer.echo("| seed | held policy on the rig | controllers on the rig | controllers, model's prediction | "
+    typer.echo("| seed | held policy on the rig | its bias | its spread | controllers on the rig | their bias | "
+               "their spread | the plans open loop on the rig | controllers, model's prediction | "
                "model's 1-step error on r: fitted rollouts | new rollouts | model's own sd |")
-    typer.echo("|---:|---:|---:|---:|---:|---:|---:|")
+    typer.echo("|---:|" + "---:|" * 11)
     rows = []
     for s in range(jax.tree.leaves(state)[0].shape[0]):
         out = [np.asarray(a) for a in per_seed(jax.tree.map(lambda a: a[s], state))]
-        pol, ctl, pred, e_fit, e_new, sd = out
-        row = [np.abs(pol).mean(), np.abs(ctl).mean(), np.abs(pred).mean(), np.sqrt(np.mean(e_fit**2)),
-               np.sqrt(np.mean(e_new**2)), np.sqrt(np.mean(sd**2))]
+        pol, ctl, ol, pred, e_fit, e_new, sd = out
+        row = [np.abs(pol).mean(), *bias_spread(pol), np.abs(ctl).mean(), *bias_spread(ctl), np.abs(ol).mean(),
+               np.abs(pred).mean(), np.sqrt(np.mean(e_fit**2)), np.sqrt(np.mean(e_new**2)),
+               np.sqrt(np.mean(sd**2))]
         rows.append(row)
         typer.echo(f"| {s} | " + " | ".join(f"{v:.2f}" for v in row) + " |")
     m = np.mean(rows, axis=0)
