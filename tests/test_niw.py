@@ -103,7 +103,7 @@ def _reference(X, U, mask, gmm, cfg, block=None):
         d = Zt - mu_hat
         Sig_hat = (w[:, None] * d).T @ d / W
         e = mu_hat - mu0
-        mu = (cfg.m * mu0 + W * mu_hat) / (cfg.m + W)
+        mu = mu_hat if cfg.mean == "empirical" else (cfg.m * mu0 + W * mu_hat) / (cfg.m + W)
         Sigma = (Phi + W * Sig_hat + W * cfg.m / (W + cfg.m) * np.outer(e, e)) / (W + cfg.n0) + np.diag(ridge)
         Ft = np.linalg.solve(Sigma[:p, :p], Sigma[:p, p:]).T
         F.append(Ft)
@@ -140,10 +140,11 @@ def small_problem():
     return X, U, mask
 
 
-@pytest.mark.parametrize("weighting", ["paper", "responsibility"])
-def test_niw_fit_equals_numpy_reference(small_problem, weighting):
+@pytest.mark.parametrize("weighting,mean", [("paper", "posterior"), ("responsibility", "posterior"),
+                                            ("paper", "empirical")])
+def test_niw_fit_equals_numpy_reference(small_problem, weighting, mean):
     X, U, mask = small_problem
-    cfg = dataclasses.replace(SMALL, prior_weighting=weighting, m=0.7, n0=1.3)
+    cfg = dataclasses.replace(SMALL, prior_weighting=weighting, m=0.7, n0=1.3, mean=mean)
     gmm, *_ = prior_gmm(X, U, mask, jax.random.key(1), config=cfg)
     assert np.count_nonzero(np.asarray(gmm.weights)) == 3
     dyn = fit_from_gmm(X, U, mask, gmm, config=cfg)
@@ -151,6 +152,11 @@ def test_niw_fit_equals_numpy_reference(small_problem, weighting):
     for got, want in zip((dyn.F, dyn.f, dyn.Sigma, dyn.x0_mean, dyn.x0_cov), ref):
         np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-8 * np.abs(want).max())
     _assert_sym_pd(dyn.Sigma)
+    if mean == "empirical":  # the model passes through the samples' mean at every t
+        Z = np.concatenate([X[mask, :-1], U[mask], X[mask, 1:]], -1)
+        zbar = Z.mean(0)
+        np.testing.assert_allclose(np.einsum("tij,tj->ti", dyn.F, zbar[:, :-3]) + dyn.f, zbar[:, -3:],
+                                   rtol=1e-9, atol=1e-9 * np.abs(zbar).max())
     # The end-to-end fit is the prior mixture followed by the NIW fits.
     whole = fit_one(X, U, mask, jax.random.key(1), config=cfg)
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(dyn)):
@@ -334,6 +340,7 @@ def test_gps_sizes_stay_finite():
         ("m", 0.0),
         ("n0", float("nan")),
         ("prior_weighting", "matlab"),
+        ("mean", "median"),
         ("max_gmm_points", 0),
         ("min_samples_per_component", -1.0),
         ("shared_prior", 1),
