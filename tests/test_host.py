@@ -41,8 +41,12 @@ def test_host_rollouts_equal_the_mjx_rigs_on_the_same_draws():
 def test_a_network_policy_rolls_out_alike():
     _, task, cfg = tiny_configs()
     pouring = make_pouring(RigConfig(), task, cfg)
-    gps = make_gps(pouring.problem, cfg)
-    params = jax.jit(gps.init)(jax.random.PRNGKey(0)).params
+    # a network with its input scaling from a spread of states like the rig's (gps.init would
+    # compile the whole initial iteration for it)
+    rng = np.random.default_rng(0)
+    dx = 4 * cfg.history
+    X = jnp.asarray(rng.normal(size=(64, dx)) * np.tile([0.5, 40.0, 5.0, 80.0], cfg.history))
+    params = pouring.problem.policy.init(jax.random.PRNGKey(0), X, jnp.asarray(rng.normal(size=(64, 1))))
     key = jax.random.PRNGKey(9)
     pol = rig_policy(params, cfg.history, 0.05)
     carry0 = jnp.zeros((cfg.history, 4))

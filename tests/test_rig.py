@@ -178,9 +178,9 @@ def test_mjx_step_matches_mujoco():
 
 
 def test_jit_equals_eager():
-    # one control step; eager runs every physics substep op by op, so take 12.5x fewer
+    # one control step; eager runs every physics substep op by op, so take 25x fewer
     # than the default (the same code: only the loop counts change)
-    rig = make_rig(dataclasses.replace(RIG.rig_cfg, physics_dt=0.025),
+    rig = make_rig(dataclasses.replace(RIG.rig_cfg, physics_dt=0.05),
                    dataclasses.replace(RIG.task_cfg, horizon=1))
     key = jax.random.PRNGKey(5)
     U = jnp.array([[0.9]])

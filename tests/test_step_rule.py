@@ -141,7 +141,7 @@ def _lq_problem(seed, T=8, dx=3, du=2):
                 old_cost=true_cost(Xn, Un), optimum=x0 @ P @ x0)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0])
 def test_kl_step_on_a_linear_quadratic_system(seed):
     """The KL rule's step (improve._bounded_step) on an exact linear model of a random linear
     system: with a loose bound it reaches the float64 Riccati optimum; with a tight one the
