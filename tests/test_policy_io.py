@@ -427,3 +427,36 @@ def test_pour_cli_animates_at_the_end(run, tmp_path, monkeypatch):
     res = runner.invoke(ex.app, [*base, "--out", str(tmp_path / "b")])
     assert res.exit_code == 0, res.output
     assert len(calls) == 1
+
+
+def test_diagnose_forecast_and_bias_spread_by_hand():
+    """experiments/diagnose.py: the open-loop forecast against a NumPy loop on a random model,
+    its final-r error and spectral radius, and bias / spread of a hand-made error table."""
+    from gpsjax.dynamics import LinearGaussianDynamics
+
+    d = _script("diagnose")
+    rng = np.random.default_rng(3)
+    T, dx, du, R = 5, 4, 1, 3
+    F = rng.normal(scale=0.4, size=(T, dx, dx + du))
+    f = rng.normal(size=(T, dx))
+    dyn = LinearGaussianDynamics(F=jnp.asarray(F), f=jnp.asarray(f), Sigma=jnp.zeros((T, dx, dx)),
+                                 x0_mean=jnp.zeros(dx), x0_cov=jnp.eye(dx))
+    X = rng.normal(size=(R, T + 1, dx))
+    U = rng.normal(size=(R, T, du))
+    want = []
+    for r in range(R):
+        x = X[r, 0]
+        for t in range(T):
+            x = F[t] @ np.concatenate([x, U[r, t]]) + f[t]
+        want.append(x)
+    want = np.array(want)
+    got = np.asarray(d.open_loop_forecast(dyn, jnp.asarray(X[0, 0]), jnp.asarray(U[0])))
+    np.testing.assert_allclose(got[-1], want[0], rtol=1e-12)
+    rho, err, err_mean = np.asarray(d.forecast_stats(dyn, jnp.asarray(X), jnp.asarray(U)))
+    resid = want[:, 1] - X[:, -1, 1]
+    assert err == pytest.approx(np.abs(resid).mean(), rel=1e-12)
+    assert err_mean == pytest.approx(abs(resid.mean()), rel=1e-12)
+    assert rho == pytest.approx(max(np.abs(np.linalg.eigvals(F[t, :, :dx])).max() for t in range(T)), rel=1e-9)
+    e = np.array([[1.0, 3.0], [-4.0, -4.0]])  # condition 0: bias 2, sd 1; condition 1: bias 4, sd 0
+    bias, spread = d.bias_spread(e)
+    assert bias == pytest.approx(3.0) and spread == pytest.approx(np.sqrt(0.5))
