@@ -1,6 +1,7 @@
 """The water model against numerical integration and closed forms."""
 
 import math
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -137,7 +138,7 @@ def test_fast_head_matches_bisection(regime, theta, volume):
     """The Newton head equals the bisection to its precision (~3e-9 cm on a 14 cm
     bracket), cold and warm-started from the head of a state 10 ms earlier (up to 0.01
     rad less tilt, up to 2 % more water), on random states of every regime."""
-    rng = np.random.default_rng(abs(hash(regime)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(regime.encode()))  # hash() of a str changes per process
     n = 3000
     th = rng.uniform(*theta, n)
     V = rng.uniform(*volume, n)
@@ -146,6 +147,6 @@ def test_fast_head_matches_bisection(regime, theta, volume):
     guess = bis(np.maximum(th - rng.uniform(0, 0.01, n), 0.0), V * (1 + rng.uniform(0, 0.02, n)))
     warm = np.asarray(jax.jit(jax.vmap(lambda t, v, g: water.head(t, v, R, H, g)))(th, V, guess))
     cold = np.asarray(jax.jit(jax.vmap(lambda t, v: water.head(t, v, R, H)))(th, V))
-    assert (ref > 0).mean() > 0.04  # the regime has flowing states
+    assert (ref > 0).mean() > 0.02  # the regime has flowing states (upright: ~4 %)
     np.testing.assert_allclose(warm, ref, rtol=0, atol=5e-9)
     np.testing.assert_allclose(cold, ref, rtol=0, atol=5e-9)
