@@ -45,7 +45,9 @@ import gpsjax  # noqa: F401  (float64)
 from gpsjax import experiment as ex
 from gpsjax import gps
 from gpsjax.config import RigConfig, TaskConfig, from_json
-from gpsjax.control.controller import controller_mean
+from gpsjax.control.controller import Trajectory, controller_mean
+from gpsjax.control.ilqg import model_step
+from gpsjax.control.ilqg import rollout as ilqg_rollout
 from gpsjax.evaluate import draw_keys
 from gpsjax.gps import GPSConfig
 from gpsjax.rig.rig import make_rig, rollout
@@ -76,12 +78,12 @@ def load(run_dir: Path, step: Optional[int]):
 
 
 def open_loop_forecast(dyn, x0, U):
-    """The model's forecast of a rollout from x0: [dx] under its own controls U: [T, du] -> [T, dx]."""
-    def step(x, tu):
-        t, u = tu
-        x = dyn.F[t] @ jnp.concatenate([x, u]) + dyn.f[t]
-        return x, x
-    return jax.lax.scan(step, x0, (jnp.arange(U.shape[0]), U))[1]
+    """The model's mean forecast of a rollout from x0: [dx] under its own controls U: [T, du]
+    (iLQG's forward pass with no feedback) -> [T, dx], the states after each step."""
+    T, dx, du = U.shape[0], x0.shape[0], U.shape[1]
+    nominal = Trajectory(X=jnp.zeros((T + 1, dx), x0.dtype), U=U)
+    zero = jnp.zeros((T, du, dx), U.dtype), jnp.zeros((T, du), U.dtype)
+    return ilqg_rollout(model_step(dyn), x0, nominal, *zero, 0.0).X[1:]
 
 
 def forecast_stats(dyn, X, U):

@@ -218,7 +218,7 @@ def _net_shapes(network: str, dx: int, du: int, hidden_bias: bool) -> dict:
 
 def _params_of(state: dict, k: int, n: int, where: str, network: str = "gated_relu") -> PolicyParams:
     """Seed k's PolicyParams of the network from a raw state dict, checking every array's shape."""
-    norm_keys = ("x_mean", "x_std", "u_mean", "u_std")
+    norm_keys = numpy_policy.NORMALIZATION_KEYS
     try:
         p = state["params"]
         layers = p["net"]["params"]
@@ -265,7 +265,7 @@ def load_policy(run_dir, seed: int = 0, step: Optional[int] = None) -> TrainedPo
     try:
         rig_cfg, task_cfg = from_json(RigConfig, config["rig"]), from_json(TaskConfig, config["task"])
         history = int(config["gps"]["history"])
-        network = str(config["gps"].get("network", "gated_relu"))
+        network = str(config["gps"]["network"])  # run_config's upgrade_config fills it in
         if network not in NETWORKS:
             raise ValueError(f"gps.network={network!r}: this version knows {', '.join(NETWORKS)}")
     except (TypeError, ValueError, KeyError) as e:

@@ -141,38 +141,33 @@ def _lq_problem(seed, T=8, dx=3, du=2):
                 old_cost=true_cost(Xn, Un), optimum=x0 @ P @ x0)
 
 
-@pytest.mark.parametrize("seed", [0])
-def test_kl_step_on_a_linear_quadratic_system(seed):
+def test_kl_step_on_a_linear_quadratic_system():
     """The KL rule's step (improve._bounded_step) on an exact linear model of a random linear
     system: with a loose bound it reaches the float64 Riccati optimum; with a tight one the
     bound holds and it improves less; in both its predicted improvement is the exact one (the
     returned controller simulated on the true system in NumPy)."""
+    from gpsjax.control.cost import total_cost
     from gpsjax.gps.improve import _bounded_step
 
-    lq = _lq_problem(seed)
+    lq = _lq_problem(0)
     cfg = gps.GPSConfig(step_rule="kl", inner_steps=1, lam=0.0, reject_worse=False,
                         eta_min=1e-9, eta=1e-9, eta_max=1e6, explore_std=0.05)
     step = jax.jit(lambda bound: _bounded_step(lq["problem"], cfg, lq["pi_old"], lq["pi_old"],
-                                                       lq["dyn"], lq["nominal"], 0.0, bound))
-    gains = {}
-    for bound in (1e9, None):
-        if bound is None:  # a tenth of the unconstrained step's KL
-            bound = 0.1 * gains["free"][1]
+                                               lq["dyn"], lq["nominal"], 0.0, bound))
+
+    def improvement_and_kl(bound):
+        """The step within bound -> (its exact improvement, its KL), checking its prediction."""
         tr, ctrl, info = step(jnp.asarray(bound))
-        K, k = np.asarray(ctrl.K), np.asarray(ctrl.k)
-        X, U = lq["simulate"](K, k)
+        X, U = lq["simulate"](np.asarray(ctrl.K), np.asarray(ctrl.k))
         actual = lq["old_cost"] - lq["true_cost"](X, U)
-        predicted = lq["old_cost"] - float(problem_cost(lq["problem"], tr))
+        predicted = lq["old_cost"] - float(total_cost(lq["problem"].cost, tr.X, tr.U))
         np.testing.assert_allclose(np.asarray(tr.X), X, rtol=1e-8, atol=1e-8)  # forecast = truth
         assert predicted == pytest.approx(actual, rel=1e-8, abs=1e-8)
         kl = float(info["kl"])
         assert kl <= bound * (1 + 1e-9)
-        gains["free" if bound == 1e9 else "tight"] = (actual, kl)
-    free, tight = gains["free"], gains["tight"]
-    assert lq["old_cost"] - free[0] == pytest.approx(lq["optimum"], rel=1e-6)  # the LQ optimum
-    assert 0.0 < tight[0] < free[0]  # a bounded step improves, less than the free one
+        return actual, kl
 
-
-def problem_cost(problem, tr):
-    from gpsjax.control.cost import total_cost
-    return total_cost(problem.cost, tr.X, tr.U)
+    free, free_kl = improvement_and_kl(1e9)
+    tight, _ = improvement_and_kl(0.1 * free_kl)  # a tenth of the unconstrained step's KL
+    assert lq["old_cost"] - free == pytest.approx(lq["optimum"], rel=1e-6)  # the LQ optimum
+    assert 0.0 < tight < free  # a bounded step improves, less than the free one
