@@ -28,7 +28,12 @@ the rollouts fitted and on the new ones, as the mean over seeds: which fit gener
 beside it the largest spectral radius of the state part of F_t over t (a fit whose
 forecasts explode has one far above 1) and the error of the model's T-step open-loop forecast
 of the final r of the rollouts it fitted, from their x_0 under their own controls (what a
-plan's predicted final error rests on), and of their mean.
+plan's predicted final error rests on), and of their mean; and the **plan's response**: the
+change of the final error from the held policy's nominal controls to the plan's, both played
+open loop on the rig (no delay can move them) against the model's open-loop forecast of that
+change, as their correlation and the slope of actual on predicted over all seeds and
+conditions. It is what the step was meant to improve against what it improved: a model fit
+for planning has both near 1.
 """
 
 from __future__ import annotations
@@ -96,11 +101,29 @@ def forecast_stats(dyn, X, U):
     return jnp.stack([rho, jnp.mean(jnp.abs(pred - X[:, -1, 1])), jnp.abs(jnp.mean(pred - X[:, -1, 1]))])
 
 
-def refit_errors(state, gps_cfg, new: int):
+def plan_response(rig, n: int, dyn, nominal, plan, fill, key):
+    """One condition: [4] = (rig's final error of the nominal's controls, of the plan's, the
+    model's open-loop forecast of each from the nominal's x_0). nominal, plan: Trajectory
+    (X [T+1, dx], U [T, du]); dyn: its fitted dynamics."""
+    playback = lambda U: rollout(rig, gps.history_policy(lambda x, t: U[t], n), jnp.zeros((n, 4)), fill, key).error
+    forecast = lambda U: -open_loop_forecast(dyn, nominal.X[0], U)[-1, 1]
+    return jnp.stack([playback(nominal.U), playback(plan.U), forecast(nominal.U), forecast(plan.U)])
+
+
+def response_stats(rows) -> tuple[float, float]:
+    """rows: [P, 4] of plan_response -> (correlation, slope of the least-squares line) of the
+    actual change e_plan - e_nom against the predicted p_plan - p_nom."""
+    rows = np.asarray(rows).reshape(-1, 4)
+    act, pred = rows[:, 1] - rows[:, 0], rows[:, 3] - rows[:, 2]
+    return float(np.corrcoef(pred, act)[0, 1]), float(np.polyfit(pred, act, 1)[0])
+
+
+def refit_errors(state, gps_cfg, new: int, response=None):
     """Refit every seed's dynamics as the iteration did (the buffer without its `new` newest
     rollouts, the run's prior mixture) with gps_cfg -> [K, 5]: the one-step r errors (RMS) on
     the fit_recent rollouts fitted and on the `new` newest, and forecast_stats on the fitted
-    ones (the spectral radius as the median over conditions, the errors as their mean)."""
+    ones (the spectral radius as the median over conditions, the errors as their mean);
+    with response (st, dyn -> plan_response rows [N, 4]) also those rows [K, N, 4]."""
     @jax.jit
     def one(st):
         M = st.valid.shape[1]
@@ -112,10 +135,13 @@ def refit_errors(state, gps_cfg, new: int):
         e_fit = jax.vmap(one_step_r_error)(dyn, nx(st.X, R, new), nx(st.U, R, new))
         e_new = jax.vmap(one_step_r_error)(dyn, nx(st.X, new, 0), nx(st.U, new, 0))
         fc = jax.vmap(forecast_stats)(dyn, nx(st.X, R, new), nx(st.U, R, new))  # [N, 3]
-        return jnp.concatenate([jnp.stack([jnp.sqrt(jnp.mean(e_fit**2)), jnp.sqrt(jnp.mean(e_new**2)),
-                                           jnp.median(fc[:, 0])]), jnp.mean(fc[:, 1:], 0)])
+        e = jnp.concatenate([jnp.stack([jnp.sqrt(jnp.mean(e_fit**2)), jnp.sqrt(jnp.mean(e_new**2)),
+                                        jnp.median(fc[:, 0])]), jnp.mean(fc[:, 1:], 0)])
+        return e, (None if response is None else response(st, dyn))
     K = jax.tree.leaves(state)[0].shape[0]
-    return np.stack([np.asarray(one(jax.tree.map(lambda a: a[s], state))) for s in range(K)])
+    out = [one(jax.tree.map(lambda a: a[s], state)) for s in range(K)]
+    errors = np.stack([np.asarray(e) for e, _ in out])
+    return errors if response is None else (errors, np.stack([np.asarray(r) for _, r in out]))
 
 
 def bias_spread(e):
@@ -123,6 +149,29 @@ def bias_spread(e):
     RMS over conditions of the sd over draws): the error the delay does not explain, and the
     error it does."""
     return np.abs(e.mean(1)).mean(), np.sqrt(np.mean(e.std(1) ** 2))
+
+
+def print_refit(refit: str, rig_cfg, task_cfg, gps_cfg, state, new: int, key_seed: int) -> None:
+    """--refit's table: per value, refit_errors (RMS / median / mean over seeds) and the plan's
+    response (response_stats over all seeds and conditions, one rig key per condition)."""
+    path, _, values = refit.partition("=")
+    if not path.startswith("gps.") or not values:
+        raise typer.BadParameter(f"{refit!r}: expected gps.FIELD=V1,V2,...", param_hint="'--refit'")
+    rig, n = make_rig(rig_cfg, task_cfg), gps_cfg.history
+    fills, key = jnp.asarray(task_cfg.fills), jax.random.PRNGKey(key_seed)
+    response = lambda st, dyn: jax.vmap(lambda d, nom, plan, f: plan_response(rig, n, d, nom, plan, f, key))(
+        dyn, st.nominal, st.trajectory, fills)
+    typer.echo(f"| {path} | one-step error on r (g): fitted rollouts | new rollouts | "
+               "spectral radius of F_x (max over t) | open-loop forecast of the final r, "
+               "error (g) | of the rollouts' mean | plan's response: correlation | slope |\n"
+               "|---|---:|---:|---:|---:|---:|---:|---:|")
+    for v in values.split(","):
+        _, _, cfg_v = ex.apply_overrides(rig_cfg, task_cfg, gps_cfg, [f"{path}={v}"])
+        e, rows = refit_errors(state, cfg_v, new, response)
+        rms = np.sqrt(np.mean(e[:, :2] ** 2, axis=0))
+        corr, slope = response_stats(rows)
+        typer.echo(f"| {v} | {rms[0]:.2f} | {rms[1]:.2f} | {np.median(e[:, 2]):.2f} | "
+                   f"{e[:, 3].mean():.1f} | {e[:, 4].mean():.2f} | {corr:.2f} | {slope:.2f} |")
 
 
 @app.command()
@@ -137,19 +186,7 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
     rig_cfg, task_cfg, gps_cfg, state, step = load(run_dir, step)
     new = 1 + gps_cfg.samples_per_iteration + (0 if gps_cfg.sample_held else 1)
     if refit is not None:
-        path, _, values = refit.partition("=")
-        if not path.startswith("gps.") or not values:
-            raise typer.BadParameter(f"{refit!r}: expected gps.FIELD=V1,V2,...", param_hint="'--refit'")
-        typer.echo(f"| {path} | one-step error on r (g): fitted rollouts | new rollouts | "
-                   "spectral radius of F_x (max over t) | open-loop forecast of the final r, "
-                   "error (g) | of the rollouts' mean |\n|---|---:|---:|---:|---:|---:|")
-        for v in values.split(","):
-            _, _, cfg_v = ex.apply_overrides(rig_cfg, task_cfg, gps_cfg, [f"{path}={v}"])
-            e = refit_errors(state, cfg_v, new)
-            rms = np.sqrt(np.mean(e[:, :2] ** 2, axis=0))
-            typer.echo(f"| {v} | {rms[0]:.2f} | {rms[1]:.2f} | {np.median(e[:, 2]):.2f} | "
-                       f"{e[:, 3].mean():.1f} | {e[:, 4].mean():.2f} |")
-        return
+        return print_refit(refit, rig_cfg, task_cfg, gps_cfg, state, new, key_seed)
     rig, n, T = make_rig(rig_cfg, task_cfg), gps_cfg.history, task_cfg.horizon
     fills = jnp.asarray(task_cfg.fills)
     keys = jnp.swapaxes(draw_keys(key_seed, draws, len(task_cfg.fills)), 0, 1)  # [N, D, 2]

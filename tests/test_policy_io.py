@@ -460,3 +460,10 @@ def test_diagnose_forecast_and_bias_spread_by_hand():
     e = np.array([[1.0, 3.0], [-4.0, -4.0]])  # condition 0: bias 2, sd 1; condition 1: bias 4, sd 0
     bias, spread = d.bias_spread(e)
     assert bias == pytest.approx(3.0) and spread == pytest.approx(np.sqrt(0.5))
+    # the plan's response: rows (e_nom, e_plan, p_nom, p_plan); actual change = 3 x predicted - 1
+    pred = rng.normal(size=7)
+    rows = np.stack([np.full(7, 2.0), 2.0 + 3.0 * pred - 1.0, np.full(7, -5.0), -5.0 + pred], -1)
+    corr, slope = d.response_stats(rows)
+    assert corr == pytest.approx(1.0) and slope == pytest.approx(3.0)
+    rows[:, 1] = 2.0 - pred  # the opposite way
+    assert d.response_stats(rows) == pytest.approx((-1.0, -1.0))
