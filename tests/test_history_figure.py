@@ -1,0 +1,51 @@
+"""experiments/history_figure.py on hand-made results.json files: panels by scale window,
+lines by n, the plotted means and intervals equal to hand-computed ones."""
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("_exp_history_figure", REPO / "experiments" / "history_figure.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _run(tmp_path, name, n, window, per_iteration):
+    """A run dir with a results.json: per_iteration[i] = the K seeds' eval mean |error|."""
+    d = tmp_path / name
+    d.mkdir()
+    res = {"config": {"rig": {"scale_window_min_s": window[0], "scale_window_max_s": window[1]},
+                      "gps": {"history": n}},
+           "iterations": [{"iteration": i + 1, "eval": {"mean_abs_error_g": v}}
+                          for i, v in enumerate(per_iteration)]}
+    (d / "results.json").write_text(json.dumps(res))
+    return d
+
+
+def test_plotted_means_and_intervals(tmp_path):
+    hf = _script()
+    a4 = [[30.0, 20.0, 10.0], [6.0, 4.0, 2.0]]
+    a1 = [[10.0, 12.0, 14.0], [3.0, None, 5.0]]  # a null (non-finite) seed is left out
+    runs = [_run(tmp_path, "n4", 4, (0.5, 1.0), a4), _run(tmp_path, "n1", 1, (0.5, 1.0), a1),
+            _run(tmp_path, "n2long", 2, (1.0, 2.0), [[8.0], [7.0]])]
+    out = tmp_path / "fig.png"
+    fig = hf.main([str(d) for d in runs] + ["--out", str(out)])
+    assert out.is_file()
+    short, long_ = fig.axes
+    assert short.get_title() == "scale window 0.5-1 s" and long_.get_title() == "scale window 1-2 s"
+    # lines in order of n: n = 1 first, then n = 4 (then the tolerance line)
+    np.testing.assert_allclose(short.lines[0].get_ydata(), [12.0, 4.0])
+    np.testing.assert_allclose(short.lines[1].get_ydata(), [20.0, 4.0])
+    np.testing.assert_allclose(long_.lines[0].get_ydata(), [8.0, 7.0])
+    m, h = hf.mean_interval(np.asarray(a4))
+    np.testing.assert_allclose(h, [4.30 * 10.0 / math.sqrt(3), 4.30 * 2.0 / math.sqrt(3)])
+    m, h = hf.mean_interval(np.asarray([[3.0, np.nan, 5.0]]))
+    np.testing.assert_allclose([m[0], h[0]], [4.0, 12.71 * math.sqrt(2) / math.sqrt(2)])
