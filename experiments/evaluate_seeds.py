@@ -22,15 +22,9 @@ import typer
 
 import gpsjax  # noqa: F401  (float64)
 from gpsjax.evaluate import baseline_controllers, compare_controllers
-from gpsjax.experiment import TOLERANCE_G, eval_fill_values, write_json
+from gpsjax.experiment import TOLERANCE_G, eval_fill_values, mean_interval, write_json
 
 app = typer.Typer(add_completion=False, rich_markup_mode=None)
-
-
-def mean_interval(x) -> tuple[float, float]:
-    """Mean and the half-width of its 95 % normal interval over the entries of x."""
-    x = np.asarray(x, np.float64)
-    return float(x.mean()), float(1.96 * x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
 
 
 def seed_rows(summary: dict, seeds: list[int], sets: dict, p90_bar: float, tol: float) -> list[dict]:
@@ -70,7 +64,7 @@ def markdown(rows: list[dict], draws: int, p90_bar: float) -> str:
                      f"{100 * w:.0f} % | {sub[0]['onset_mean_abs_error_g']:.2f} | {sub[0]['pid_mean_abs_error_g']:.1f} | "
                      f"{sum(r['meets_bar'] for r in sub)} of {len(sub)} |")
     lines.append(f"\n{draws} delay draws per fill; the bar: mean below the onset pour's, p90 <= {p90_bar:g} g, "
-                 f"every rollout within ±10 g. Intervals: 95 % over seeds.")
+                 f"every rollout within ±10 g. Intervals: 95 % t intervals over seeds.")
     return "\n".join(lines)
 
 

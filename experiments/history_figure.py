@@ -18,25 +18,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
-TOLERANCE_G = 10.0
+from gpsjax.experiment import TOLERANCE_G, mean_interval
+
 LOG_FLOOR_G = 0.01  # on the log axis a band's lower bound <= 0 is drawn at this value
-# two-sided 95 % quantiles of Student's t by degrees of freedom (beyond 30: 1.96)
-T975 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23,
-        11: 2.20, 12: 2.18, 13: 2.16, 14: 2.14, 15: 2.13, 20: 2.09, 30: 2.04}
-
-
-def t975(df: int) -> float:
-    """The 97.5 % quantile of Student's t with df degrees of freedom (nearest tabled df)."""
-    if df > 30:
-        return 1.96
-    return T975.get(df) or T975[min(T975, key=lambda k: abs(k - df))]
 
 
 def seed_curves(results: dict):
@@ -48,16 +38,9 @@ def seed_curves(results: dict):
     return its, a.reshape(len(rows), -1)
 
 
-def mean_interval(a: np.ndarray):
-    """Per row of a [I, K]: the mean over the finite entries and the half-width of its 95 % t
-    interval (0 with one entry) -> (mean [I], half [I])."""
-    m, h = np.full(a.shape[0], np.nan), np.zeros(a.shape[0])
-    for i, row in enumerate(a):
-        x = row[np.isfinite(row)]
-        if x.size:
-            m[i] = x.mean()
-        if x.size > 1:
-            h[i] = t975(x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)
+def row_intervals(a: np.ndarray):
+    """Per row of a [I, K]: gpsjax.experiment.mean_interval over its entries -> (mean [I], half [I])."""
+    m, h = np.asarray([mean_interval(row) for row in a]).T.reshape(2, -1)
     return m, h
 
 
@@ -86,7 +69,7 @@ def _panel(ax, window, lines: dict, log: bool) -> None:
     onset = []
     for j, (n, run) in enumerate(lines.items()):
         its, a = seed_curves(run["results"])
-        m, h = mean_interval(a)
+        m, h = row_intervals(a)
         ax.plot(its, m, color=f"C{j}", label=f"n = {n} ({a.shape[1]} seeds)")
         lo = np.where(m - h > 0, m - h, LOG_FLOOR_G) if log else m - h
         ax.fill_between(its, lo, m + h, color=f"C{j}", alpha=0.2, lw=0)

@@ -15,26 +15,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 
-T975 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23,
-        15: 2.13, 20: 2.09, 30: 2.04}
+from gpsjax.experiment import mean_interval
 
 
 def mean_ci(x) -> str:
-    """'m ± h': the mean and the half-width of its 95 % t interval over the values x."""
-    x = np.asarray([np.nan if v is None else v for v in np.ravel(x)], np.float64)
-    x = x[np.isfinite(x)]
-    if x.size == 0:
+    """'m ± h': the mean and the half-width of its 95 % t interval over the values x
+    (gpsjax.experiment.mean_interval; None and non-finite entries left out)."""
+    m, h = mean_interval(x)
+    if not np.isfinite(m):
         return "-"
-    if x.size == 1:
-        return f"{x[0]:.1f}"
-    df = x.size - 1
-    t = T975.get(df) or T975[min(T975, key=lambda k: abs(k - df))]
-    return f"{x.mean():.1f} ± {t * x.std(ddof=1) / math.sqrt(x.size):.1f}"
+    return f"{m:.1f}" if h == 0 else f"{m:.1f} ± {h:.1f}"
 
 
 def run_row(label: str, res: dict, by: int) -> str:

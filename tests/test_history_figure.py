@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -45,7 +46,26 @@ def test_plotted_means_and_intervals(tmp_path):
     np.testing.assert_allclose(short.lines[0].get_ydata(), [12.0, 4.0])
     np.testing.assert_allclose(short.lines[1].get_ydata(), [20.0, 4.0])
     np.testing.assert_allclose(long_.lines[0].get_ydata(), [8.0, 7.0])
-    m, h = hf.mean_interval(np.asarray(a4))
-    np.testing.assert_allclose(h, [4.30 * 10.0 / math.sqrt(3), 4.30 * 2.0 / math.sqrt(3)])
-    m, h = hf.mean_interval(np.asarray([[3.0, np.nan, 5.0]]))
-    np.testing.assert_allclose([m[0], h[0]], [4.0, 12.71 * math.sqrt(2) / math.sqrt(2)])
+    m, h = hf.row_intervals(np.asarray(a4))
+    np.testing.assert_allclose(h, [4.303 * 10.0 / math.sqrt(3), 4.303 * 2.0 / math.sqrt(3)])
+    m, h = hf.row_intervals(np.asarray([[3.0, np.nan, 5.0]]))
+    np.testing.assert_allclose([m[0], h[0]], [4.0, 12.706 * math.sqrt(2) / math.sqrt(2)])
+
+
+def test_t_quantiles_and_the_interval_against_scipy():
+    """gpsjax.experiment.t975 (tabled to df 30, Cornish-Fisher beyond) against scipy's t.ppf,
+    and mean_interval against the t interval computed with it; None / NaN left out."""
+    from scipy import stats
+
+    from gpsjax.experiment import mean_interval, t975
+
+    for df in [1, 2, 3, 5, 9, 17, 29, 30, 31, 45, 100, 1000]:
+        assert t975(df) == pytest.approx(stats.t.ppf(0.975, df), abs=6e-4), df
+    rng = np.random.default_rng(0)
+    x = rng.normal(5.0, 2.0, size=10)
+    m, h = mean_interval(list(x) + [None, float("nan")])
+    want = stats.t.interval(0.95, 9, loc=x.mean(), scale=stats.sem(x))
+    assert m == pytest.approx(x.mean()) and h == pytest.approx((want[1] - want[0]) / 2, rel=1e-4)
+    assert mean_interval([3.0]) == (3.0, 0.0)
+    with pytest.raises(ValueError, match="df=0"):
+        t975(0)

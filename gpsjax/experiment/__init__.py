@@ -85,8 +85,8 @@ from gpsjax.experiment.files import (CONFIG_FILE, DAMAGED_DIR, LOCK_FILE, RunLoc
                                      _save, check_out, checkpoint_steps, errors_csv, write_json, write_outputs)
 from gpsjax.experiment.loop import NonFiniteError, callbacks, progress_bar, run_experiment, run_loop
 from gpsjax.experiment.programs import Programs, build_programs, seed_devices, state_shape
-from gpsjax.experiment.results import (device, errors_array, finite_or_none, iteration_row, robustness,
-                                       summarize, use_compilation_cache, versions, default_cache_dir)
+from gpsjax.experiment.results import (device, errors_array, finite_or_none, iteration_row, mean_interval,
+                                       robustness, t975, summarize, use_compilation_cache, versions, default_cache_dir)
 from gpsjax.tasks.pouring import TOLERANCE_G
 
 

@@ -33,6 +33,36 @@ def finite_or_none(x):
     return x
 
 
+# Student's t, two-sided 95 %: the 97.5 % quantile for 1-30 degrees of freedom
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+         2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+         2.052, 2.048, 2.045, 2.042)
+
+
+def t975(df: int) -> float:
+    """The 97.5 % quantile of Student's t with df >= 1 degrees of freedom: tabled to 30, the
+    Cornish-Fisher expansion beyond (within 1e-4 there)."""
+    if df < 1:
+        raise ValueError(f"df={df!r}: a t interval needs at least 2 values")
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = 1.959963984540054
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+
+def mean_interval(x) -> tuple[float, float]:
+    """The mean of the finite entries of x (None: missing) and the half-width of its 95 % t
+    interval (0 for one entry; (nan, 0) for none): the interval over seeds every table
+    and figure of the project reports."""
+    x = np.asarray([np.nan if v is None else v for v in np.ravel(np.asarray(x, object))], np.float64)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return float("nan"), 0.0
+    if x.size == 1:
+        return float(x[0]), 0.0
+    return float(x.mean()), float(t975(x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
+
+
 def robustness(eval_errors, tolerance: float = TOLERANCE_G) -> dict:
     """Per seed, the held policy's errors on the eval draws: eval_errors [K, N, D] (g) ->
     lists of K: mean_abs_error_g, p90_abs_error_g (90th percentile of |error| over the
