@@ -1,10 +1,12 @@
-"""The history study's figure: mean |error| on the eval draws per iteration, one line per n.
+"""Learning curves over seeds: mean |error| on the eval draws per iteration, one line per run.
 
     python experiments/history_figure.py RUN_DIR [RUN_DIR ...] [--out docs/figures/history_study.png] [--linear]
+    python experiments/history_figure.py LABEL=RUN_DIR [LABEL=RUN_DIR ...] --out FIG.png
 
-Each RUN_DIR holds a results.json of a multi-seed run (pour.py --seeds K --history n). The
-runs are grouped into panels by their rig's scale window (rig.scale_window_min_s/max_s, the
-sensor delay) and into lines by gps.history (n), both read from the run's config. A line is
+Each RUN_DIR holds a results.json of a multi-seed run (pour.py --seeds K). The runs are
+grouped into panels by their rig's scale window (rig.scale_window_min_s/max_s, the sensor
+delay) and by any other rig or task field that differs between them, all read from the runs'
+configs. A line is labelled LABEL, or without one by gps.history (n: the history study). A line is
 the mean over seeds of the held policy's mean |error| on the run's fixed eval draws
 (results.json iterations[i].eval.mean_abs_error_g, one value per seed); the band is its
 95 % t interval over seeds (on the default log axis a lower bound <= 0 is drawn at
@@ -53,24 +55,39 @@ def history_of(results: dict) -> int:
     return int(results["config"]["gps"]["history"])
 
 
+def _setting(results: dict) -> dict:
+    """The run's rig and task fields (dotted, JSON text) other than the scale window."""
+    cfg = results["config"]
+    return {f"{part}.{k}": json.dumps(v, sort_keys=True) for part in ("rig", "task")
+            for k, v in cfg.get(part, {}).items() if k not in ("scale_window_min_s", "scale_window_max_s")}
+
+
 def group(runs: list[dict]) -> dict:
-    """{(window min, max): {n: run}} sorted by window and n; run = {"results", "onset_g"}."""
+    """{panel title: {line label: run}}: a panel per scale window and per rig / task setting
+    that differs between the runs, a line per run labelled by its LABEL= or else by n
+    (sorted by n); run = {"results", "onset_g", "label"}."""
+    settings = [_setting(r["results"]) for r in runs]
+    varying = sorted({k for s in settings for k in s if any(s.get(k) != t.get(k) for t in settings)})
     out: dict = {}
-    for run in runs:
-        key, n = delay_of(run["results"]), history_of(run["results"])
-        if n in out.setdefault(key, {}):
-            raise ValueError(f"two runs with n = {n} and scale window {key}")
-        out[key][n] = run
-    return {k: dict(sorted(out[k].items())) for k in sorted(out)}
+    for run, setting in sorted(zip(runs, settings), key=lambda rs: delay_of(rs[0]["results"])):
+        window = delay_of(run["results"])
+        title = ", ".join([f"scale window {window[0]:g}-{window[1]:g} s"] +
+                          [f"{k.split('.', 1)[1]} {setting.get(k)}" for k in varying])
+        label = run.get("label") or f"n = {history_of(run['results'])}"
+        if label in out.setdefault(title, {}):
+            raise ValueError(f"two runs labelled {label!r} in the panel {title!r}")
+        out[title][label] = run
+    by_n = lambda item: ((1, 0) if item[1].get("label") else (0, history_of(item[1]["results"])))
+    return {t: dict(sorted(lines.items(), key=by_n)) for t, lines in out.items()}
 
 
-def _panel(ax, window, lines: dict, log: bool) -> None:
-    """One panel: the line and band of every n, the onset pour and the tolerance."""
+def _panel(ax, title: str, lines: dict, log: bool) -> None:
+    """One panel: the line and band of every run, the onset pour and the tolerance."""
     onset = []
-    for j, (n, run) in enumerate(lines.items()):
+    for j, (label, run) in enumerate(lines.items()):
         its, a = seed_curves(run["results"])
         m, h = row_intervals(a)
-        ax.plot(its, m, color=f"C{j}", label=f"n = {n} ({a.shape[1]} seeds)")
+        ax.plot(its, m, color=f"C{j}", label=f"{label} ({a.shape[1]} seeds)")
         lo = np.where(m - h > 0, m - h, LOG_FLOOR_G) if log else m - h
         ax.fill_between(its, lo, m + h, color=f"C{j}", alpha=0.2, lw=0)
         if run.get("onset_g") is not None:
@@ -81,21 +98,21 @@ def _panel(ax, window, lines: dict, log: bool) -> None:
     ax.axhline(TOLERANCE_G, color="tab:green", ls="--", lw=0.8, label=f"{TOLERANCE_G:g} g")
     if log:
         ax.set_yscale("log")
-    ax.set_title(f"scale window {window[0]:g}-{window[1]:g} s")
+    ax.set_title(title, fontsize=9)
     ax.set_xlabel("iteration")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.legend(fontsize=7)
 
 
 def plot_study(groups: dict, path=None, log: bool = True) -> Figure:
-    """One panel per scale window (fig.axes in window order), one line per n (ax.lines[j] for
-    the j-th smallest n): mean over seeds with the 95 % interval shaded."""
+    """One panel per group (fig.axes in group order), one line per run (ax.lines[j] for the
+    j-th of the group): mean over seeds with the 95 % interval shaded."""
     fig = Figure(figsize=(5.2 * len(groups), 4.2))
     axes = fig.subplots(1, len(groups), sharey=True, squeeze=False)[0]
-    for ax, (window, lines) in zip(axes, groups.items()):
-        _panel(ax, window, lines, log)
+    for ax, (title, lines) in zip(axes, groups.items()):
+        _panel(ax, title, lines, log)
     axes[0].set_ylabel("mean |error| on the eval draws (g)")
-    fig.suptitle("History length n: the held policy per iteration, mean over seeds, 95 % interval")
+    fig.suptitle("The held policy per iteration on the eval draws: mean over seeds, 95 % interval")
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, format="png", dpi=120, bbox_inches="tight")
@@ -112,15 +129,17 @@ def onset_mean(run_dir: Path):
     return None
 
 
-def load_run(run_dir) -> dict:
-    d = Path(run_dir)
+def load_run(arg: str) -> dict:
+    """A run from RUN_DIR, its results.json, or LABEL=RUN_DIR."""
+    label, _, path = arg.rpartition("=") if "=" in arg else (None, "", arg)
+    d = Path(path)
     f = d / "results.json" if d.is_dir() else d
-    return {"results": json.loads(f.read_text()), "onset_g": onset_mean(f.parent)}
+    return {"results": json.loads(f.read_text()), "onset_g": onset_mean(f.parent), "label": label or None}
 
 
 def main(argv=None) -> Figure:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("runs", nargs="+", help="RUN_DIR (or its results.json)")
+    p.add_argument("runs", nargs="+", help="RUN_DIR, its results.json, or LABEL=RUN_DIR")
     p.add_argument("--out", type=Path, default=Path("docs/figures/history_study.png"))
     p.add_argument("--linear", action="store_true", help="A linear y axis (default: log).")
     a = p.parse_args(argv)

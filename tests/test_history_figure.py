@@ -19,11 +19,11 @@ def _script():
     return mod
 
 
-def _run(tmp_path, name, n, window, per_iteration):
+def _run(tmp_path, name, n, window, per_iteration, **rig):
     """A run dir with a results.json: per_iteration[i] = the K seeds' eval mean |error|."""
     d = tmp_path / name
     d.mkdir()
-    res = {"config": {"rig": {"scale_window_min_s": window[0], "scale_window_max_s": window[1]},
+    res = {"config": {"rig": {"scale_window_min_s": window[0], "scale_window_max_s": window[1], **rig},
                       "gps": {"history": n}},
            "iterations": [{"iteration": i + 1, "eval": {"mean_abs_error_g": v}}
                           for i, v in enumerate(per_iteration)]}
@@ -69,3 +69,21 @@ def test_t_quantiles_and_the_interval_against_scipy():
     assert mean_interval([3.0]) == (3.0, 0.0)
     with pytest.raises(ValueError, match="df=0"):
         t975(0)
+
+
+def test_labelled_runs_on_two_rigs(tmp_path):
+    """LABEL=RUN_DIR: lines by label in the order given, a panel per rig setting that differs
+    (here the cup's radius), with its value in the title."""
+    hf = _script()
+    w = (0.5, 1.0)
+    runs = [_run(tmp_path, "a", 4, w, [[9.0, 7.0]], cup_radius_cm=4.0),
+            _run(tmp_path, "b", 4, w, [[5.0, 3.0]], cup_radius_cm=4.0),
+            _run(tmp_path, "c", 4, w, [[2.0, 2.0]], cup_radius_cm=5.0)]
+    fig = hf.main([f"zeta={runs[0]}", f"alpha={runs[1]}", f"zeta={runs[2]}", "--out", str(tmp_path / "f.png")])
+    four, five = fig.axes
+    assert four.get_title() == "scale window 0.5-1 s, cup_radius_cm 4.0"
+    assert five.get_title() == "scale window 0.5-1 s, cup_radius_cm 5.0"
+    assert [l.get_label() for l in four.lines[:2]] == ["zeta (2 seeds)", "alpha (2 seeds)"]
+    np.testing.assert_allclose([four.lines[0].get_ydata()[0], four.lines[1].get_ydata()[0]], [8.0, 4.0])
+    with pytest.raises(ValueError, match="two runs labelled 'zeta'"):
+        hf.main([f"zeta={runs[0]}", f"zeta={runs[1]}", "--out", str(tmp_path / "g.png")])
