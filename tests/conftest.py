@@ -3,6 +3,7 @@ notebooks' helper module (notebooks/notebook_utils.py) on the path."""
 
 import os
 import sys
+from pathlib import Path
 
 import jax
 
@@ -13,6 +14,16 @@ sys.path.insert(0, os.path.join(_REPO, "notebooks"))
 _CACHE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache")
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+# JAX's cache key holds the cache folder's name (the compile options carry XLA's autotune
+# cache path under it), so one program compiled with two folders is two entries. The CLI
+# points the cache at its --cache-dir, by default ~/.cache/gpsjax/jax: a CLI call in a
+# test would send this process's later compiles (other test files on the same worker, the
+# notebooks' kernels, which get this folder) to keys no other process writes. The tests'
+# CLI calls use this folder; subprocesses running the CLI pass --cache-dir _CACHE.
+from gpsjax.experiment import cli as _cli  # noqa: E402
+
+_cli.default_cache_dir = lambda: Path(_CACHE)
 
 
 # Files whose tests take longest (test_sharding's child process compiles GPS for 1 and 4

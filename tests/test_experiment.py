@@ -779,10 +779,10 @@ def test_kill_9_at_four_points_resumes_to_the_uninterrupted_results(tmp, full):
     driver = tmp / "kill_driver.py"
     driver.write_text(KILL_DRIVER)
     out = tmp / "killed"
+    # the tests' compilation cache (conftest): the children load the programs `full` compiled
     base = [sys.executable, str(driver), *TINY_ARGS, "--iterations", "3", "--eval-fills", str(EVAL),
-            "--no-figures", "--out", str(out)]
-    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": _CACHE,
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5"}
+            "--no-figures", "--out", str(out), "--cache-dir", _CACHE]
+    env = dict(os.environ)
     for point, resume in (("before_first_checkpoint", False), ("between_iterations", False),
                           ("during_checkpoint_write", True), ("during_final_evaluation", True)):
         p = subprocess.run(base + (["--resume"] if resume else []), env={**env, "GPSJAX_TEST_KILL_AT": point},
