@@ -30,6 +30,9 @@ def tracking(ref, s, t, key):
 
 _roll = jax.jit(lambda U, fill, key: rollout(RIG, open_loop, U, fill, key))
 _roll_batch = jax.jit(jax.vmap(lambda U, fill, key: rollout(RIG, open_loop, U, fill, key)))
+# One batch size for every batched open-loop rollout here (mass balance, vmap against the
+# loop, the fast head against bisection): one compiled program instead of three.
+B = 48
 _track = jax.jit(lambda ref, fill, key: rollout(RIG, tracking, ref, fill, key))
 
 
@@ -44,9 +47,9 @@ def track(ref, fill, key=0):
 
 def test_mass_conserved_under_random_controls():
     rng = np.random.default_rng(1)
-    U = rng.uniform(-1, 1, size=(8, T, 1)) + 0.4  # biased so that water does flow
-    fills = jnp.asarray(rng.uniform(200, 400, size=8))
-    r = _roll_batch(jnp.asarray(U), fills, jax.random.split(jax.random.PRNGKey(2), 8))
+    U = rng.uniform(-1, 1, size=(B, T, 1)) + 0.4  # biased so that water does flow
+    fills = jnp.asarray(rng.uniform(200, 400, size=B))
+    r = _roll_batch(jnp.asarray(U), fills, jax.random.split(jax.random.PRNGKey(2), B))
     total = np.asarray(r.cup_g + r.poured)  # poured = bowl + in flight
     np.testing.assert_allclose(total, np.asarray(fills)[:, None] * np.ones_like(total), atol=1e-3)
     assert np.asarray(r.poured[:, -1]).max() > 10.0  # the test poured something
@@ -193,12 +196,14 @@ def test_jit_equals_eager():
 
 
 def test_vmap_over_conditions_equals_loop():
-    fills = jnp.asarray(RIG.task_cfg.fills)
+    """B lanes (the task's fills, repeated; each lane its own commands and key) against
+    the single rollout, lane by lane."""
+    fills = jnp.asarray(np.resize(RIG.task_cfg.fills, B))
     rng = np.random.default_rng(6)
-    U = jnp.asarray(rng.uniform(-0.5, 1.0, (10, T, 1)))
-    keys = jax.random.split(jax.random.PRNGKey(7), 10)
+    U = jnp.asarray(rng.uniform(-0.5, 1.0, (B, T, 1)))
+    keys = jax.random.split(jax.random.PRNGKey(7), B)
     batched = _roll_batch(U, fills, keys)
-    for i in [0, 4, 9]:
+    for i in [0, 4, 9, B - 1]:
         single = _roll(U[i], fills[i], keys[i])
         for a, b in zip(jax.tree.leaves(batched), jax.tree.leaves(single)):
             np.testing.assert_allclose(np.asarray(a)[i], np.asarray(b), atol=1e-9)
@@ -285,13 +290,11 @@ def test_one_newton_iteration_solves_the_wrist_constraints():
 def test_fast_head_rollouts_equal_bisection_rollouts(monkeypatch):
     """Whole rollouts with the Newton head against the same rollouts with the bisection
     head (the reference), same keys, aggressive commands: poured to 1e-6 g every step."""
-    B = 48
     U, fills = _aggressive_controls(B, 13)
     keys = jax.random.split(jax.random.PRNGKey(14), B)
-    roll = lambda: jax.jit(jax.vmap(lambda u, f, k: rollout(RIG, open_loop, u, f, k)))(U, fills, keys)
-    fast = roll()
+    fast = _roll_batch(U, jnp.asarray(fills), keys)  # the module's program (the Newton head)
     monkeypatch.setattr(water, "head", lambda th, V, R, H, guess=None: water.head_bisection(th, V, R, H))
-    ref = roll()
+    ref = jax.jit(jax.vmap(lambda u, f, k: rollout(RIG, open_loop, u, f, k)))(U, fills, keys)  # traced anew
     assert float(jnp.max(ref.poured)) > 400.0  # the cups pour hard
     np.testing.assert_allclose(np.diff(np.asarray(fast.poured), axis=1),
                                np.diff(np.asarray(ref.poured), axis=1), rtol=0, atol=1e-6)
