@@ -26,23 +26,8 @@ from gpsjax.experiment import cli as _cli  # noqa: E402
 _cli.default_cache_dir = lambda: Path(_CACHE)
 
 
-# The order pytest-xdist's loadfile hands out the files in: each worker takes the next file
-# when it is (nearly) done with its own, so the long ones go first and the short ones fill
-# in at the end. xdist would sort the files by their number of tests instead (its
-# --loadscope-reorder, on by default), which put test_sharding in the middle and one long
-# file last; pytest_configure turns that off so that this order holds.
-# test_experiment (the longest) compiles the tiny configuration's programs first; the
-# files that load them from the compilation cache (test_policy_io, the notebooks) come
-# after the long test_sharding and test_rig, which the other worker runs meanwhile.
-_ORDER = ("test_experiment.py", "test_sharding.py", "test_rig.py", "test_policy_io.py", "test_notebooks.py",
-          "test_step_rule.py", "test_host.py", "test_gmm.py", "test_policy.py", "test_ilqg.py", "test_niw.py")
-
-
-def pytest_configure(config):
-    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist
-        config.option.loadscopereorder = False
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: i for i, name in enumerate(_ORDER)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(_ORDER)))  # stable: the rest keep their order
+# The order of the files: pytest-xdist's loadfile hands them out sorted by their number of
+# tests (its --loadscope-reorder), and that order stays. Forcing the longest first
+# (test_experiment, then test_sharding) made a clean clone's suite no faster and the
+# sharding child 4.6x slower (726 s against 157 s: it then compiles beside
+# test_experiment's first compiles), close to its subprocess timeout.
