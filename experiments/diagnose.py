@@ -118,12 +118,12 @@ def response_stats(rows) -> tuple[float, float]:
     return float(np.corrcoef(pred, act)[0, 1]), float(np.polyfit(pred, act, 1)[0])
 
 
-def refit_errors(state, gps_cfg, new: int, response=None):
+def refit_errors(state, gps_cfg, new: int, response):
     """Refit every seed's dynamics as the iteration did (the buffer without its `new` newest
-    rollouts, the run's prior mixture) with gps_cfg -> [K, 5]: the one-step r errors (RMS) on
+    rollouts, the run's prior mixture) with gps_cfg: [K, 5] of the one-step r errors (RMS) on
     the fit_recent rollouts fitted and on the `new` newest, and forecast_stats on the fitted
-    ones (the spectral radius as the median over conditions, the errors as their mean);
-    with response (st, dyn -> plan_response rows [N, 4]) also those rows [K, N, 4]."""
+    ones (the spectral radius as the median over conditions, the errors as their mean); and
+    response (st, dyn -> plan_response rows [N, 4]) of the refit -> ([K, 5], [K, N, 4])."""
     @jax.jit
     def one(st):
         M = st.valid.shape[1]
@@ -137,11 +137,10 @@ def refit_errors(state, gps_cfg, new: int, response=None):
         fc = jax.vmap(forecast_stats)(dyn, nx(st.X, R, new), nx(st.U, R, new))  # [N, 3]
         e = jnp.concatenate([jnp.stack([jnp.sqrt(jnp.mean(e_fit**2)), jnp.sqrt(jnp.mean(e_new**2)),
                                         jnp.median(fc[:, 0])]), jnp.mean(fc[:, 1:], 0)])
-        return e, (None if response is None else response(st, dyn))
+        return e, response(st, dyn)
     K = jax.tree.leaves(state)[0].shape[0]
     out = [one(jax.tree.map(lambda a: a[s], state)) for s in range(K)]
-    errors = np.stack([np.asarray(e) for e, _ in out])
-    return errors if response is None else (errors, np.stack([np.asarray(r) for _, r in out]))
+    return np.stack([np.asarray(e) for e, _ in out]), np.stack([np.asarray(r) for _, r in out])
 
 
 def bias_spread(e):

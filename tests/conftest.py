@@ -28,6 +28,6 @@ _cli.default_cache_dir = lambda: Path(_CACHE)
 
 # The order of the files: pytest-xdist's loadfile hands them out sorted by their number of
 # tests (its --loadscope-reorder), and that order stays. Forcing the longest first
-# (test_experiment, then test_sharding) made a clean clone's suite no faster and the
-# sharding child 4.6x slower (726 s against 157 s: it then compiles beside
-# test_experiment's first compiles), close to its subprocess timeout.
+# (test_experiment, then test_sharding) made a clean clone's suite no faster (1891 s against
+# 1767 s). The sharding child took 726 s forced and 644 s in xdist's order, against 157 s
+# alone: why is not known yet.
