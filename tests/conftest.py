@@ -5,7 +5,19 @@ import os
 import sys
 from pathlib import Path
 
-import jax
+# LLVM's optimizations off for the tests' programs: the suite is bound by compiling
+# (tiny problems, each program run a few times), and -O0 halves XLA's CPU compile of the
+# GPS iteration (16 s -> 8 s for the stand-in rig's, 58 s -> 37 s with the MJX rig's
+# init and iteration) for a 3x slower run (0.05 -> 0.14 s an iteration); the numbers
+# move by rounding only (1.6e-10 relative after three tiny iterations). Set before JAX
+# starts its backend, and in os.environ so that every subprocess (the CLI's children,
+# the notebooks' kernels, the sharding child) compiles alike: XLA's flags are part of
+# the compilation cache's key.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
+if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
+
+import jax  # noqa: E402
 
 import gpsjax  # noqa: F401  (turns on float64)
 

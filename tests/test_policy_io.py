@@ -216,7 +216,7 @@ def test_load_policy_of_a_run_split_over_devices(run, tmp_path):
     """A 2-seed checkpoint saved over 2 devices (as a sharded run saves it) loads on one
     device, each seed its own (seed 6's arrays are twice seed 5's here)."""
     out, _ = run
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-c", _SHARDED_COPY, str(out), str(tmp_path / "two"),
                            str(ITERATIONS)], env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
