@@ -195,12 +195,14 @@ class PouringCost:
     upright: float = 1.0  # 1/rad^2 per step on the angle, end window and T
     settle: float = 0.1  # 1/(g/step)^2 on the change of grams remaining, end window and T
     end_steps: int = 6  # steps of the end window before T (0: terminal step only)
+    flow: float = 0.0  # 1/(g/step)^2 per step t < T on the change of grams remaining (pour slowly)
     action: float = 0.1  # (rad/s)^-2 per step on |u|^2
     angle_limit: float = 10.0  # 1/rad^2 per step outside [0, angle_max]
     angle_max: float = math.pi  # rad, upper joint limit
 
     def __post_init__(self):
-        check_numbers(self, ("final_l2", "final_l1", "running_l2", "upright", "settle", "action", "angle_limit"),
+        check_numbers(self, ("final_l2", "final_l1", "running_l2", "upright", "settle", "flow", "action",
+                            "angle_limit"),
                       positive=False)
         check_numbers(self, ("final_l1_alpha", "angle_max"))
         check_ints(self, ("end_steps",), lo=0)

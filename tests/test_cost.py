@@ -31,7 +31,7 @@ def np_pouring_cost(p: PouringCost, T, x, u, t):
     if t == T:
         a = p.final_l1_alpha
         return limit + end + p.final_l2 * r**2 + p.final_l1 * (math.sqrt(r**2 + a**2) - a)
-    return limit + end + p.running_l2 * r**2 + p.action * float(np.sum(u**2))
+    return limit + end + p.running_l2 * r**2 + p.flow * dr**2 + p.action * float(np.sum(u**2))
 
 
 def random_state(rng, n):
@@ -46,7 +46,7 @@ def random_params(rng):
     return PouringCost(
         final_l2=float(rng.uniform(0.5, 2)), final_l1=float(rng.uniform(1, 20)), final_l1_alpha=float(rng.uniform(1, 3)),
         running_l2=float(rng.uniform(1e-5, 1e-3)), upright=float(rng.uniform(0.5, 2)), settle=float(rng.uniform(0.05, 1)),
-        end_steps=3, action=float(rng.uniform(0.01, 1)), angle_limit=float(rng.uniform(1, 20)),
+        flow=float(rng.uniform(0.01, 0.5)), end_steps=3, action=float(rng.uniform(0.01, 1)), angle_limit=float(rng.uniform(1, 20)),
         angle_max=float(rng.uniform(2.5, 3.2)),
     )
 
@@ -222,7 +222,7 @@ def test_total_cost_matches_sum():
 def test_validation():
     for field, bad in [
         ("final_l2", -1.0), ("final_l1", float("nan")), ("running_l2", float("inf")), ("upright", -0.1),
-        ("settle", "1"), ("action", -1), ("angle_limit", None), ("final_l1_alpha", 0.0), ("angle_max", -1.0),
+        ("settle", "1"), ("flow", -0.5), ("action", -1), ("angle_limit", None), ("final_l1_alpha", 0.0), ("angle_max", -1.0),
         ("end_steps", -1), ("end_steps", 2.5), ("final_l2", True),
     ]:
         with pytest.raises(ValueError, match=field):
