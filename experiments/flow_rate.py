@@ -1,0 +1,94 @@
+"""How fast each controller pours, and how its error splits into a per-fill bias and a
+spread over scale-delay draws.
+
+    python experiments/flow_rate.py RUN_DIR [--seeds 0,1,2,3,4] [--draws 16] [--key-seed 7] [--out FILE]
+
+Each listed seed's final policy (gpsjax.load_policy) and the onset pour are rolled out in one
+program on the run's training fills under the same `--draws` delay draws
+(gpsjax.evaluate.draw_keys). Per controller: mean |error|; the rms of the per-fill mean
+error over the draws (bias) and of the per-fill standard deviation over the draws (spread);
+the peak flow (g/s, the true grams poured per control step over dt); the mean flow over the
+last `--end-steps` steps with flow before it stops; the step at which the flow stops. A
+controller whose spread is large while it pours fast leaves the delay's variation to chance:
+the scale's reading arrives after the pour is over. Prints a markdown table and writes
+--out (JSON; default RUN_DIR/evaluation/flow_rate.json).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+
+import gpsjax  # noqa: F401  (float64)
+from gpsjax.experiment import write_json
+
+app = typer.Typer(add_completion=False, rich_markup_mode=None)
+FLOWING_G_PER_S = 0.5  # a step pours when its true flow exceeds this
+
+
+def flow_stats(poured, error, dt: float, end_steps: int = 4) -> dict:
+    """poured: [D, N, T+1] true grams poured at each control step; error: [D, N] final
+    errors (g) -> the row's numbers (see the module docstring). The stop step of a rollout
+    is the last step whose flow exceeds FLOWING_G_PER_S (0 when it never pours); its end
+    flow the mean over the `end_steps` steps up to it (clipped at step 0)."""
+    poured, error = np.asarray(poured, float), np.asarray(error, float)
+    rate = np.diff(poured, axis=-1) / dt  # [D, N, T]
+    flowing = rate > FLOWING_G_PER_S
+    T = rate.shape[-1]
+    stop = np.where(flowing.any(-1), T - 1 - np.argmax(flowing[..., ::-1], -1), 0)  # [D, N]
+    idx = np.clip(stop[..., None] - np.arange(end_steps), 0, T - 1)
+    end = np.take_along_axis(rate, idx, -1).mean(-1)
+    return {"mean_abs_error_g": float(np.abs(error).mean()),
+            "bias_rms_g": float(np.sqrt((error.mean(0) ** 2).mean())),
+            "spread_rms_g": float(np.sqrt((error.std(0) ** 2).mean())),
+            "peak_flow_g_per_s": float(rate.max(-1).mean()),
+            "end_flow_g_per_s": float(end.mean()),
+            "stop_step": float(stop.mean()), "stop_step_sd_over_draws": float(stop.std(0).mean())}
+
+
+def markdown(rows: dict) -> str:
+    lines = ["| controller | mean \\|e\\| (g) | bias rms (g) | spread over draws rms (g) | peak flow (g/s) | "
+             "flow before the stop (g/s) | stop step |", "|---|---:|---:|---:|---:|---:|---:|"]
+    for name, r in rows.items():
+        lines.append(f"| {name} | {r['mean_abs_error_g']:.2f} | {r['bias_rms_g']:.2f} | {r['spread_rms_g']:.2f} | "
+                     f"{r['peak_flow_g_per_s']:.1f} | {r['end_flow_g_per_s']:.1f} | "
+                     f"{r['stop_step']:.1f} ± {r['stop_step_sd_over_draws']:.1f} |")
+    return "\n".join(lines)
+
+
+@app.command()
+def main(run_dir: Path, seeds: str = typer.Option("0,1,2,3,4", help="Seeds of the run, comma-separated."),
+         draws: int = typer.Option(16, help="Scale-delay draws per fill."),
+         key_seed: int = typer.Option(7, help="draw_keys' seed."),
+         end_steps: int = typer.Option(4, help="Steps before the stop over which the end flow is averaged."),
+         out: Optional[Path] = typer.Option(None, help="JSON file (default RUN_DIR/evaluation/flow_rate.json).")):
+    from gpsjax import evaluate as ev
+    from gpsjax.rig.rig import make_rig
+    from gpsjax.tasks.pouring import baseline_controllers
+    from gpsjax.trained import load_policy
+
+    try:
+        seed_list = [int(s) for s in seeds.split(",")]
+    except ValueError:
+        raise typer.BadParameter(f"--seeds={seeds!r}: want comma-separated integers") from None
+    pols = [load_policy(run_dir, seed=s) for s in seed_list]
+    rig_cfg, task_cfg = pols[0].rig_cfg, pols[0].task_cfg
+    fills = np.asarray(task_cfg.fills)
+    ctrls = [*pols, baseline_controllers(rig_cfg, task_cfg)["OnsetPour"]]
+    names = [f"GPS seed {s}" for s in seed_list] + ["OnsetPour"]
+    r = ev.rollout_controllers(make_rig(rig_cfg, task_cfg), ctrls, fills, ev.draw_keys(key_seed, draws, len(fills)))
+    poured, error = np.asarray(r.poured), np.asarray(r.error)
+    rows = {n: flow_stats(poured[c], error[c], task_cfg.dt, end_steps) for c, n in enumerate(names)}
+    print(markdown(rows))
+    out = out or Path(run_dir) / "evaluation" / "flow_rate.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_json(out, {"run_dir": str(run_dir), "draws": draws, "key_seed": key_seed, "dt": task_cfg.dt,
+                     "end_steps": end_steps, "controllers": rows})
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    app()

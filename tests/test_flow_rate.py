@@ -1,0 +1,52 @@
+"""experiments/flow_rate.py's numbers on hand-made pours: the flow, the stop step, and the
+split of the error into per-fill bias and spread over draws."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("_exp_flow_rate", REPO / "experiments" / "flow_rate.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_flow_stats_by_hand():
+    fr = _script()
+    dt = 0.5
+    # D = 2 draws, N = 2 fills, T = 6 steps. Fill 0 pours 10 g a step over steps 1-3 (20 g/s)
+    # on draw 0 and steps 2-4 on draw 1; fill 1 pours 1 g a step (2 g/s) over steps 0-4
+    # on both draws.
+    fast0 = np.cumsum([0, 0, 10, 10, 10, 0, 0])
+    fast1 = np.cumsum([0, 0, 0, 10, 10, 10, 0])
+    slow = np.cumsum([0, 1, 1, 1, 1, 1, 0])
+    poured = np.array([[fast0, slow], [fast1, slow]], float)  # [D, N, T+1]
+    error = np.array([[2.0, -1.0], [4.0, -3.0]])
+    s = fr.flow_stats(poured, error, dt, end_steps=2)
+    # stop steps: fill 0 at step 3 (draw 0) and 4 (draw 1); fill 1 at 4 on both
+    assert s["stop_step"] == pytest.approx((3 + 4 + 4 + 4) / 4)
+    assert s["stop_step_sd_over_draws"] == pytest.approx((0.5 + 0.0) / 2)
+    assert s["peak_flow_g_per_s"] == pytest.approx((20 + 2 + 20 + 2) / 4)
+    # the two steps up to the stop: 20 g/s both for the fast pours, 2 g/s for the slow
+    assert s["end_flow_g_per_s"] == pytest.approx((20 + 2 + 20 + 2) / 4)
+    assert s["mean_abs_error_g"] == pytest.approx(2.5)
+    # per-fill means 3 and -2, per-fill standard deviations over the draws 1 and 1
+    assert s["bias_rms_g"] == pytest.approx(np.sqrt((9 + 4) / 2))
+    assert s["spread_rms_g"] == pytest.approx(1.0)
+    # a rollout that never pours stops at step 0 and its end flow is its step 0's
+    none = fr.flow_stats(np.zeros((1, 1, 7)), np.array([[-100.0]]), dt)
+    assert none["stop_step"] == 0 and none["end_flow_g_per_s"] == 0 and none["peak_flow_g_per_s"] == 0
+
+
+def test_markdown_has_a_row_per_controller():
+    fr = _script()
+    row = dict(mean_abs_error_g=1, bias_rms_g=1, spread_rms_g=1, peak_flow_g_per_s=1, end_flow_g_per_s=1,
+               stop_step=1, stop_step_sd_over_draws=0)
+    text = fr.markdown({"GPS seed 0": row, "OnsetPour": row})
+    assert text.count("\n") == 3 and "| OnsetPour |" in text
