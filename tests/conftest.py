@@ -38,6 +38,16 @@ from gpsjax.experiment import cli as _cli  # noqa: E402
 _cli.default_cache_dir = lambda: Path(_CACHE)
 
 
+def experiment_script(name: str):
+    """experiments/<name>.py as a module (experiments/ is no package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"_exp_{name}", Path(_REPO) / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 # The order of the files: pytest-xdist's loadfile hands them out sorted by their number of
 # tests (its --loadscope-reorder), and that order stays. Forcing the longest first
 # (test_experiment, then test_sharding) made a clean clone's suite no faster (1891 s against

@@ -1,24 +1,14 @@
 """experiments/flow_rate.py's numbers on hand-made pours: the flow, the stop step, and the
 split of the error into per-fill bias and spread over draws."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("_exp_flow_rate", REPO / "experiments" / "flow_rate.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from conftest import experiment_script
 
 
 def test_flow_stats_by_hand():
-    fr = _script()
+    fr = experiment_script("flow_rate")
     dt = 0.5
     # D = 2 draws, N = 2 fills, T = 6 steps. Fill 0 pours 10 g a step over steps 1-3 (20 g/s)
     # on draw 0 and steps 2-4 on draw 1; fill 1 pours 1 g a step (2 g/s) over steps 0-4
@@ -45,7 +35,7 @@ def test_flow_stats_by_hand():
 
 
 def test_markdown_has_a_row_per_controller():
-    fr = _script()
+    fr = experiment_script("flow_rate")
     row = dict(mean_abs_error_g=1, bias_rms_g=1, spread_rms_g=1, peak_flow_g_per_s=1, end_flow_g_per_s=1,
                stop_step=1, stop_step_sd_over_draws=0)
     text = fr.markdown({"GPS seed 0": row, "OnsetPour": row})

@@ -1,22 +1,14 @@
 """experiments/history_figure.py on hand-made results.json files: panels by scale window,
 lines by n, the plotted means and intervals equal to hand-computed ones."""
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from conftest import experiment_script
 
-
-def _script():
-    spec = importlib.util.spec_from_file_location("_exp_history_figure", REPO / "experiments" / "history_figure.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _run(tmp_path, name, n, window, per_iteration, **rig):
@@ -32,7 +24,7 @@ def _run(tmp_path, name, n, window, per_iteration, **rig):
 
 
 def test_plotted_means_and_intervals(tmp_path):
-    hf = _script()
+    hf = experiment_script("history_figure")
     a4 = [[30.0, 20.0, 10.0], [6.0, 4.0, 2.0]]
     a1 = [[10.0, 12.0, 14.0], [3.0, None, 5.0]]  # a null (non-finite) seed is left out
     runs = [_run(tmp_path, "n4", 4, (0.5, 1.0), a4), _run(tmp_path, "n1", 1, (0.5, 1.0), a1),
@@ -74,7 +66,7 @@ def test_t_quantiles_and_the_interval_against_scipy():
 def test_labelled_runs_on_two_rigs(tmp_path):
     """LABEL=RUN_DIR: lines by label in the order given, a panel per rig setting that differs
     (here the cup's radius), with its value in the title."""
-    hf = _script()
+    hf = experiment_script("history_figure")
     w = (0.5, 1.0)
     runs = [_run(tmp_path, "a", 4, w, [[9.0, 7.0]], cup_radius_cm=4.0),
             _run(tmp_path, "b", 4, w, [[5.0, 3.0]], cup_radius_cm=4.0),

@@ -7,7 +7,6 @@ of the same shape as the evaluate.py call below, so the file compiles few progra
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import shutil
@@ -28,6 +27,7 @@ from gpsjax import evaluate as ev
 from gpsjax import experiment as ex
 from gpsjax import history
 import notebook_utils as nbu
+from conftest import experiment_script
 from gpsjax.policy import init_policy, policy_apply
 from gpsjax.policy import numpy_policy
 from gpsjax.rig.rig import make_rig
@@ -39,13 +39,6 @@ ITERATIONS, EVAL = 2, 4
 DRAWS = 2
 runner = CliRunner()
 
-
-def _script(name: str):
-    """experiments/<name>.py as a module (experiments/ is no package)."""
-    spec = importlib.util.spec_from_file_location(f"_exp_{name}", REPO / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -298,7 +291,7 @@ def evaluated(run, recorded, tmp_path_factory):
     dest = tmp_path_factory.mktemp("evaluation")
     args = [str(out), "--draws", str(DRAWS), "--fills", ",".join(repr(float(f)) for f in fills),
             "--animate", "--render", "draw", "--out", str(dest)]
-    res = runner.invoke(_script("evaluate").app, args)
+    res = runner.invoke(experiment_script("evaluate").app, args)
     assert res.exit_code == 0, res.output
     return res.output, dest, fills
 
@@ -336,7 +329,7 @@ def test_evaluate_writes_the_animation_with_a_frame_per_step(evaluated):
 
 def test_evaluate_on_another_rig_and_bad_values(run, tmp_path):
     out, _ = run
-    app = _script("evaluate").app
+    app = experiment_script("evaluate").app
     bad = [
         ([str(tmp_path / "nope")], ["RUN_DIR", "no run at"]),
         ([str(tmp_path)], ["RUN_DIR", "not a run directory"]),
@@ -434,7 +427,7 @@ def test_diagnose_forecast_and_bias_spread_by_hand():
     its final-r error and spectral radius, and bias / spread of a hand-made error table."""
     from gpsjax.dynamics import LinearGaussianDynamics
 
-    d = _script("diagnose")
+    d = experiment_script("diagnose")
     rng = np.random.default_rng(3)
     T, dx, du, R = 5, 4, 1, 3
     F = rng.normal(scale=0.4, size=(T, dx, dx + du))
