@@ -17,13 +17,19 @@ TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
 if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
 
+
+def xla_flags_with_devices(n: int) -> str:
+    """This process's XLA_FLAGS (the tests' compile flags above) plus n host CPU devices:
+    for a subprocess that checks a run split over devices."""
+    return f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n}".strip()
+
 import jax  # noqa: E402
 
 import gpsjax  # noqa: F401  (turns on float64)
 
 _REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(_REPO, "notebooks"))
-_CACHE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache")
+_CACHE = os.path.join(_REPO, ".jax_cache")
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
@@ -51,5 +57,6 @@ def experiment_script(name: str):
 # The order of the files: pytest-xdist's loadfile hands them out sorted by their number of
 # tests (its --loadscope-reorder), and that order stays. Forcing the longest first
 # (test_experiment, then test_sharding) made a clean clone's suite no faster (1891 s against
-# 1767 s). The sharding child took 726 s forced and 644 s in xdist's order, against 157 s
-# alone: why is not known yet.
+# 1767 s). The sharding child took 726 s forced and 644 s in xdist's order. It compiles
+# everything cold (its device count is part of the cache key): alone, on a cold cache, it
+# took 376 s at -O3 and 208 s at -O0, and about twice that beside the other worker.

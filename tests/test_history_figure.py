@@ -10,7 +10,6 @@ import pytest
 from conftest import experiment_script
 
 
-
 def _run(tmp_path, name, n, window, per_iteration, **rig):
     """A run dir with a results.json: per_iteration[i] = the K seeds' eval mean |error|."""
     d = tmp_path / name

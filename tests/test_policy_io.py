@@ -27,7 +27,7 @@ from gpsjax import evaluate as ev
 from gpsjax import experiment as ex
 from gpsjax import history
 import notebook_utils as nbu
-from conftest import experiment_script
+from conftest import experiment_script, xla_flags_with_devices
 from gpsjax.policy import init_policy, policy_apply
 from gpsjax.policy import numpy_policy
 from gpsjax.rig.rig import make_rig
@@ -38,7 +38,6 @@ RIG, TASK, GPS = nbu.gps_configs(small=True)
 ITERATIONS, EVAL = 2, 4
 DRAWS = 2
 runner = CliRunner()
-
 
 
 @pytest.fixture(scope="module")
@@ -209,7 +208,7 @@ def test_load_policy_of_a_run_split_over_devices(run, tmp_path):
     """A 2-seed checkpoint saved over 2 devices (as a sharded run saves it) loads on one
     device, each seed its own (seed 6's arrays are twice seed 5's here)."""
     out, _ = run
-    env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    env = {**os.environ, "XLA_FLAGS": xla_flags_with_devices(2), "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-c", _SHARDED_COPY, str(out), str(tmp_path / "two"),
                            str(ITERATIONS)], env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -28,6 +28,7 @@ from jax import lax
 
 import gpsjax  # noqa: F401  (float64)
 from gpsjax import sharding as sh
+from conftest import xla_flags_with_devices
 
 REPO = Path(__file__).resolve().parent.parent
 NUM_DEVICES, NUM_SEEDS, ITERS = 4, 8, 2
@@ -211,7 +212,7 @@ def experiment_child() -> dict:
 
 @pytest.fixture(scope="module")
 def report():
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={NUM_DEVICES}",
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags_with_devices(NUM_DEVICES),
                JAX_COMPILATION_CACHE_DIR=str(REPO / ".jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
                PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "notebooks"), os.environ.get("PYTHONPATH", "")]))
     proc = subprocess.run([sys.executable, str(Path(__file__).resolve())], env=env, cwd=REPO,
