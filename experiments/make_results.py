@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from gpsjax.config import RigConfig, TaskConfig
-from gpsjax.tasks.baselines import PID, OnsetPour
+from gpsjax.tasks.pouring import baseline_controllers
 from gpsjax.evaluate import run_controller
 from gpsjax.experiment import summarize, upgrade_config
 from gpsjax.rig.rig import make_rig
@@ -160,10 +160,9 @@ def main():
               "| controller | final mean / max abs error (g) | errors per condition (g) |", "|---|---|---|"]
     rig_cfg, task_cfg = RigConfig(), TaskConfig()
     rig = make_rig(rig_cfg, task_cfg)
-    for name, ctrl in [("PID on the delayed reading (GPS's initial controller)",
-                        PID(dt=task_cfg.dt, max_velocity=rig_cfg.max_velocity)),
-                       ("Onset pour (hand-tuned, knows the cup's geometry)",
-                        OnsetPour.for_configs(rig_cfg, task_cfg))]:
+    base = baseline_controllers(rig_cfg, task_cfg)
+    for name, ctrl in [("PID on the delayed reading (GPS's initial controller)", base["PID"]),
+                       ("Onset pour (hand-tuned, knows the cup's geometry)", base["OnsetPour"])]:
         e = np.asarray(run_controller(rig, ctrl, task_cfg.fills, jax.random.PRNGKey(a.baseline_seed)).error)
         lines.append(f"| {name} | {np.abs(e).mean():.1f} / {np.abs(e).max():.1f} | "
                      + " ".join(f"{x:+.1f}" for x in e) + " |")

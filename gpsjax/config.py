@@ -219,11 +219,16 @@ class TaskConfig:
     fill_max_g: float = 400.0
     target_g: float = 100.0
     cost: PouringCost = PouringCost()
+    # rad/s, the initial PID's command limit (the data's first controller and the PID
+    # baseline); None: the rig's max_velocity. A low limit starts GPS in a slow pour.
+    pid_max_velocity: float | None = None
 
     def __post_init__(self):
         check_ints(self, ("horizon", "num_conditions"))
         check_instances(self, cost=PouringCost)
         check_numbers(self, ("rate_hz", "fill_min_g", "fill_max_g", "target_g"), upper=1e6)
+        if self.pid_max_velocity is not None:
+            check_numbers(self, ("pid_max_velocity",))
         _check(self.fill_min_g <= self.fill_max_g, "fill_min_g", self.fill_min_g,
                f"must not exceed fill_max_g={self.fill_max_g}")
         _check(self.target_g < self.fill_min_g, "target_g", self.target_g,
@@ -243,6 +248,8 @@ def check_compatible(rig: RigConfig, task: TaskConfig) -> None:
     _check(task.fill_max_g <= rig.capacity_g, "fill_max_g", task.fill_max_g,
            f"above the cup's capacity pi R^2 H = {rig.capacity_g:.1f} g "
            f"(cup_radius_cm={rig.cup_radius_cm}, cup_height_cm={rig.cup_height_cm})")
+    _check(task.pid_max_velocity is None or task.pid_max_velocity <= rig.max_velocity, "pid_max_velocity",
+           task.pid_max_velocity, f"above the rig's command limit (max_velocity={rig.max_velocity})")
     _check(_is_multiple(task.dt, 1.0 / rig.scale_rate_hz), "rate_hz", task.rate_hz,
            f"the control period must be a whole number of scale samples "
            f"(scale_rate_hz={rig.scale_rate_hz})")

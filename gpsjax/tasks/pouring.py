@@ -47,11 +47,18 @@ def pouring_cost(task_cfg: TaskConfig, max_velocity: float) -> Callable:
     return cost
 
 
+def initial_pid(task_cfg: TaskConfig, max_velocity: float, noise_std: float = 0.0) -> PID:
+    """The initial controller: PID at the task's rate, its commands limited to
+    task_cfg.pid_max_velocity (None: the rig's max_velocity)."""
+    limit = max_velocity if task_cfg.pid_max_velocity is None else min(task_cfg.pid_max_velocity, max_velocity)
+    return PID(dt=task_cfg.dt, noise_std=noise_std, max_velocity=limit)
+
+
 def pouring_problem(task_cfg: TaskConfig, gps_cfg: GPSConfig, rollout_fn: Optional[Callable],
                     max_velocity: float = 1.0) -> Problem:
     """The pouring problem on rollout_fn(policy, carry0, fill, key) (the MJX rig's, a host
     rig's (None: collected on the host) or a stand-in's)."""
-    pid = PID(dt=task_cfg.dt, max_velocity=max_velocity)
+    pid = initial_pid(task_cfg, max_velocity)
     return Problem(cost=pouring_cost(task_cfg, max_velocity),
                    conditions=jnp.asarray(task_cfg.fills, jnp.float64), T=task_cfg.horizon, du=DU,
                    obs_dim=OBS_DIM, max_command=max_velocity,
@@ -62,9 +69,10 @@ def pouring_problem(task_cfg: TaskConfig, gps_cfg: GPSConfig, rollout_fn: Option
 def baseline_controllers(rig_cfg: RigConfig, task_cfg: TaskConfig, noise_std: float = 0.0) -> dict:
     """The two baselines for a rig and task: {"PID": PID, "OnsetPour": OnsetPour}.
 
-    PID runs on the delayed reading at the task's rate; OnsetPour knows this rig's cup.
+    PID (initial_pid, GPS's initial controller) runs on the delayed reading at the task's
+    rate; OnsetPour knows this rig's cup.
     """
-    return {"PID": PID(dt=task_cfg.dt, noise_std=noise_std, max_velocity=rig_cfg.max_velocity),
+    return {"PID": initial_pid(task_cfg, rig_cfg.max_velocity, noise_std),
             "OnsetPour": OnsetPour.for_configs(rig_cfg, task_cfg, noise_std=noise_std)}
 
 
