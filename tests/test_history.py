@@ -60,3 +60,20 @@ def test_pid_noise_and_clip():
     assert us.mean() == pytest.approx(pid.kp * 10.0, abs=0.02) and us.std() == pytest.approx(0.3, rel=0.05)
     big = PID()(PID().init(), jnp.array([0.0, 1e4, 0.0, 0.0]), 0, keys[0])[1]
     assert float(big[0]) == pid.max_velocity
+
+
+def test_initial_pid_limit_is_the_tasks_or_the_rigs():
+    """task.pid_max_velocity limits the data's first controller and the PID baseline alike;
+    None keeps the rig's limit. A full-scale error then commands exactly the limit."""
+    from gpsjax.config import RigConfig, TaskConfig
+    from gpsjax.gps import GPSConfig
+    from gpsjax.tasks.pouring import baseline_controllers, pouring_problem
+
+    s = jnp.array([0.0, 1e4, 0.0, 0.0])
+    for limit, want in ((None, 0.8), (0.1, 0.1)):
+        task, rig = TaskConfig(pid_max_velocity=limit), RigConfig(max_velocity=0.8)
+        first = pouring_problem(task, GPSConfig(), None, max_velocity=rig.max_velocity).initial_controller(0.0)
+        base = baseline_controllers(rig, task)["PID"]
+        for pid in (first, base):
+            assert float(pid(pid.init(), s, 0, jax.random.PRNGKey(0))[1][0]) == pytest.approx(want)
+            assert float(pid(pid.init(), -s, 0, jax.random.PRNGKey(0))[1][0]) == pytest.approx(-want)

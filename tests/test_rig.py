@@ -229,7 +229,8 @@ BAD_RIG = [
     ("joint_max", 4.0), ("drop_height_cm", float("nan")),
 ]
 BAD_TASK = [("horizon", 0), ("cost", None), ("num_conditions", -3), ("target_g", 250.0),
-            ("fill_min_g", 500.0), ("rate_hz", -2.0)]
+            ("fill_min_g", 500.0), ("rate_hz", -2.0), ("pid_max_velocity", 0.0),
+            ("pid_max_velocity", float("inf"))]
 
 
 @pytest.mark.parametrize("field,value", BAD_RIG)
@@ -249,6 +250,8 @@ def test_fill_above_capacity_raises():
         make_rig(RigConfig(cup_radius_cm=2.0), TaskConfig())
     with pytest.raises(ValueError, match="rate_hz"):
         make_rig(RigConfig(), TaskConfig(rate_hz=3.0))
+    with pytest.raises(ValueError, match="pid_max_velocity=1.5.*max_velocity=1.0"):
+        make_rig(RigConfig(max_velocity=1.0), TaskConfig(pid_max_velocity=1.5))
 
 
 def _aggressive_controls(B, seed):
