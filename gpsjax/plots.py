@@ -39,7 +39,8 @@ def _errors(results: dict):
     return its, e
 
 
-def _save(fig: Figure, path) -> None:
+def save_figure(fig: Figure, path) -> None:
+    """fig as a PNG at path, atomically (a temporary file renamed over it)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
@@ -84,7 +85,7 @@ def plot_errors(results: dict, path=None, tolerance: float = TOLERANCE_G) -> Fig
     if N <= 12:
         ax.legend(title="initial fill", fontsize=7, title_fontsize=7, ncol=2, loc="best")
     if path is not None:
-        _save(fig, path)
+        save_figure(fig, path)
     return fig
 
 
@@ -114,7 +115,7 @@ def plot_mean_std(results: dict, path=None, tolerance: float = TOLERANCE_G) -> F
                  + (f" (over {K} seeds x conditions)" if K > 1 else ""))
     ax.legend(fontsize=8)
     if path is not None:
-        _save(fig, path)
+        save_figure(fig, path)
     return fig
 
 
@@ -157,7 +158,7 @@ def plot_history_ablation(runs: Mapping[str, dict], path=None, log: bool = True,
     ax.set_title("History length n")
     ax.legend(fontsize=8)
     if path is not None:
-        _save(fig, path)
+        save_figure(fig, path)
     return fig
 
 
@@ -190,5 +191,5 @@ def plot_error_distribution(evaluation: dict, path=None, tolerance: float = TOLE
     ax.set_title(f"Error per fill over {D} delay draw{'s' if D > 1 else ''}")
     ax.legend(fontsize=8, loc="best")
     if path is not None:
-        _save(fig, path)
+        save_figure(fig, path)
     return fig

@@ -40,3 +40,30 @@ def test_markdown_has_a_row_per_controller():
                stop_step=1, stop_step_sd_over_draws=0)
     text = fr.markdown({"GPS seed 0": row, "OnsetPour": row})
     assert text.count("\n") == 3 and "| OnsetPour |" in text
+
+
+def test_flow_figure_plots_each_seed_and_the_onset_pour(tmp_path):
+    import json
+
+    import typer
+
+    ff = experiment_script("flow_figure")
+    row = lambda e, f: dict(mean_abs_error_g=e, end_flow_g_per_s=f)
+    for name, seeds in (("a", 3), ("b", 2)):
+        d = tmp_path / name / "evaluation"
+        d.mkdir(parents=True)
+        ctrls = {f"GPS seed {s}": row(1.0 + s, 10.0 * (s + 1)) for s in range(seeds)}
+        ctrls["OnsetPour"] = row(2.0, 7.0)
+        (d / "flow_rate.json").write_text(json.dumps({"controllers": ctrls}))
+    runs = dict(ff.load(a) for a in (f"first={tmp_path / 'a'}", str(tmp_path / "b")))
+    assert list(runs) == ["first", "b"]
+    out = tmp_path / "fig" / "flow.png"
+    fig = ff.plot_flow_error(runs, out)
+    ax = fig.axes[0]
+    # run a's seeds at (10, 1), (20, 2), (30, 3) and its onset pour at (7, 2); run b's 2 seeds
+    np.testing.assert_allclose(ax.collections[0].get_offsets(), [[10, 1], [20, 2], [30, 3]])
+    np.testing.assert_allclose(ax.collections[1].get_offsets(), [[7, 2]])
+    assert len(ax.collections[2].get_offsets()) == 2
+    assert out.is_file() and out.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(typer.BadParameter, match="flow_rate.py"):
+        ff.load(str(tmp_path / "missing"))
