@@ -23,40 +23,10 @@ import numpy as np
 import typer
 
 import gpsjax  # noqa: F401  (float64)
+from gpsjax.evaluate import flow_markdown, flow_stats
 from gpsjax.experiment import write_json
 
 app = typer.Typer(add_completion=False, rich_markup_mode=None)
-FLOWING_G_PER_S = 0.5  # a step pours when its true flow exceeds this
-
-
-def flow_stats(poured, error, dt: float, end_steps: int = 4) -> dict:
-    """poured: [D, N, T+1] true grams poured at each control step; error: [D, N] final
-    errors (g) -> the row's numbers (see the module docstring). The stop step of a rollout
-    is the last step whose flow exceeds FLOWING_G_PER_S (0 when it never pours); its end
-    flow the mean over the `end_steps` steps up to it (clipped at step 0)."""
-    poured, error = np.asarray(poured, float), np.asarray(error, float)
-    rate = np.diff(poured, axis=-1) / dt  # [D, N, T]
-    flowing = rate > FLOWING_G_PER_S
-    T = rate.shape[-1]
-    stop = np.where(flowing.any(-1), T - 1 - np.argmax(flowing[..., ::-1], -1), 0)  # [D, N]
-    idx = np.clip(stop[..., None] - np.arange(end_steps), 0, T - 1)
-    end = np.take_along_axis(rate, idx, -1).mean(-1)
-    return {"mean_abs_error_g": float(np.abs(error).mean()),
-            "bias_rms_g": float(np.sqrt((error.mean(0) ** 2).mean())),
-            "spread_rms_g": float(np.sqrt((error.std(0) ** 2).mean())),
-            "peak_flow_g_per_s": float(rate.max(-1).mean()),
-            "end_flow_g_per_s": float(end.mean()),
-            "stop_step": float(stop.mean()), "stop_step_sd_over_draws": float(stop.std(0).mean())}
-
-
-def markdown(rows: dict) -> str:
-    lines = ["| controller | mean \\|e\\| (g) | bias rms (g) | spread over draws rms (g) | peak flow (g/s) | "
-             "flow before the stop (g/s) | stop step |", "|---|---:|---:|---:|---:|---:|---:|"]
-    for name, r in rows.items():
-        lines.append(f"| {name} | {r['mean_abs_error_g']:.2f} | {r['bias_rms_g']:.2f} | {r['spread_rms_g']:.2f} | "
-                     f"{r['peak_flow_g_per_s']:.1f} | {r['end_flow_g_per_s']:.1f} | "
-                     f"{r['stop_step']:.1f} ± {r['stop_step_sd_over_draws']:.1f} |")
-    return "\n".join(lines)
 
 
 @app.command()
@@ -82,7 +52,7 @@ def main(run_dir: Path, seeds: str = typer.Option("0,1,2,3,4", help="Seeds of th
     r = ev.rollout_controllers(make_rig(rig_cfg, task_cfg), ctrls, fills, ev.draw_keys(key_seed, draws, len(fills)))
     poured, error = np.asarray(r.poured), np.asarray(r.error)
     rows = {n: flow_stats(poured[c], error[c], task_cfg.dt, end_steps) for c, n in enumerate(names)}
-    print(markdown(rows))
+    print(flow_markdown(rows))
     out = out or Path(run_dir) / "evaluation" / "flow_rate.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, {"run_dir": str(run_dir), "draws": draws, "key_seed": key_seed, "dt": task_cfg.dt,

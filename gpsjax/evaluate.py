@@ -153,3 +153,40 @@ def compare_controllers(rig: Rig, ctrls: dict, fills, draws: int, seed: int = 0,
                                   for i, f in enumerate(fills)]}
     return {"fills_g": fills.tolist(), "draws": int(draws), "key_seed": int(seed),
             "tolerance_g": float(tolerance), "controllers": out}, r
+
+
+FLOWING_G_PER_S = 0.5  # a step pours when its true flow exceeds this
+
+
+def flow_stats(poured, error, dt: float, end_steps: int = 4) -> dict:
+    """poured: [D, N, T+1] true grams poured at each control step; error: [D, N] final
+    errors (g) -> {mean_abs_error_g; bias_rms_g: rms over fills of the mean error over the
+    draws; spread_rms_g: rms over fills of the sd over the draws; peak_flow_g_per_s;
+    end_flow_g_per_s; stop_step, stop_step_sd_over_draws} (experiments/flow_rate.py). The
+    stop step of a rollout is the last step whose flow exceeds FLOWING_G_PER_S (0 when it
+    never pours); its end flow the mean over the `end_steps` steps up to it (clipped at
+    step 0)."""
+    poured, error = np.asarray(poured, float), np.asarray(error, float)
+    rate = np.diff(poured, axis=-1) / dt  # [D, N, T]
+    flowing = rate > FLOWING_G_PER_S
+    T = rate.shape[-1]
+    stop = np.where(flowing.any(-1), T - 1 - np.argmax(flowing[..., ::-1], -1), 0)  # [D, N]
+    idx = np.clip(stop[..., None] - np.arange(end_steps), 0, T - 1)
+    end = np.take_along_axis(rate, idx, -1).mean(-1)
+    return {"mean_abs_error_g": float(np.abs(error).mean()),
+            "bias_rms_g": float(np.sqrt((error.mean(0) ** 2).mean())),
+            "spread_rms_g": float(np.sqrt((error.std(0) ** 2).mean())),
+            "peak_flow_g_per_s": float(rate.max(-1).mean()),
+            "end_flow_g_per_s": float(end.mean()),
+            "stop_step": float(stop.mean()), "stop_step_sd_over_draws": float(stop.std(0).mean())}
+
+
+def flow_markdown(rows: dict) -> str:
+    """{controller name: flow_stats row} -> a markdown table, a row per controller."""
+    lines = ["| controller | mean \\|e\\| (g) | bias rms (g) | spread over draws rms (g) | peak flow (g/s) | "
+             "flow before the stop (g/s) | stop step |", "|---|---:|---:|---:|---:|---:|---:|"]
+    for name, r in rows.items():
+        lines.append(f"| {name} | {r['mean_abs_error_g']:.2f} | {r['bias_rms_g']:.2f} | {r['spread_rms_g']:.2f} | "
+                     f"{r['peak_flow_g_per_s']:.1f} | {r['end_flow_g_per_s']:.1f} | "
+                     f"{r['stop_step']:.1f} ± {r['stop_step_sd_over_draws']:.1f} |")
+    return "\n".join(lines)

@@ -1,14 +1,15 @@
-"""experiments/flow_rate.py's numbers on hand-made pours: the flow, the stop step, and the
-split of the error into per-fill bias and spread over draws."""
+"""gpsjax.evaluate.flow_stats (experiments/flow_rate.py's numbers) on hand-made pours: the
+flow, the stop step, and the split of the error into per-fill bias and spread over draws;
+experiments/flow_figure.py and experiments/baselines.py on top of them."""
 
 import numpy as np
 import pytest
 
 from conftest import experiment_script
+from gpsjax import evaluate as ev
 
 
 def test_flow_stats_by_hand():
-    fr = experiment_script("flow_rate")
     dt = 0.5
     # D = 2 draws, N = 2 fills, T = 6 steps. Fill 0 pours 10 g a step over steps 1-3 (20 g/s)
     # on draw 0 and steps 2-4 on draw 1; fill 1 pours 1 g a step (2 g/s) over steps 0-4
@@ -18,7 +19,7 @@ def test_flow_stats_by_hand():
     slow = np.cumsum([0, 1, 1, 1, 1, 1, 0])
     poured = np.array([[fast0, slow], [fast1, slow]], float)  # [D, N, T+1]
     error = np.array([[2.0, -1.0], [4.0, -3.0]])
-    s = fr.flow_stats(poured, error, dt, end_steps=2)
+    s = ev.flow_stats(poured, error, dt, end_steps=2)
     # stop steps: fill 0 at step 3 (draw 0) and 4 (draw 1); fill 1 at 4 on both
     assert s["stop_step"] == pytest.approx((3 + 4 + 4 + 4) / 4)
     assert s["stop_step_sd_over_draws"] == pytest.approx((0.5 + 0.0) / 2)
@@ -30,15 +31,14 @@ def test_flow_stats_by_hand():
     assert s["bias_rms_g"] == pytest.approx(np.sqrt((9 + 4) / 2))
     assert s["spread_rms_g"] == pytest.approx(1.0)
     # a rollout that never pours stops at step 0 and its end flow is its step 0's
-    none = fr.flow_stats(np.zeros((1, 1, 7)), np.array([[-100.0]]), dt)
+    none = ev.flow_stats(np.zeros((1, 1, 7)), np.array([[-100.0]]), dt)
     assert none["stop_step"] == 0 and none["end_flow_g_per_s"] == 0 and none["peak_flow_g_per_s"] == 0
 
 
 def test_markdown_has_a_row_per_controller():
-    fr = experiment_script("flow_rate")
     row = dict(mean_abs_error_g=1, bias_rms_g=1, spread_rms_g=1, peak_flow_g_per_s=1, end_flow_g_per_s=1,
                stop_step=1, stop_step_sd_over_draws=0)
-    text = fr.markdown({"GPS seed 0": row, "OnsetPour": row})
+    text = ev.flow_markdown({"GPS seed 0": row, "OnsetPour": row})
     assert text.count("\n") == 3 and "| OnsetPour |" in text
 
 
@@ -67,3 +67,16 @@ def test_flow_figure_plots_each_seed_and_the_onset_pour(tmp_path):
     assert out.is_file() and out.read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(typer.BadParameter, match="flow_rate.py"):
         ff.load(str(tmp_path / "missing"))
+
+
+def test_baselines_take_rig_and_task_overrides_and_refuse_bad_ones():
+    bl = experiment_script("baselines")
+    rig, task = bl.configs(["rig.cup_radius_cm=5", "task.pid_max_velocity=0.1", "task.target_g=50"])
+    assert (rig.cup_radius_cm, task.pid_max_velocity, task.target_g) == (5.0, 0.1, 50.0)
+    assert bl.configs([]) == (bl.RigConfig(), bl.TaskConfig())
+    with pytest.raises(ValueError, match="gps.lam=1.*rig. and task."):
+        bl.configs(["gps.lam=1"])
+    with pytest.raises(ValueError, match="pid_max_velocity=2"):
+        bl.configs(["task.pid_max_velocity=2"])  # above the rig's 1 rad/s
+    with pytest.raises(ValueError, match="fill_max_g"):
+        bl.configs(["rig.cup_radius_cm=2"])  # 400 g does not fit
