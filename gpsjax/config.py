@@ -195,7 +195,7 @@ class PouringCost:
     upright: float = 1.0  # 1/rad^2 per step on the angle, end window and T
     settle: float = 0.1  # 1/(g/step)^2 on the change of grams remaining, end window and T
     end_steps: int = 6  # steps of the end window before T (0: terminal step only)
-    flow: float = 0.0  # 1/(g/step)^2 per step t < T on the change of grams remaining (pour slowly)
+    flow: float = 0.1  # 1/(g/step)^2 per step t < T on the change of grams remaining (pour slowly)
     action: float = 0.1  # (rad/s)^-2 per step on |u|^2
     angle_limit: float = 10.0  # 1/rad^2 per step outside [0, angle_max]
     angle_max: float = math.pi  # rad, upper joint limit
@@ -206,6 +206,11 @@ class PouringCost:
                       positive=False)
         check_numbers(self, ("final_l1_alpha", "angle_max"))
         check_ints(self, ("end_steps",), lo=0)
+
+
+# TaskConfig fields made later, as a run recorded before them ran without them
+# (gpsjax.experiment.upgrade_config); dotted: cost.flow is PouringCost.flow
+TASK_ABSENT_FIELDS = {"pid_max_velocity": None, "cost.flow": 0.0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -220,8 +225,9 @@ class TaskConfig:
     target_g: float = 100.0
     cost: PouringCost = PouringCost()
     # rad/s, the initial PID's command limit (the data's first controller and the PID
-    # baseline); None: the rig's max_velocity. A low limit starts GPS in a slow pour.
-    pid_max_velocity: float | None = None
+    # baseline), at most the rig's max_velocity; None: the rig's. A slow tilt starts GPS
+    # in a slow pour, the only kind the delayed scale can stop precisely (RESULTS.md).
+    pid_max_velocity: float | None = 0.1
 
     def __post_init__(self):
         check_ints(self, ("horizon", "num_conditions"))
@@ -248,8 +254,6 @@ def check_compatible(rig: RigConfig, task: TaskConfig) -> None:
     _check(task.fill_max_g <= rig.capacity_g, "fill_max_g", task.fill_max_g,
            f"above the cup's capacity pi R^2 H = {rig.capacity_g:.1f} g "
            f"(cup_radius_cm={rig.cup_radius_cm}, cup_height_cm={rig.cup_height_cm})")
-    _check(task.pid_max_velocity is None or task.pid_max_velocity <= rig.max_velocity, "pid_max_velocity",
-           task.pid_max_velocity, f"above the rig's command limit (max_velocity={rig.max_velocity})")
     _check(_is_multiple(task.dt, 1.0 / rig.scale_rate_hz), "rate_hz", task.rate_hz,
            f"the control period must be a whole number of scale samples "
            f"(scale_rate_hz={rig.scale_rate_hz})")

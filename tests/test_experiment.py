@@ -819,3 +819,10 @@ def test_upgrade_config_reads_absent_fields_as_before_them():
     assert kept["gps"]["dynamics"]["mean"] == "empirical" and kept["gps"]["sample_held"] is True
     from gpsjax.config import from_json
     assert from_json(gps.GPSConfig, new["gps"]).dynamics.mean == "posterior"
+    # the task's later fields: the full-speed initial PID and no flow price, unless recorded
+    assert new["task"]["pid_max_velocity"] is None and new["task"]["cost"] == {"flow": 0.0}
+    t = from_json(TaskConfig, ex.upgrade_config({"task": {"cost": {"final_l2": 2.0}}, "gps": {}})["task"])
+    assert t.pid_max_velocity is None and t.cost.flow == 0.0 and t.cost.final_l2 == 2.0
+    t = from_json(TaskConfig, ex.upgrade_config({"task": {"pid_max_velocity": 0.2, "cost": {"flow": 0.3}},
+                                                  "gps": {}})["task"])
+    assert (t.pid_max_velocity, t.cost.flow) == (0.2, 0.3)

@@ -76,7 +76,7 @@ def test_baselines_take_rig_and_task_overrides_and_refuse_bad_ones():
     assert bl.configs([]) == (bl.RigConfig(), bl.TaskConfig())
     with pytest.raises(ValueError, match="gps.lam=1.*rig. and task."):
         bl.configs(["gps.lam=1"])
-    with pytest.raises(ValueError, match="pid_max_velocity=2"):
-        bl.configs(["task.pid_max_velocity=2"])  # above the rig's 1 rad/s
+    with pytest.raises(ValueError, match="pid_max_velocity=-1"):
+        bl.configs(["task.pid_max_velocity=-1"])
     with pytest.raises(ValueError, match="fill_max_g"):
         bl.configs(["rig.cup_radius_cm=2"])  # 400 g does not fit

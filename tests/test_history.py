@@ -63,14 +63,14 @@ def test_pid_noise_and_clip():
 
 
 def test_initial_pid_limit_is_the_tasks_or_the_rigs():
-    """task.pid_max_velocity limits the data's first controller and the PID baseline alike;
-    None keeps the rig's limit. A full-scale error then commands exactly the limit."""
+    """task.pid_max_velocity limits the data's first controller and the PID baseline alike,
+    at most the rig's limit; None keeps the rig's. A full-scale error commands the limit."""
     from gpsjax.config import RigConfig, TaskConfig
     from gpsjax.gps import GPSConfig
     from gpsjax.tasks.pouring import baseline_controllers, pouring_problem
 
     s = jnp.array([0.0, 1e4, 0.0, 0.0])
-    for limit, want in ((None, 0.8), (0.1, 0.1)):
+    for limit, want in ((None, 0.8), (0.1, 0.1), (2.0, 0.8)):
         task, rig = TaskConfig(pid_max_velocity=limit), RigConfig(max_velocity=0.8)
         first = pouring_problem(task, GPSConfig(), None, max_velocity=rig.max_velocity).initial_controller(0.0)
         base = baseline_controllers(rig, task)["PID"]

@@ -250,8 +250,6 @@ def test_fill_above_capacity_raises():
         make_rig(RigConfig(cup_radius_cm=2.0), TaskConfig())
     with pytest.raises(ValueError, match="rate_hz"):
         make_rig(RigConfig(), TaskConfig(rate_hz=3.0))
-    with pytest.raises(ValueError, match="pid_max_velocity=1.5.*max_velocity=1.0"):
-        make_rig(RigConfig(max_velocity=1.0), TaskConfig(pid_max_velocity=1.5))
 
 
 def _aggressive_controls(B, seed):

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gpsjax.config import RigConfig, TaskConfig, check_compatible
+from gpsjax.config import TASK_ABSENT_FIELDS, RigConfig, TaskConfig, check_compatible
 from gpsjax.gps import ABSENT_FIELDS, GPSConfig
 from gpsjax.tasks.cost import make_pouring_cost
 from gpsjax.rig.rig import OBS_DIM
@@ -89,8 +89,9 @@ def _moved(item: str) -> str:
 def upgrade_config(config: dict) -> dict:
     """A run's recorded config (results.json's "config", checkpoints/experiment_config.json)
     in this version's layout: before it, the history length was also task.history, the cost's
-    weights were gps.cost, and there was no gps.network; fields added to GPSConfig later
-    read as gps.ABSENT_FIELDS says (what the run did without them). The numbers are the same."""
+    weights were gps.cost, and there was no gps.network; fields added to GPSConfig and
+    TaskConfig later read as gps.ABSENT_FIELDS and config.TASK_ABSENT_FIELDS say (what the
+    run did without them). The numbers are the same."""
     config = json.loads(json.dumps(config))
     task, gps = config.get("task"), config.get("gps")
     if isinstance(task, dict) and isinstance(gps, dict):
@@ -100,12 +101,13 @@ def upgrade_config(config: dict) -> dict:
         if "cost" in gps:
             task.setdefault("cost", gps.pop("cost"))
         gps.setdefault("network", "gated_relu")
-        for name, value in ABSENT_FIELDS.items():  # fields made later, off in older runs
-            *parents, leaf = name.split(".")
-            section = gps
-            for p in parents:
-                section = section.setdefault(p, {})
-            section.setdefault(leaf, value)
+        for top, absent in ((gps, ABSENT_FIELDS), (task, TASK_ABSENT_FIELDS)):  # fields made later
+            for name, value in absent.items():
+                *parents, leaf = name.split(".")
+                section = top
+                for p in parents:
+                    section = section.setdefault(p, {})
+                section.setdefault(leaf, value)
     return config
 
 

@@ -19,7 +19,7 @@ from typing import Callable, Optional
 import jax
 import jax.numpy as jnp
 
-from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.config import PouringCost, RigConfig, TaskConfig
 from gpsjax.dynamics import DynamicsConfig
 from gpsjax.gps import GPSConfig, PolicyNetwork, Problem
 from gpsjax.policy import PolicyFitConfig, network_of
@@ -98,7 +98,10 @@ def tiny_configs() -> tuple[RigConfig, TaskConfig, GPSConfig]:
     """The tiny configuration of the tests and the notebooks' CI settings (T = 10, 3
     conditions, n = 2, 2 inner steps, short fits and EM): the one definition, so that they
     all compile the same programs (and share them through the compilation cache)."""
-    task = TaskConfig(horizon=10, num_conditions=3, fill_min_g=200.0, fill_max_g=400.0)
+    # the full-speed initial PID and no flow price: in 5 s a slow tilt never reaches the
+    # onset, and the tiny runs check the machinery, not the slow pour
+    task = TaskConfig(horizon=10, num_conditions=3, fill_min_g=200.0, fill_max_g=400.0,
+                      pid_max_velocity=None, cost=PouringCost(flow=0.0))
     gps = GPSConfig(
         history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, policy_rollouts=2, max_rollouts=8,
         eval_draws=2,
