@@ -14,7 +14,7 @@ they hold no information the cost should reward beyond what ``s_t`` holds.
 ``l(x, u, t)`` for t < T::
 
     running_l2 * r^2                                   keep pouring toward the target
-  + flow * dr^2                                        pour slowly (0 by default)
+  + flow * dr^2                                        pour slowly
   + action * |u|^2                                     smooth wrist motion
   + angle_limit * (relu(-theta)^2 + relu(theta - angle_max)^2)
   + w_t * (upright * theta^2 + settle * dr^2)          end window: back upright, flow stopped
@@ -44,14 +44,16 @@ Why these terms and weights (defaults in :class:`PouringCost`):
   asks for the cup upright (1/rad^2: ~1 per step at a pouring angle of 1 rad)
   and no flow (0.1/(g/step)^2: 10 at 10 g/step), so the pour ends before the
   horizon and the final reading is a settled one.
-* ``flow`` (0 by default) prices the flow itself while pouring. iLQG on a
-  linear-Gaussian model is certainty-equivalent: it treats the scale's delay as
-  known, so with ``flow = 0`` nothing stops it from pouring as fast as the wrist
-  turns, and the learned policies do (about 100 g/s at the peak, the whole 100 g
-  in 4 s, against the onset pour's 10 g/s). Under a delay that varies from
-  rollout to rollout by about a step, an error of about the flow per step is then
-  left to chance; ``flow * dr^2`` makes slow flow cheaper than fast flow for the
-  same grams (RESULTS.md measures it).
+* ``flow`` (0.1/(g/step)^2, the end window's ``settle``) prices the flow itself
+  while pouring. iLQG on a linear-Gaussian model is certainty-equivalent: it
+  treats the scale's delay as known, so with ``flow = 0`` nothing stops it from
+  pouring as fast as the wrist turns, and the learned policies did (about
+  100 g/s at the peak, the whole 100 g in 4 s, against the onset pour's 10 g/s).
+  Under a delay that varies from rollout to rollout by about a step, an error of
+  about the flow per step is then left to chance; ``flow * dr^2`` makes slow flow
+  cheaper than fast flow for the same grams. With it, GPS starts from a PID
+  whose tilt is limited (``TaskConfig.pid_max_velocity``), so that the data begin
+  in a slow pour (RESULTS.md measures both).
 * The action penalty (0.1 (rad/s)^-2, so at most ~0.1 per step for |u| <= 1)
   keeps the wrist speed small where nothing else matters.
 * Angles outside [0, angle_max] (the joint limits) are penalized (10/rad^2,
