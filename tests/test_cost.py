@@ -76,22 +76,30 @@ def test_pouring_cost_matches_numpy_formula(n):
 
 
 def test_final_error_dominates_running_terms():
-    """A 10 g final error costs clearly more than the running terms of a whole plausible pour."""
+    """Pouring 10 g too little or too much costs nearly all of a 10 g final error, however the
+    grams are poured: what the running terms (the flow price among them) save or add on the
+    extra grams is small beside it, so no plan trades the final precision for them."""
     TT = 50
     p = PouringCost()
     l = make_pouring_cost(p, TT)
-    # tip to 1 rad in 4 steps, pour 100 g over 12 steps, back upright in 4, wait out the delay
-    theta = np.concatenate([np.linspace(0, 1.0, 5), np.full(12, 1.0), np.linspace(1.0, 0, 5)[1:], np.zeros(TT + 1 - 21)])
-    poured = np.clip((np.arange(TT + 1) - 5) / 12, 0, 1) * 100
-    r = 100 - poured
-    dr = np.concatenate([[0.0], np.diff(r)])
-    X = np.stack([theta, r, dr, 300 - poured], axis=1)
-    U = (np.diff(theta) / 0.5)[:, None]
-    running = float(total_cost(l, jnp.asarray(X), jnp.asarray(U))) - float(l(jnp.asarray(X[-1]), jnp.zeros(1), TT))
-    x_err = X[-1].copy()
-    x_err[1] = -10.0
-    final_10g = float(l(jnp.asarray(x_err), jnp.zeros(1), TT))
-    assert final_10g > 5 * running, (final_10g, running)
+
+    def pour(steps, grams):
+        """Tip to 1 rad in 4 steps, pour `grams` evenly over `steps` steps, back upright in 4."""
+        theta = np.concatenate([np.linspace(0, 1.0, 5), np.full(steps, 1.0), np.linspace(1.0, 0, 5)[1:],
+                                np.zeros(TT + 1 - 9 - steps)])
+        poured = np.clip((np.arange(TT + 1) - 5) / steps, 0, 1) * grams
+        r = 100 - poured
+        X = np.stack([theta, r, np.concatenate([[0.0], np.diff(r)]), 300 - poured], axis=1)
+        U = (np.diff(theta) / 0.5)[:, None]
+        return float(total_cost(l, jnp.asarray(X), jnp.asarray(U)))
+
+    x_err = np.array([0.0, -10.0, 0.0, 190.0])
+    final_10g = float(l(jnp.asarray(x_err), jnp.zeros(1), TT)) - float(l(jnp.asarray(0 * x_err), jnp.zeros(1), TT))
+    assert final_10g > 150
+    for steps in (12, 36):  # 17 g/s and 5.6 g/s
+        exact = pour(steps, 100.0)
+        for grams in (90.0, 110.0):
+            assert pour(steps, grams) - exact > 0.8 * final_10g, (steps, grams, pour(steps, grams) - exact, final_10g)
     # and the final term is symmetric, increasing in |error|
     vals = [float(l(jnp.asarray(np.r_[0.0, e, 0.0, 200.0]), jnp.zeros(1), TT)) for e in [0, 1, 5, 10, -10, -5, -1]]
     assert vals[0] < vals[1] < vals[2] < vals[3]

@@ -74,15 +74,14 @@ def toy_rollout(policy, carry0, fill, key, *, T=10, dt=0.5, target=100.0):
 
 def tiny_gps():
     from gpsjax.dynamics import DynamicsConfig
-    from gpsjax.config import TaskConfig
     from gpsjax.gps import GPSConfig, make_gps
-    from gpsjax.tasks.pouring import pouring_problem
+    from gpsjax.tasks.pouring import pouring_problem, tiny_configs
     from gpsjax.policy import PolicyFitConfig
 
     cfg = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, policy_rollouts=2,
                     max_rollouts=5, dynamics=DynamicsConfig(num_components=2, em_iters=10),
                     policy_fit=PolicyFitConfig(num_steps=20))
-    task = TaskConfig(horizon=10, num_conditions=3, fill_min_g=200.0, fill_max_g=400.0, rate_hz=2.0)
+    task = tiny_configs()[1]  # T = 10, 3 fills: the full-speed initial PID (a slow one never pours in 5 s)
     init, iteration, *_ = make_gps(pouring_problem(task, cfg, toy_rollout), cfg)
     return init, iteration
 
