@@ -19,11 +19,10 @@ import typer
 
 import gpsjax  # noqa: F401
 import jax
-import numpy as np
 
 from gpsjax.config import RigConfig, TaskConfig, check_compatible
-from gpsjax.evaluate import (baseline_controllers, draw_keys, error_table, flow_markdown, flow_stats,
-                             rollout_controllers, run_controller, time_to_target)
+from gpsjax.evaluate import (baseline_controllers, error_table, flow_markdown, flow_rows, run_controller,
+                             time_to_target)
 from gpsjax.rig.rig import make_rig
 
 app = typer.Typer(add_completion=False, rich_markup_mode=None)
@@ -32,11 +31,11 @@ LABELS = {"PID": "PID on the delayed reading", "OnsetPour": "Onset pour (hand-tu
 
 def configs(overrides) -> tuple[RigConfig, TaskConfig]:
     """The default rig and task with pour.py's --set overrides applied (ValueError naming a bad one)."""
-    from gpsjax.experiment.configs import apply_overrides
+    from gpsjax.experiment.configs import _moved, apply_overrides
     from gpsjax.gps import GPSConfig
 
     for item in overrides:
-        if item.strip().startswith("gps."):
+        if _moved(item).strip().startswith("gps."):  # the old spelling gps.cost.X is task.cost.X
             raise ValueError(f"--set {item!r}: the baselines take rig. and task. overrides only")
     rig_cfg, task_cfg, _ = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), list(overrides))
     check_compatible(rig_cfg, task_cfg)
@@ -45,12 +44,8 @@ def configs(overrides) -> tuple[RigConfig, TaskConfig]:
 
 def draws_table(rig_cfg: RigConfig, task_cfg: TaskConfig, draws: int, seed: int, noise: float = 0.0) -> dict:
     """{label: flow_stats row} of the baselines on task_cfg's fills under `draws` delay draws."""
-    ctrls = baseline_controllers(rig_cfg, task_cfg, noise)
-    fills = np.asarray(task_cfg.fills)
-    r = rollout_controllers(make_rig(rig_cfg, task_cfg), list(ctrls.values()), fills,
-                            draw_keys(seed, draws, len(fills)))
-    poured, error = np.asarray(r.poured), np.asarray(r.error)
-    return {LABELS[k]: flow_stats(poured[c], error[c], task_cfg.dt) for c, k in enumerate(ctrls)}
+    ctrls = {LABELS[k]: c for k, c in baseline_controllers(rig_cfg, task_cfg, noise).items()}
+    return flow_rows(make_rig(rig_cfg, task_cfg), ctrls, task_cfg.fills, draws, seed, task_cfg.dt)
 
 
 @app.command()

@@ -23,7 +23,7 @@ import numpy as np
 import typer
 
 import gpsjax  # noqa: F401  (float64)
-from gpsjax.evaluate import flow_markdown, flow_stats
+from gpsjax.evaluate import flow_markdown
 from gpsjax.experiment import write_json
 
 app = typer.Typer(add_completion=False, rich_markup_mode=None)
@@ -46,12 +46,9 @@ def main(run_dir: Path, seeds: str = typer.Option("0,1,2,3,4", help="Seeds of th
         raise typer.BadParameter(f"--seeds={seeds!r}: want comma-separated integers") from None
     pols = [load_policy(run_dir, seed=s) for s in seed_list]
     rig_cfg, task_cfg = pols[0].rig_cfg, pols[0].task_cfg
-    fills = np.asarray(task_cfg.fills)
-    ctrls = [*pols, baseline_controllers(rig_cfg, task_cfg)["OnsetPour"]]
-    names = [f"GPS seed {s}" for s in seed_list] + ["OnsetPour"]
-    r = ev.rollout_controllers(make_rig(rig_cfg, task_cfg), ctrls, fills, ev.draw_keys(key_seed, draws, len(fills)))
-    poured, error = np.asarray(r.poured), np.asarray(r.error)
-    rows = {n: flow_stats(poured[c], error[c], task_cfg.dt, end_steps) for c, n in enumerate(names)}
+    ctrls = {**{f"GPS seed {s}": p for s, p in zip(seed_list, pols)},
+             "OnsetPour": baseline_controllers(rig_cfg, task_cfg)["OnsetPour"]}
+    rows = ev.flow_rows(make_rig(rig_cfg, task_cfg), ctrls, task_cfg.fills, draws, key_seed, task_cfg.dt, end_steps)
     print(flow_markdown(rows))
     out = out or Path(run_dir) / "evaluation" / "flow_rate.json"
     out.parent.mkdir(parents=True, exist_ok=True)

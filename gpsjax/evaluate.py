@@ -181,6 +181,15 @@ def flow_stats(poured, error, dt: float, end_steps: int = 4) -> dict:
             "stop_step": float(stop.mean()), "stop_step_sd_over_draws": float(stop.std(0).mean())}
 
 
+def flow_rows(rig: Rig, ctrls: dict, fills, draws: int, seed: int, dt: float, end_steps: int = 4) -> dict:
+    """Every controller of ctrls ({name: controller}) on fills: [N] under the same `draws`
+    delay draws (:func:`draw_keys` (seed, draws)) -> {name: flow_stats row}."""
+    fills = np.asarray(fills, np.float64).reshape(-1)
+    r = rollout_controllers(rig, list(ctrls.values()), fills, draw_keys(seed, draws, len(fills)))
+    poured, error = np.asarray(r.poured), np.asarray(r.error)
+    return {name: flow_stats(poured[c], error[c], dt, end_steps) for c, name in enumerate(ctrls)}
+
+
 def flow_markdown(rows: dict) -> str:
     """{controller name: flow_stats row} -> a markdown table, a row per controller."""
     lines = ["| controller | mean \\|e\\| (g) | bias rms (g) | spread over draws rms (g) | peak flow (g/s) | "

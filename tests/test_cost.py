@@ -83,15 +83,16 @@ def test_final_error_dominates_running_terms():
     p = PouringCost()
     l = make_pouring_cost(p, TT)
 
-    def pour(steps, grams):
-        """Tip to 1 rad in 4 steps, pour `grams` evenly over `steps` steps, back upright in 4."""
+    def pour(steps, grams, cost=l):
+        """The total cost of: tip to 1 rad in 4 steps, pour `grams` evenly over `steps` steps,
+        back upright in 4."""
         theta = np.concatenate([np.linspace(0, 1.0, 5), np.full(steps, 1.0), np.linspace(1.0, 0, 5)[1:],
                                 np.zeros(TT + 1 - 9 - steps)])
         poured = np.clip((np.arange(TT + 1) - 5) / steps, 0, 1) * grams
         r = 100 - poured
         X = np.stack([theta, r, np.concatenate([[0.0], np.diff(r)]), 300 - poured], axis=1)
         U = (np.diff(theta) / 0.5)[:, None]
-        return float(total_cost(l, jnp.asarray(X), jnp.asarray(U)))
+        return float(total_cost(cost, jnp.asarray(X), jnp.asarray(U)))
 
     x_err = np.array([0.0, -10.0, 0.0, 190.0])
     final_10g = float(l(jnp.asarray(x_err), jnp.zeros(1), TT)) - float(l(jnp.asarray(0 * x_err), jnp.zeros(1), TT))
@@ -100,6 +101,12 @@ def test_final_error_dominates_running_terms():
         exact = pour(steps, 100.0)
         for grams in (90.0, 110.0):
             assert pour(steps, grams) - exact > 0.8 * final_10g, (steps, grams, pour(steps, grams) - exact, final_10g)
+    # without the flow price (the paper's cost) a 10 g final error costs more than 5 times the
+    # running terms of the whole 12-step pour; the price makes a fast pour's running terms
+    # about half of it, which is its purpose
+    paper = make_pouring_cost(dataclasses.replace(p, flow=0.0), TT)
+    running = pour(12, 100.0, paper) - float(paper(jnp.asarray([0.0, 0.0, 0.0, 200.0]), jnp.zeros(1), TT))
+    assert final_10g > 5 * running, (final_10g, running)
     # and the final term is symmetric, increasing in |error|
     vals = [float(l(jnp.asarray(np.r_[0.0, e, 0.0, 200.0]), jnp.zeros(1), TT)) for e in [0, 1, 5, 10, -10, -5, -1]]
     assert vals[0] < vals[1] < vals[2] < vals[3]

@@ -74,6 +74,7 @@ def test_baselines_take_rig_and_task_overrides_and_refuse_bad_ones():
     rig, task = bl.configs(["rig.cup_radius_cm=5", "task.pid_max_velocity=0.1", "task.target_g=50"])
     assert (rig.cup_radius_cm, task.pid_max_velocity, task.target_g) == (5.0, 0.1, 50.0)
     assert bl.configs([]) == (bl.RigConfig(), bl.TaskConfig())
+    assert bl.configs(["gps.cost.flow=0"])[1].cost.flow == 0.0  # pour.py's old spelling of task.cost
     with pytest.raises(ValueError, match="gps.lam=1.*rig. and task."):
         bl.configs(["gps.lam=1"])
     with pytest.raises(ValueError, match="pid_max_velocity=-1"):
