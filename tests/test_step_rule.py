@@ -62,22 +62,31 @@ def test_kl_rule_step_stays_within_its_bound():
 
 # ----------------------------------------------------------------------------- the data of the fit
 
-def test_sample_held_adds_only_the_kept_policys_rollouts():
+@pytest.mark.parametrize("on_eval", [False, True])
+def test_sample_held_adds_only_the_kept_policys_rollouts(on_eval):
     """sample_held: every iteration adds 1 + S rollouts, all of the policy it keeps (the
     candidate if accepted, the held one if not): the newest noise-free one is that
     policy's own rollout (its commands are the kept network at its states) and the nominal,
     so the next dynamics fit lies around the next pi_old. The rejected candidates are the
-    case that matters (an accepted one's rollouts were added before, too): some occur."""
+    case that matters (an accepted one's rollouts were added before, too): some occur.
+    With compare_on_eval the same data, and the step is kept exactly when the candidate's
+    summed mean cost over the eval draws is at most the held policy's there."""
     from gpsjax.policy import policy_apply
 
-    cfg = dataclasses.replace(GPS, sample_held=True)
+    cfg = dataclasses.replace(GPS, sample_held=True, compare_on_eval=on_eval)
     S = cfg.samples_per_iteration
     progs = ex.build_programs(RIG, TASK, cfg, 1)
     st = progs.init(ex.seed_keys(0, 1))
     seen = set()
-    for _ in range(3):
+    for i in range(3):
         new, m = progs.iteration(st)
         seen.add(bool(m["accepted"][0]))
+        if on_eval and np.all(np.isfinite(np.asarray(st.held_eval_errors[0]))):  # (before: the
+            # initial policy, never evaluated, compared on the common draw)
+            kept = float(np.sum(np.asarray(m["eval_cost"][0]))) <= float(np.sum(np.asarray(st.held_cost[0])))
+            assert bool(m["accepted"][0]) == kept
+            want = np.where(kept, np.asarray(m["eval_cost"][0]), np.asarray(st.held_cost[0]))
+            np.testing.assert_array_equal(np.asarray(new.held_cost[0]), want)
         assert np.all(np.asarray(new.count[0] - st.count[0]) == 1 + S)
         newest = gps.newest_rollouts(new.X[0], new.count[0], 1 + S)  # [N, 1+S, T+1, dx], newest first
         newest_U = gps.newest_rollouts(new.U[0], new.count[0], 1 + S)

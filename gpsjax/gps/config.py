@@ -44,7 +44,9 @@ class GPSConfig:
         new policy on every condition (reported: the held policy's errors there) (the same keys for the whole run, so that
         iteration compares with iteration); also what "actual" improvement means.
     compare_on_eval: legacy rule: compare new and old policy (reject_worse, the eta
-        rule) by their mean cost over the eval draws instead of one common draw.
+        rule) by their mean cost over the eval draws instead of one common draw: the
+        cost expected over the scale's delay, not one draw of it. With sample_held the
+        held policy is still rolled out, for the data alone.
     inner_steps: iLQG step + policy fit pairs per iteration (the paper: 10; MDGPS: 1).
     lam: the weight of the paper's policy term lam ||u - pi(x)||^2 (rad/s)^-2, which
         pulls every iLQG step toward the policy as the inner loop refits it (0 with the
@@ -86,11 +88,11 @@ class GPSConfig:
         linear model is only valid near the trajectory it linearizes; old rollouts
         of other controllers visit other states at the same t and would blur it
         (cbfinn/gps fits the current samples with the prior over a buffer, too).
-    sample_held: the legacy rule with its common-draw comparison (no effect with the KL rule
-        or compare_on_eval, which add the candidate's rollouts only) draws
-        samples_per_iteration noisy rollouts of the held policy too, beside its noise-free
-        one and on the candidate's rig keys, and adds to the data only the 1 +
-        samples_per_iteration rollouts of the policy it keeps. The next dynamics fit
+    sample_held: the legacy rule (no effect with the KL rule, which adds the candidate's
+        rollouts only) rolls the held policy out too, noise-free and samples_per_iteration
+        noisy rollouts on the candidate's rig keys, and adds to the data only the 1 +
+        samples_per_iteration rollouts of the policy it keeps (with compare_on_eval too,
+        since 2026-12-17: before, that pair added the candidate's). The next dynamics fit
         (fit_recent newest) then lies around the next iteration's pi_old and nominal.
         Without it (the paper's) a rejected candidate's rollouts are what the next fit
         sees, while iLQG linearizes around the held policy, up to 1 rad of wrist angle

@@ -21,7 +21,7 @@ from gpsjax.gps.config import GPSConfig
 from gpsjax.gps.improve import fit_dynamics, fit_local_dynamics, improve, inner_loop
 from gpsjax.gps.problem import Problem
 from gpsjax.gps.state import GPSState, insert_rollouts
-from gpsjax.gps.step_rule import compares_on_one_draw, step_rule
+from gpsjax.gps.step_rule import rolls_out_held, step_rule
 from gpsjax.policy import init_opt_state, regress_policy
 
 
@@ -92,7 +92,7 @@ def iteration(problem: Problem, config: GPSConfig, state: GPSState):
     """One GPS iteration on the simulator: improve, collect, step rule -> (state, metrics)."""
     k_dyn, k_fit, k_roll, key = iteration_keys(state)
     imp = improve(problem, config, state, k_dyn, k_fit)
-    old = state.params if compares_on_one_draw(config) else None
+    old = state.params if rolls_out_held(config) else None
     r = collect(problem, config, imp.params, k_roll, old, state.eval_key)
     return step_rule(problem, config, state, imp, r, key)
 

@@ -26,7 +26,7 @@ from gpsjax.gps.config import GPSConfig
 from gpsjax.gps.core import init_keys, init_state, iteration_keys
 from gpsjax.gps.improve import improve
 from gpsjax.gps.problem import Problem, rig_policy
-from gpsjax.gps.step_rule import compares_on_one_draw, step_rule
+from gpsjax.gps.step_rule import rolls_out_held, step_rule
 
 
 def host_rollout(rig, policy_step, lane, carry0, condition, key, T: int, limit: float):
@@ -89,9 +89,9 @@ class HostGPS:
         """One GPS iteration: improve (jitted), collect (here), the step rule (jitted)."""
         k_dyn, k_fit, k_roll, key = iteration_keys(state)
         imp = self._improve(state, k_dyn, k_fit)
-        single = compares_on_one_draw(self.config)
-        lanes, keys = self._lanes(imp.params, k_roll, state.params if single else None, state.eval_key)
+        held = rolls_out_held(self.config)
+        lanes, keys = self._lanes(imp.params, k_roll, state.params if held else None, state.eval_key)
         s0 = jnp.zeros((self.config.history, self.problem.obs_dim))
         X, U, err = self.roll(self._policy_step, lanes, s0, keys)
-        r = self._split(X, U, err, single, True)
+        r = self._split(X, U, err, held, True)
         return self._step_rule(state, imp, r, key)

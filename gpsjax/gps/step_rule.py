@@ -30,24 +30,40 @@ def adjust_step(step_mult, predicted, actual, lo: float, hi: float):
 
 def compares_on_one_draw(config: GPSConfig) -> bool:
     """Whether old and new policy are compared on one common draw (the legacy rule without
-    compare_on_eval): then collect also rolls the old policy out."""
+    compare_on_eval)."""
     return config.step_rule == "legacy" and not config.compare_on_eval
+
+
+def rolls_out_held(config: GPSConfig) -> bool:
+    """Whether collect also rolls the held policy out beside the candidate: to compare the
+    two on one common draw, or (sample_held, the legacy rule) for the data alone, so that
+    the next fit lies around the policy kept whichever rule compares them."""
+    return config.step_rule == "legacy" and (not config.compare_on_eval or config.sample_held)
 
 
 def decide(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvement, r: dict) -> dict:
     """Keep or not, and the next step's size -> dict of accept [], eta [N], step_mult [N],
-    new_cost, old_cost, eval_cost, actual [N]."""
+    new_cost, old_cost (what new_cost was compared with), eval_cost, actual [N], and
+    held_draw_cost [N] (the held policy's cost on new_cost's draw; None unless rolled out)."""
     Xn, Un = r["X"], r["U"]
     new_cost = rollout_cost(problem, Xn[:, :1], Un[:, :1])[:, 0]
+    held_draw_cost = None
+    if r["old"] is not None:
+        Xo, Uo, _ = r["old"]
+        held_draw_cost = rollout_cost(problem, Xo[:, :1], Uo[:, :1])[:, 0]
     eval_cost = jnp.mean(r["eval_cost"], axis=1)  # [N] over the D fixed draws
-    first = state.iteration == 0  # the held policy has no eval cost yet
-    held = jnp.where(first, eval_cost, state.held_cost)  # [N] on the eval draws
-    actual = held - eval_cost  # [N] measured improvement (0 in the first: not measured)
+    # the held policy has an eval cost once an iteration kept one (the initial one has none;
+    # under the one-draw rule the first iterations may keep it)
+    evaluated = jnp.all(jnp.isfinite(state.held_eval_errors))
+    held = jnp.where(evaluated, state.held_cost, eval_cost)  # [N] on the eval draws
+    actual = held - eval_cost  # [N] measured improvement (0 until evaluated: not measured)
     if config.step_rule == "legacy":
         if compares_on_one_draw(config):
-            Xo, Uo, err_o = r["old"]
-            cmp_new, old_cost = new_cost, rollout_cost(problem, Xo[:, :1], Uo[:, :1])[:, 0]
-        else:
+            cmp_new, old_cost = new_cost, held_draw_cost
+        elif held_draw_cost is not None:  # on the eval draws; the initial policy on the common draw
+            cmp_new = jnp.where(evaluated, eval_cost, new_cost)
+            old_cost = jnp.where(evaluated, held, held_draw_cost)
+        else:  # (the first candidate is kept: there is nothing to compare it with)
             cmp_new, old_cost = eval_cost, held
         accept = (jnp.sum(cmp_new) <= jnp.sum(old_cost)) | (not config.reject_worse)
         # a rejected step failed as a whole: every condition's next step is smaller
@@ -59,11 +75,12 @@ def decide(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvemen
         old_cost = held
         accept = (jnp.sum(eval_cost) <= jnp.sum(old_cost)) | (not config.reject_worse)
         eta = imp.infos["eta"][-1]
-        step_mult = jnp.where(first, state.step_mult,
+        step_mult = jnp.where(evaluated,
                               adjust_step(state.step_mult, imp.predicted_improvement, actual,
-                                          config.step_mult_min, config.step_mult_max))
+                                          config.step_mult_min, config.step_mult_max), state.step_mult)
     return {"accept": accept, "eta": eta, "step_mult": step_mult, "new_cost": new_cost,
-            "old_cost": old_cost, "eval_cost": eval_cost, "actual": actual}
+            "old_cost": old_cost, "eval_cost": eval_cost, "actual": actual,
+            "held_draw_cost": held_draw_cost}
 
 
 def step_rule(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvement, r: dict, key):
@@ -74,7 +91,7 @@ def step_rule(problem: Problem, config: GPSConfig, state: GPSState, imp: Improve
     Xn, Un, errors = r["X"], r["U"], r["errors"]
     pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(accept, x, y), a, b)
     params, opt_state = pick((imp.params, imp.opt_state), (state.params, state.opt_state))
-    if compares_on_one_draw(config):
+    if r["old"] is not None:  # the held policy's rollouts too (rolls_out_held)
         Xo, Uo, err_o = r["old"]
         nominal = pick(Trajectory(X=Xn[:, 0], U=Un[:, 0]), Trajectory(X=Xo[:, 0], U=Uo[:, 0]))
         errors = jnp.where(accept, errors, err_o)
@@ -101,18 +118,18 @@ def step_rule(problem: Problem, config: GPSConfig, state: GPSState, imp: Improve
 def iteration_metrics(config: GPSConfig, state: GPSState, imp: Improvement, r: dict, d: dict, errors,
                       held_eval_errors) -> dict:
     """The iteration's metrics (all arrays; see the comments) and its health."""
-    single = compares_on_one_draw(config)
     accept, new_cost, old_cost, infos = d["accept"], d["new_cost"], d["old_cost"], imp.infos
+    held_draw = d["held_draw_cost"]
     metrics = {
         "errors_g": errors,  # [N] true grams poured - target, one noise-free rollout (fresh draw)
         "eval_errors_g": held_eval_errors,  # [N, D] the held policy on the run's fixed eval draws
         "candidate_eval_errors_g": r["eval_errors"],  # [N, D] the new policy's, kept or not
-        "cost": jnp.mean(jnp.where(accept, new_cost, old_cost) if single else new_cost),  # errors_g's
+        "cost": jnp.mean(new_cost if held_draw is None else jnp.where(accept, new_cost, held_draw)),  # errors_g's
         "cost_old": jnp.mean(old_cost),  # the old policy's: same rig keys, or on the eval draws
         "eval_cost": d["eval_cost"],  # [N] the new policy's mean cost over the eval draws
         "accepted": accept,  # [] whether the new policy replaced the old one
         "predicted_improvement": imp.predicted_improvement,  # [N] of the task cost, under the model
-        "actual_improvement": d["actual"],  # [N] on the eval draws (0 in the first: not measured)
+        "actual_improvement": d["actual"],  # [N] on the eval draws (0 before one kept: not measured)
         "step_mult": d["step_mult"],  # [N] the KL rule's multipliers for the next iteration
         "kl": infos["kl"][-1],  # [N] the last step's KL to pi_old along its trajectory
         "ilqg_cost_before": infos["cost_before"][0],  # [N], under the model, first inner step
