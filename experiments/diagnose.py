@@ -34,6 +34,12 @@ open loop on the rig (no delay can move them) against the model's open-loop fore
 change, as their correlation and the slope of actual on predicted over all seeds and
 conditions. It is what the step was meant to improve against what it improved: a model fit
 for planning has both near 1.
+
+    python experiments/diagnose.py runs/pour --initial
+
+rebuilds every seed's initial policy (init's clone of the initial controller) and prints its
+cost on the run's fixed eval draws beside the held policy's at the checkpoint: for a seed
+that kept one step and froze, whether the eval draws would have kept that step too.
 """
 
 from __future__ import annotations
@@ -173,19 +179,50 @@ def print_refit(refit: str, rig_cfg, task_cfg, gps_cfg, state, new: int, key_see
                    f"{e[:, 3].mean():.1f} | {e[:, 4].mean():.2f} | {corr:.2f} | {slope:.2f} |")
 
 
+def print_initial(run_dir, rig_cfg, task_cfg, gps_cfg, state, step: int) -> None:
+    """--initial: per seed, the initial policy (init's clone of the initial controller, rebuilt
+    from the run's seed) on the run's eval draws against the held policy at the checkpoint:
+    their summed mean cost over the conditions and mean |error|. Where the held policy is the
+    first step a seed kept, this says whether the eval draws would have kept it too."""
+    from gpsjax.tasks.pouring import make_pouring
+    from gpsjax.trained import run_config
+
+    g = gps.make_gps(make_pouring(rig_cfg, task_cfg, gps_cfg).problem, gps_cfg)
+    K = state.held_cost.shape[0]
+
+    def one(key):
+        st = g.init(key)
+        r = g.collect(st.params, jax.random.PRNGKey(0), None, st.eval_key)  # eval rollouts: eval_key's
+        return jnp.sum(jnp.mean(r["eval_cost"], 1)), jnp.mean(jnp.abs(r["eval_errors"]))
+
+    seed = int(run_config(run_dir)["experiment"]["seed"])
+    c0, e0 = (np.asarray(a) for a in jax.jit(jax.vmap(one))(ex.seed_keys(seed, K)))
+    typer.echo(f"{run_dir}, checkpoint {step}: the eval draws' summed mean cost and mean |error| (g)\n")
+    typer.echo("| seed | initial policy: cost | mean abs error | held policy: cost | mean abs error | "
+               "initial cheaper |\n|---:|---:|---:|---:|---:|---|")
+    hc, he = np.asarray(state.held_cost).sum(1), np.abs(np.asarray(state.held_eval_errors)).mean((1, 2))
+    for k in range(K):
+        typer.echo(f"| {seed + k} | {c0[k]:.0f} | {e0[k]:.2f} | {hc[k]:.0f} | {he[k]:.2f} | "
+                   f"{'yes' if c0[k] < hc[k] else 'no'} |")
+
+
 @app.command()
 def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
          step: Optional[int] = typer.Option(None, min=1, help="Checkpoint (default: the latest)."),
          draws: int = typer.Option(8, min=1, help="Delay draws per condition."),
          key_seed: int = typer.Option(123, min=0, help="Seed of the delay draws."),
          refit: Optional[str] = typer.Option(None, metavar="gps.FIELD=V1,V2,...",
-                                             help="Refit with each value of one gps field instead.")) -> None:
+                                             help="Refit with each value of one gps field instead."),
+         initial: bool = typer.Option(False, help="Print the initial policy's eval cost against the "
+                                                  "held one's instead.")) -> None:
     """Print, per seed: policy and controllers on the rig, the model's prediction, and the
     model's one-step error on the rollouts it fitted and on the new ones."""
     rig_cfg, task_cfg, gps_cfg, state, step = load(run_dir, step)
     new = 1 + gps_cfg.samples_per_iteration + (0 if gps_cfg.sample_held else 1)
     if refit is not None:
         return print_refit(refit, rig_cfg, task_cfg, gps_cfg, state, new, key_seed)
+    if initial:
+        return print_initial(run_dir, rig_cfg, task_cfg, gps_cfg, state, step)
     rig, n, T = make_rig(rig_cfg, task_cfg), gps_cfg.history, task_cfg.horizon
     fills = jnp.asarray(task_cfg.fills)
     keys = jnp.swapaxes(draw_keys(key_seed, draws, len(task_cfg.fills)), 0, 1)  # [N, D, 2]

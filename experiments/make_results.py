@@ -154,7 +154,7 @@ def main():
                   "rejected, so eta sits at eta_max for most of a run and sets the late step size."]
     study = Path("docs/study.md")  # the multi-seed studies (experiments/study_table.py), kept as written
     if study.is_file():
-        lines += ["", study.read_text().strip()]
+        lines += ["", study.read_text().strip().replace("](figures/", "](docs/figures/")]  # its links, from here
     lines += ["", "## Baselines", "",
               f"`python experiments/baselines.py --seed {a.baseline_seed}` (no exploration noise):", "",
               "| controller | final mean / max abs error (g) | errors per condition (g) |", "|---|---|---|"]
