@@ -1,6 +1,6 @@
 """A Markdown table comparing runs by distributions over their seeds.
 
-    python experiments/study_table.py LABEL=RUN_DIR [LABEL=RUN_DIR ...] [--by 15]
+    python experiments/study_table.py LABEL=RUN_DIR [LABEL=RUN_DIR ...] [--by 15] [--at 20]
 
 Each RUN_DIR holds a results.json of a multi-seed run (pour.py --seeds K). Per run, over
 its K seeds: the final held policy on the run's fixed eval draws (every condition x
@@ -8,7 +8,8 @@ gps.eval_draws scale-delay draws) as the mean over seeds with a 95 % interval (t
 distribution), its 90th percentile of |error| and the fraction of rollouts within
 +-10 g; how many seeds were converged (every draw of every condition within 10 g) at the
 end, by iteration --by and from then on; the paper's single-rollout view at the end; and
-what the steps did (kept, improved on the eval draws).
+what the steps did (kept, improved on the eval draws). With --at N every run is read as if
+it had stopped after iteration N ("final" is then N), for runs of unequal length.
 """
 
 from __future__ import annotations
@@ -60,7 +61,11 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", help="LABEL=RUN_DIR")
     p.add_argument("--by", type=int, default=15)
+    p.add_argument("--at", type=int, default=None,
+                   help="Read each run as if it had stopped after this iteration (runs of unequal length).")
     a = p.parse_args()
+    if a.at is not None and a.at < 1:
+        p.error(f"--at {a.at}: must be an iteration >= 1")
     lines = [HEADER.format(by=a.by)]
     for item in a.runs:
         label, _, d = item.rpartition("=")
@@ -69,7 +74,12 @@ def main():
         f = Path(d) / "results.json"
         if not f.is_file():
             f = Path(d)  # a results.json given directly
-        lines.append(run_row(label, json.loads(f.read_text()), a.by))
+        res = json.loads(f.read_text())
+        if a.at is not None:
+            if len(res["iterations"]) < a.at:
+                p.error(f"{d!r} has {len(res['iterations'])} iterations, fewer than --at {a.at}")
+            res["iterations"] = [r for r in res["iterations"] if r["iteration"] <= a.at]
+        lines.append(run_row(label, res, a.by))
     print("\n".join(lines))
 
 
