@@ -750,13 +750,8 @@ die = lambda: os.kill(os.getpid(), signal.SIGKILL)
 save, write = ex._save, ex.write_outputs
 if point == "before_first_checkpoint":  # the config and the lock written, the compile begun
     loop.build_programs = lambda *a, **kw: die()
-elif point == "between_iterations":  # iteration 1 checkpointed and written, 2 not begun
-    def write_outputs(out, results):
-        write(out, results)
-        if len(results["iterations"]) == 1 and results["status"] == "running":
-            die()
-    loop.write_outputs = write_outputs
-elif point == "during_checkpoint_write":  # orbax's async write of iteration 2 under way
+elif point == "during_checkpoint_write":  # iteration 1 checkpointed and written, orbax's
+    # async write of iteration 2 under way
     def _save(mngr, step, *a):
         save(mngr, step, *a)
         if step == 2:
@@ -768,10 +763,13 @@ ex.app(sys.argv[1:], prog_name="pour")
 '''
 
 
-def test_kill_9_at_four_points_resumes_to_the_uninterrupted_results(tmp, full):
-    """kill -9 before the first checkpoint (a plain rerun accepts the folder), between
-    iterations, during a checkpoint's write and during the final evaluation; the last
-    --resume ends with the uninterrupted run's results, errors.csv byte for byte."""
+def test_kill_9_at_three_points_resumes_to_the_uninterrupted_results(tmp, full):
+    """kill -9 before the first checkpoint (a plain rerun accepts the folder), during a
+    checkpoint's write (iteration 1 checkpointed and written: the state a kill between
+    iterations leaves, and a half-written one after it) and during the final evaluation;
+    the last --resume ends with the uninterrupted run's results, errors.csv byte for byte.
+    (Each child traces the programs again, a minute of the suite's time on the CI machine:
+    a kill between iterations, once a point of its own, is the second point's state.)"""
     import signal
     import subprocess
     import sys
@@ -783,8 +781,8 @@ def test_kill_9_at_four_points_resumes_to_the_uninterrupted_results(tmp, full):
     base = [sys.executable, str(driver), *TINY_ARGS, "--iterations", "3", "--eval-fills", str(EVAL),
             "--no-figures", "--out", str(out), "--cache-dir", _CACHE]
     env = dict(os.environ)
-    for point, resume in (("before_first_checkpoint", False), ("between_iterations", False),
-                          ("during_checkpoint_write", True), ("during_final_evaluation", True)):
+    for point, resume in (("before_first_checkpoint", False), ("during_checkpoint_write", False),
+                          ("during_final_evaluation", True)):
         p = subprocess.run(base + (["--resume"] if resume else []), env={**env, "GPSJAX_TEST_KILL_AT": point},
                            capture_output=True, text=True, timeout=600)
         assert p.returncode == -signal.SIGKILL, (point, p.returncode, p.stderr[-3000:])
@@ -792,8 +790,9 @@ def test_kill_9_at_four_points_resumes_to_the_uninterrupted_results(tmp, full):
         if point == "before_first_checkpoint":  # ... with the config of a run without checkpoints
             assert (out / "checkpoints" / ex.CONFIG_FILE).exists()
             assert ex.checkpoint_steps(out / "checkpoints") == []
-        if point == "between_iterations":  # ... and is taken over as stale
+        if point == "during_checkpoint_write":  # ... and is taken over as stale
             assert "stale" in p.stderr, p.stderr[-3000:]
+            assert 1 in ex.checkpoint_steps(out / "checkpoints")
     assert ex.checkpoint_steps(out / "checkpoints")[-1] == 3
     (out / ".results.json.killed.tmp").write_text("{")  # what a kill during a write leaves
     r = cli("--iterations", 3, "--eval-fills", EVAL, "--no-figures", "--out", out, "--resume")

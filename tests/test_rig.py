@@ -181,12 +181,13 @@ def test_mjx_step_matches_mujoco():
 
 
 def test_jit_equals_eager():
-    # one control step; eager runs every physics substep op by op, so take 25x fewer
-    # than the default (the same code: only the loop counts change)
+    # two control steps of one physics substep each; eager runs every op of a substep one
+    # by one, so take 250x fewer than the default (the same code: only the loop counts
+    # change); two, so that the second reads the delay line the first wrote
     rig = make_rig(dataclasses.replace(RIG.rig_cfg, physics_dt=0.05),
-                   dataclasses.replace(RIG.task_cfg, horizon=1))
+                   dataclasses.replace(RIG.task_cfg, horizon=2, rate_hz=20.0))
     key = jax.random.PRNGKey(5)
-    U = jnp.array([[0.9]])
+    U = jnp.array([[0.9], [0.7]])
     f = lambda: rollout(rig, open_loop, U, 390.0, key)
     jitted = jax.jit(f)()
     with jax.disable_jit():

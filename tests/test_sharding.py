@@ -4,8 +4,8 @@ The multi-device checks run in a subprocess (this file run as a script) with
 XLA_FLAGS=--xla_force_host_platform_device_count=4, which must be set before
 jax is imported; this process has one CPU device and checks the validation.
 
-The 8-seed GPS run uses a stand-in rig (a few lines of jnp behind the same
-rollout_fn protocol), the sharding does not see what the rig is; the experiment
+The 8-seed GPS run uses the stand-in rig of tests/toy_rig.py (a few lines of jnp
+behind the same rollout_fn protocol), the sharding does not see what the rig is; the experiment
 runner's check (gpsjax.experiment with devices=4) runs the MJX rig on the tiny
 configuration of test_experiment. experiments/bench_sharding.py times the real
 rig sharded.
@@ -18,7 +18,6 @@ import os
 import subprocess
 import sys
 from pathlib import Path
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +28,7 @@ from jax import lax
 import gpsjax  # noqa: F401  (float64)
 from gpsjax import sharding as sh
 from conftest import xla_flags_with_devices
+from toy_rig import toy_gps
 
 REPO = Path(__file__).resolve().parent.parent
 NUM_DEVICES, NUM_SEEDS, ITERS = 4, 8, 2
@@ -41,49 +41,16 @@ RTOL = 1e-7
 
 # ---- the stand-in rig and the tiny GPS problem ---------------------------------------
 
-class ToyRollout(NamedTuple):
-    S: jax.Array  # [T+1, 4]
-    U: jax.Array  # [T, 1]
-    error: jax.Array
-
-
-def toy_rollout(policy, carry0, fill, key, *, T=10, dt=0.5, target=100.0):
-    """A cup tilted by u, pouring in proportion to how far past 1 rad, read by a noisy scale one step late."""
-
-    def observe(angle, read, prev):
-        return jnp.stack([angle, target - read, prev - read, fill - read])
-
-    def body(c, inp):
-        angle, cup, prev, read, carry = c
-        t, k = inp
-        k_pol, k_scale = jax.random.split(k)
-        s = observe(angle, read, prev)
-        carry, u = policy(carry, s, t, k_pol)
-        u = jnp.clip(jnp.reshape(u, (1,)), -1.0, 1.0)
-        new_angle = jnp.clip(angle + dt * u[0], 0.0, jnp.pi)
-        out = 20.0 * jnp.maximum(new_angle - 1.0, 0.0) * cup / fill
-        new_read = fill - cup + 0.1 * jax.random.normal(k_scale)
-        return (new_angle, cup - out, read, new_read, carry), (s, u)
-
-    zero = jnp.zeros(())
-    (angle, cup, prev, read, _), (S, U) = lax.scan(
-        body, (zero, fill, zero, zero, carry0), (jnp.arange(T), jax.random.split(key, T)))
-    S = jnp.concatenate([S, observe(angle, read, prev)[None]])
-    return ToyRollout(S=S, U=U, error=fill - cup - target)
-
-
 def tiny_gps():
     from gpsjax.dynamics import DynamicsConfig
-    from gpsjax.gps import GPSConfig, make_gps
-    from gpsjax.tasks.pouring import pouring_problem, tiny_configs
+    from gpsjax.gps import GPSConfig
     from gpsjax.policy import PolicyFitConfig
 
     cfg = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, policy_rollouts=2,
                     max_rollouts=5, dynamics=DynamicsConfig(num_components=2, em_iters=10),
                     policy_fit=PolicyFitConfig(num_steps=20))
-    task = tiny_configs()[1]  # T = 10, 3 fills: the full-speed initial PID (a slow one never pours in 5 s)
-    init, iteration, *_ = make_gps(pouring_problem(task, cfg, toy_rollout), cfg)
-    return init, iteration
+    fns = toy_gps(cfg)
+    return fns.init, fns.iteration
 
 
 def cheap(key):

@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gpsjax import experiment as ex
 from gpsjax import gps
-from test_experiment import GPS, RIG, TASK
+from test_experiment import GPS
+from toy_rig import MAX_COMMAND, toy_gps
 
 # ----------------------------------------------------------------------------- the KL step rule
 
@@ -36,18 +36,20 @@ def test_adjust_step_by_hand():
 
 
 def test_kl_rule_step_stays_within_its_bound():
-    """One iteration of the KL rule on the tiny configuration: every condition's step is
-    within kl_step * step_mult of pi_old (the bisection's 2 % on eta aside, from the
-    feasible side), eta in [eta_min, eta_max], and the iteration reports what it predicted."""
+    """Two iterations of the KL rule on the tiny configuration (the toy rig: the rule does
+    not see what the rig is): every condition's step is within kl_step * step_mult of
+    pi_old (the bisection's 2 % on eta aside, from the feasible side), eta in [eta_min,
+    eta_max], and the iteration reports what it predicted."""
     cfg = dataclasses.replace(GPS, step_rule="kl", inner_steps=1, lam=0.0, reject_worse=False,
                               eta_min=1e-2, eta_max=1e6, kl_step=0.5)
-    progs = ex.build_programs(RIG, TASK, cfg, 1)
-    s0 = progs.init(ex.seed_keys(0, 1))
-    s1, m = progs.iteration(s0)
-    s2, m2 = progs.iteration(s1)
+    fns = toy_gps(cfg)
+    step = jax.jit(fns.iteration)
+    s0 = jax.jit(fns.init)(jax.random.PRNGKey(0))
+    s1, m = step(s0)
+    s2, m2 = step(s1)
     for mm, st in ((m, s0), (m2, s1)):
-        kl, eta = np.asarray(mm["kl"][0]), np.asarray(mm["eta"][0])
-        bound = cfg.kl_step * np.asarray(st.step_mult[0])
+        kl, eta = np.asarray(mm["kl"]), np.asarray(mm["eta"])
+        bound = cfg.kl_step * np.asarray(st.step_mult)
         free = eta <= cfg.eta_min * (1 + 1e-12)  # the bound is not active
         assert np.all((kl <= bound * (1 + 1e-9)) | (eta >= cfg.eta_max)), (kl, bound, eta)
         assert np.all(kl[free] <= bound[free] + 1e-12)
@@ -55,9 +57,10 @@ def test_kl_rule_step_stays_within_its_bound():
         assert np.all(np.isfinite(np.asarray(mm["predicted_improvement"])))
     assert np.all(np.asarray(m["actual_improvement"]) == 0.0)  # nothing to compare with yet
     # the second iteration's step multipliers are the first's adjusted by what happened
-    want = gps.adjust_step(s1.step_mult[0], m2["predicted_improvement"][0], m2["actual_improvement"][0],
+    want = gps.adjust_step(s1.step_mult, m2["predicted_improvement"], m2["actual_improvement"],
                            cfg.step_mult_min, cfg.step_mult_max)
-    np.testing.assert_allclose(np.asarray(s2.step_mult[0]), np.asarray(want), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(s2.step_mult), np.asarray(want), rtol=1e-12)
+    assert not np.allclose(np.asarray(s2.step_mult), np.asarray(s1.step_mult))  # it did adjust
 
 
 # ----------------------------------------------------------------------------- the data of the fit
@@ -75,26 +78,26 @@ def test_sample_held_adds_only_the_kept_policys_rollouts(on_eval):
 
     cfg = dataclasses.replace(GPS, sample_held=True, compare_on_eval=on_eval)
     S = cfg.samples_per_iteration
-    progs = ex.build_programs(RIG, TASK, cfg, 1)
-    st = progs.init(ex.seed_keys(0, 1))
+    fns = toy_gps(cfg)
+    step = jax.jit(fns.iteration)
+    st = jax.jit(fns.init)(jax.random.PRNGKey(0))
     seen = set()
     for i in range(3):
-        new, m = progs.iteration(st)
-        seen.add(bool(m["accepted"][0]))
-        if on_eval and np.all(np.isfinite(np.asarray(st.held_eval_errors[0]))):  # (before: the
+        new, m = step(st)
+        seen.add(bool(m["accepted"]))
+        if on_eval and np.all(np.isfinite(np.asarray(st.held_eval_errors))):  # (before: the
             # initial policy, never evaluated, compared on the common draw)
-            kept = float(np.sum(np.asarray(m["eval_cost"][0]))) <= float(np.sum(np.asarray(st.held_cost[0])))
-            assert bool(m["accepted"][0]) == kept
-            want = np.where(kept, np.asarray(m["eval_cost"][0]), np.asarray(st.held_cost[0]))
-            np.testing.assert_array_equal(np.asarray(new.held_cost[0]), want)
-        assert np.all(np.asarray(new.count[0] - st.count[0]) == 1 + S)
-        newest = gps.newest_rollouts(new.X[0], new.count[0], 1 + S)  # [N, 1+S, T+1, dx], newest first
-        newest_U = gps.newest_rollouts(new.U[0], new.count[0], 1 + S)
+            kept = float(np.sum(np.asarray(m["eval_cost"]))) <= float(np.sum(np.asarray(st.held_cost)))
+            assert bool(m["accepted"]) == kept
+            want = np.where(kept, np.asarray(m["eval_cost"]), np.asarray(st.held_cost))
+            np.testing.assert_array_equal(np.asarray(new.held_cost), want)
+        assert np.all(np.asarray(new.count - st.count) == 1 + S)
+        newest = gps.newest_rollouts(new.X, new.count, 1 + S)  # [N, 1+S, T+1, dx], newest first
+        newest_U = gps.newest_rollouts(new.U, new.count, 1 + S)
         X0, U0 = newest[:, S], newest_U[:, S]  # the noise-free one is written first
-        np.testing.assert_array_equal(np.asarray(X0), np.asarray(new.nominal.X[0]))
-        params = jax.tree.map(lambda a: a[0], new.params)
-        want = np.clip(np.asarray(jax.vmap(jax.vmap(lambda x: policy_apply(params, x)))(X0[:, :-1])),
-                       -RIG.max_velocity, RIG.max_velocity)
+        np.testing.assert_array_equal(np.asarray(X0), np.asarray(new.nominal.X))
+        want = np.clip(np.asarray(jax.vmap(jax.vmap(lambda x: policy_apply(new.params, x)))(X0[:, :-1])),
+                       -MAX_COMMAND, MAX_COMMAND)
         np.testing.assert_allclose(np.asarray(U0), want, rtol=0, atol=1e-9)
         # the noisy ones are the same policy's, with noise: their commands differ from it
         assert np.abs(np.asarray(newest_U[:, :S]) - want[:, None]).max() > 1e-3
