@@ -27,7 +27,7 @@ from gpsjax.dynamics import DynamicsConfig
 from gpsjax.gps import GPSConfig, Problem, make_gps, rollout_cost
 from gpsjax.policy import PolicyFitConfig
 from gpsjax.tasks.pouring import pouring_problem, tiny_configs
-from test_sharding import toy_rollout
+from toy_rig import toy_rollout
 
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 jit = functools.partial(jax.jit, compiler_options=FAST_COMPILE)

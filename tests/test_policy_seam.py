@@ -17,7 +17,7 @@ from gpsjax.gps import GPSConfig, make_gps
 from gpsjax.policy import NETWORKS, init_policy, numpy_policy, policy_apply, policy_linearize
 from gpsjax.tasks.pouring import pouring_problem, tiny_configs
 from gpsjax.trained import TrainedPolicy, load_policy
-from test_sharding import toy_rollout
+from toy_rig import toy_rollout
 
 
 def test_the_mlp_is_a_policy_network():
