@@ -60,6 +60,11 @@ def test_pid_noise_and_clip():
     assert us.mean() == pytest.approx(pid.kp * 10.0, abs=0.02) and us.std() == pytest.approx(0.3, rel=0.05)
     big = PID()(PID().init(), jnp.array([0.0, 1e4, 0.0, 0.0]), 0, keys[0])[1]
     assert float(big[0]) == pid.max_velocity
+    # saturated, the noise is added after the limit: the commands still spread by noise_std
+    # around it (the initial rollouts' exploration), not clipped to one value
+    slow = PID(noise_std=0.1, max_velocity=0.1)
+    sat = np.asarray(jax.vmap(lambda k: slow(slow.init(), jnp.array([0.0, 100.0, 0.0, 0.0]), 0, k)[1][0])(keys))
+    assert sat.mean() == pytest.approx(0.1, abs=0.01) and sat.std() == pytest.approx(0.1, rel=0.05)
 
 
 def test_initial_pid_limit_is_the_tasks_or_the_rigs():

@@ -33,8 +33,8 @@ class PID:
     ki: float = 0.0
     kd: float = 0.02
     dt: float = 0.5
-    noise_std: float = 0.0  # rad/s, exploration noise added to every command
-    max_velocity: float = 1.0
+    noise_std: float = 0.0  # rad/s, exploration noise added to every command, after the limit
+    max_velocity: float = 1.0  # rad/s, the limit of the PID's own command (the rig clips to its own)
 
     def __post_init__(self):
         check_numbers(self, ("dt", "max_velocity"))
@@ -50,8 +50,12 @@ class PID:
         prev = jnp.where(jnp.isnan(carry["prev_e"]), e, carry["prev_e"])
         integral = carry["integral"] + e * self.dt
         u = self.kp * e + self.ki * integral + self.kd * (e - prev) / self.dt
-        u = u + self.noise_std * jax.random.normal(key, ())
+        # the noise after the limit: it explores for the first dynamics fits, and a PID
+        # that is saturated for most of the pour (a slow tilt, TaskConfig.pid_max_velocity,
+        # at 0.4 rad/s of command against a 0.1 rad/s limit) would clip it away, leaving
+        # rollouts with the same commands and a fit that cannot tell what the command does
         u = jnp.clip(u, -self.max_velocity, self.max_velocity)
+        u = u + self.noise_std * jax.random.normal(key, ())
         return {"integral": integral, "prev_e": e}, jnp.reshape(u, (1,))
 
 
