@@ -459,3 +459,16 @@ def test_diagnose_forecast_and_bias_spread_by_hand():
     assert corr == pytest.approx(1.0) and slope == pytest.approx(3.0)
     rows[:, 1] = 2.0 - pred  # the opposite way
     assert d.response_stats(rows) == pytest.approx((-1.0, -1.0))
+
+
+def test_first_iteration_rows_by_hand():
+    """experiments/first_iteration.py: per seed, each diagnostic's largest |value| over the
+    conditions (a [K] one as it is), then kept as 0/1."""
+    fi = experiment_script("first_iteration")
+    m = {c: np.array([[1.0, -5.0, 2.0], [0.5, 3.0, -4.0]]) * (i + 1) for i, c in enumerate(fi.COLUMNS)}
+    m["policy_loss"] = np.array([7.0, 1e16])
+    m["accepted"] = np.array([True, False])
+    rows = fi.seed_rows(m)
+    want = [[5.0 * (i + 1) for i in range(len(fi.COLUMNS))], [4.0 * (i + 1) for i in range(len(fi.COLUMNS))]]
+    want[0][fi.COLUMNS.index("policy_loss")], want[1][fi.COLUMNS.index("policy_loss")] = 7.0, 1e16
+    np.testing.assert_array_equal(rows, np.c_[np.array(want), [1.0, 0.0]])
