@@ -228,6 +228,10 @@ class TaskConfig:
     # baseline), at most the rig's max_velocity; None: the rig's. A slow tilt starts GPS
     # in a slow pour, the only kind the delayed scale can stop precisely (RESULTS.md).
     pid_max_velocity: float | None = 0.1
+    # the initial PID's exploration noise (GPSConfig.pid_noise) added after its command limit,
+    # not before: with the slow tilt the limit clips the noise away for most of the pour (the
+    # first fit then diverges), but the runs with it kept fewer steps (RESULTS.md); off
+    pid_noise_after_limit: bool = False
 
     def __post_init__(self):
         check_ints(self, ("horizon", "num_conditions"))
@@ -235,6 +239,7 @@ class TaskConfig:
         check_numbers(self, ("rate_hz", "fill_min_g", "fill_max_g", "target_g"), upper=1e6)
         if self.pid_max_velocity is not None:
             check_numbers(self, ("pid_max_velocity",))
+        check_bools(self, ("pid_noise_after_limit",))
         _check(self.fill_min_g <= self.fill_max_g, "fill_min_g", self.fill_min_g,
                f"must not exceed fill_max_g={self.fill_max_g}")
         _check(self.target_g < self.fill_min_g, "target_g", self.target_g,

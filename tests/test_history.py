@@ -60,11 +60,17 @@ def test_pid_noise_and_clip():
     assert us.mean() == pytest.approx(pid.kp * 10.0, abs=0.02) and us.std() == pytest.approx(0.3, rel=0.05)
     big = PID()(PID().init(), jnp.array([0.0, 1e4, 0.0, 0.0]), 0, keys[0])[1]
     assert float(big[0]) == pid.max_velocity
-    # saturated, the noise is added after the limit: the commands still spread by noise_std
-    # around it (the initial rollouts' exploration), not clipped to one value
-    slow = PID(noise_std=0.1, max_velocity=0.1)
-    sat = np.asarray(jax.vmap(lambda k: slow(slow.init(), jnp.array([0.0, 100.0, 0.0, 0.0]), 0, k)[1][0])(keys))
-    assert sat.mean() == pytest.approx(0.1, abs=0.01) and sat.std() == pytest.approx(0.1, rel=0.05)
+    # saturated (0.4 rad/s of command, a 0.1 limit): by default the noise is clipped with the
+    # command, every command the limit but for a 0.1 % tail; with noise_after_limit the
+    # commands spread by noise_std around the limit (the initial rollouts' exploration)
+    s100 = jnp.array([0.0, 100.0, 0.0, 0.0])
+    for after in (False, True):
+        slow = PID(noise_std=0.1, max_velocity=0.1, noise_after_limit=after)
+        sat = np.asarray(jax.vmap(lambda k: slow(slow.init(), s100, 0, k)[1][0])(keys))
+        if after:
+            assert sat.mean() == pytest.approx(0.1, abs=0.01) and sat.std() == pytest.approx(0.1, rel=0.05)
+        else:
+            assert np.mean(sat == 0.1) > 0.99 and sat.max() == 0.1
 
 
 def test_initial_pid_limit_is_the_tasks_or_the_rigs():
@@ -82,3 +88,6 @@ def test_initial_pid_limit_is_the_tasks_or_the_rigs():
         for pid in (first, base):
             assert float(pid(pid.init(), s, 0, jax.random.PRNGKey(0))[1][0]) == pytest.approx(want)
             assert float(pid(pid.init(), -s, 0, jax.random.PRNGKey(0))[1][0]) == pytest.approx(-want)
+            assert pid.noise_after_limit is False
+    after = pouring_problem(TaskConfig(pid_noise_after_limit=True), GPSConfig(), None).initial_controller(0.1)
+    assert after.noise_after_limit is True and after.noise_std == 0.1

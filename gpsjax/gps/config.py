@@ -73,8 +73,8 @@ class GPSConfig:
         step can tip every condition into never pouring, where the local models
         see no flow and give no way back.
     initial_rollouts: noisy PID rollouts per condition that seed the data.
-    pid_noise: their exploration noise (rad/s), added after the PID's command limit
-        (TaskConfig.pid_max_velocity), so that a saturated PID still explores.
+    pid_noise: their exploration noise (rad/s); clipped with the PID's command by its limit
+        (TaskConfig.pid_max_velocity) unless TaskConfig.pid_noise_after_limit.
     samples_per_iteration: noisy policy rollouts per condition and iteration,
         beside the noise-free evaluation rollout (also kept as data).
     explore_std: their exploration noise (rad/s).

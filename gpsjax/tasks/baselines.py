@@ -33,8 +33,10 @@ class PID:
     ki: float = 0.0
     kd: float = 0.02
     dt: float = 0.5
-    noise_std: float = 0.0  # rad/s, exploration noise added to every command, after the limit
-    max_velocity: float = 1.0  # rad/s, the limit of the PID's own command (the rig clips to its own)
+    noise_std: float = 0.0  # rad/s, exploration noise added to every command
+    max_velocity: float = 1.0  # rad/s, the limit of the command
+    # the noise after the limit instead of before (the rig then clips to its own limit)
+    noise_after_limit: bool = False
 
     def __post_init__(self):
         check_numbers(self, ("dt", "max_velocity"))
@@ -50,12 +52,16 @@ class PID:
         prev = jnp.where(jnp.isnan(carry["prev_e"]), e, carry["prev_e"])
         integral = carry["integral"] + e * self.dt
         u = self.kp * e + self.ki * integral + self.kd * (e - prev) / self.dt
-        # the noise after the limit: it explores for the first dynamics fits, and a PID
-        # that is saturated for most of the pour (a slow tilt, TaskConfig.pid_max_velocity,
-        # at 0.4 rad/s of command against a 0.1 rad/s limit) would clip it away, leaving
-        # rollouts with the same commands and a fit that cannot tell what the command does
-        u = jnp.clip(u, -self.max_velocity, self.max_velocity)
-        u = u + self.noise_std * jax.random.normal(key, ())
+        # Before the limit (the default), a PID that is saturated for most of the pour (the
+        # slow tilt: 0.4 rad/s of command against TaskConfig.pid_max_velocity's 0.1) clips
+        # its noise away: the initial rollouts then have the same commands for most of the
+        # pour, and GPS's first fit cannot tell what the command does. After it, they
+        # explore; RESULTS.md measures both (TaskConfig.pid_noise_after_limit).
+        noise = self.noise_std * jax.random.normal(key, ())
+        if self.noise_after_limit:
+            u = jnp.clip(u, -self.max_velocity, self.max_velocity) + noise
+        else:
+            u = jnp.clip(u + noise, -self.max_velocity, self.max_velocity)
         return {"integral": integral, "prev_e": e}, jnp.reshape(u, (1,))
 
 

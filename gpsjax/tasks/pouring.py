@@ -51,7 +51,8 @@ def initial_pid(task_cfg: TaskConfig, max_velocity: float, noise_std: float = 0.
     """The initial controller: PID at the task's rate, its commands limited to
     task_cfg.pid_max_velocity (None: the rig's max_velocity)."""
     limit = max_velocity if task_cfg.pid_max_velocity is None else min(task_cfg.pid_max_velocity, max_velocity)
-    return PID(dt=task_cfg.dt, noise_std=noise_std, max_velocity=limit)
+    return PID(dt=task_cfg.dt, noise_std=noise_std, max_velocity=limit,
+               noise_after_limit=task_cfg.pid_noise_after_limit)
 
 
 def pouring_problem(task_cfg: TaskConfig, gps_cfg: GPSConfig, rollout_fn: Optional[Callable],
