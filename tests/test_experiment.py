@@ -747,7 +747,7 @@ from gpsjax.experiment import loop  # the run loop's module: what it calls is pa
 
 point = os.environ.get("GPSJAX_TEST_KILL_AT", "")
 die = lambda: os.kill(os.getpid(), signal.SIGKILL)
-save, write = ex._save, ex.write_outputs
+save = ex._save
 if point == "before_first_checkpoint":  # the config and the lock written, the compile begun
     loop.build_programs = lambda *a, **kw: die()
 elif point == "during_checkpoint_write":  # iteration 1 checkpointed and written, orbax's

@@ -13,11 +13,11 @@ import pytest
 
 import gpsjax  # noqa: F401  (float64)
 from gpsjax import experiment as ex
-from gpsjax.gps import GPSConfig, make_gps
+from gpsjax.gps import GPSConfig
 from gpsjax.policy import NETWORKS, init_policy, numpy_policy, policy_apply, policy_linearize
-from gpsjax.tasks.pouring import pouring_problem, tiny_configs
+from gpsjax.tasks.pouring import tiny_configs
 from gpsjax.trained import TrainedPolicy, load_policy
-from toy_rig import toy_rollout
+from toy_rig import toy_gps
 
 
 def test_the_mlp_is_a_policy_network():
@@ -42,7 +42,7 @@ def mlp_iteration():
     state and metrics after one iteration)."""
     rig, task, gps_cfg = tiny_configs()
     cfg = dataclasses.replace(gps_cfg, network="mlp")
-    gps = make_gps(pouring_problem(task, cfg, toy_rollout), cfg)
+    gps = toy_gps(cfg, task)
     state = jax.jit(gps.init)(jax.random.PRNGKey(0))
     new, m = jax.jit(gps.iteration)(state)
     return (rig, task, cfg), state, new, m

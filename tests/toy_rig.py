@@ -2,8 +2,8 @@
 rollout_fn protocol of gpsjax.gps.problem (policy, carry0, fill, key) -> S, U, error.
 
 GPS programs on it compile in a fraction of the MJX rig's time (XLA's compile of the
-tiny GPS iteration is mostly the rig's), so the tests of the step rule and of the
-sharding, which do not depend on what the rig is, use it.
+tiny GPS iteration is mostly the rig's), so the tests that do not depend on what the rig
+is (the step rule, the sharding, the policy seam, the extension API) use it.
 """
 
 from __future__ import annotations
