@@ -65,24 +65,33 @@ def test_kl_rule_step_stays_within_its_bound():
 
 # ----------------------------------------------------------------------------- the data of the fit
 
-@pytest.mark.parametrize("on_eval", [False, True])
-def test_sample_held_adds_only_the_kept_policys_rollouts(on_eval):
+@pytest.mark.parametrize("rule", ["legacy", "legacy_on_eval", "kl_reject"])
+def test_sample_held_adds_only_the_kept_policys_rollouts(rule):
     """sample_held: every iteration adds 1 + S rollouts, all of the policy it keeps (the
     candidate if accepted, the held one if not): the newest noise-free one is that
     policy's own rollout (its commands are the kept network at its states) and the nominal,
     so the next dynamics fit lies around the next pi_old. The rejected candidates are the
     case that matters (an accepted one's rollouts were added before, too): some occur.
-    With compare_on_eval the same data, and the step is kept exactly when the candidate's
-    summed mean cost over the eval draws is at most the held policy's there."""
+    With compare_on_eval, and with the KL rule under reject_worse, the same data, and the
+    step is kept exactly when the candidate's summed mean cost over the eval draws is at
+    most the held policy's there."""
     from gpsjax.policy import policy_apply
 
-    cfg = dataclasses.replace(GPS, sample_held=True, compare_on_eval=on_eval)
+    on_eval = rule != "legacy"
+    cfg = dataclasses.replace(GPS, sample_held=True, compare_on_eval=rule == "legacy_on_eval")
+    if rule == "kl_reject":
+        cfg = dataclasses.replace(cfg, step_rule="kl", inner_steps=1, lam=0.0, reject_worse=True,
+                                  eta_min=1e-2, eta_max=1e6)
+        assert gps.rolls_out_held(cfg)
     S = cfg.samples_per_iteration
     fns = toy_gps(cfg)
     step = jax.jit(fns.iteration)
     st = jax.jit(fns.init)(jax.random.PRNGKey(0))
     seen = set()
     for i in range(3):
+        if rule == "kl_reject" and i == 2:  # on this toy every KL step improves: a held policy
+            # recorded as costing nothing makes the next candidate the worse one
+            st = st.replace(held_cost=jnp.zeros_like(st.held_cost))
         new, m = step(st)
         seen.add(bool(m["accepted"]))
         if on_eval and np.all(np.isfinite(np.asarray(st.held_eval_errors))):  # (before: the

@@ -89,8 +89,8 @@ class GPSConfig:
         linear model is only valid near the trajectory it linearizes; old rollouts
         of other controllers visit other states at the same t and would blur it
         (cbfinn/gps fits the current samples with the prior over a buffer, too).
-    sample_held: the legacy rule (no effect with the KL rule, which adds the candidate's
-        rollouts only) rolls the held policy out too, noise-free and samples_per_iteration
+    sample_held: the legacy rule (and the KL rule with reject_worse; without it the KL rule
+        keeps every step, and adds the candidate's rollouts only) rolls the held policy out too, noise-free and samples_per_iteration
         noisy rollouts on the candidate's rig keys, and adds to the data only the 1 +
         samples_per_iteration rollouts of the policy it keeps (with compare_on_eval too,
         since 2026-12-17: before, that pair added the candidate's). The next dynamics fit

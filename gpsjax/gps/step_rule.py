@@ -36,9 +36,12 @@ def compares_on_one_draw(config: GPSConfig) -> bool:
 
 def rolls_out_held(config: GPSConfig) -> bool:
     """Whether collect also rolls the held policy out beside the candidate: to compare the
-    two on one common draw, or (sample_held, the legacy rule) for the data alone, so that
-    the next fit lies around the policy kept whichever rule compares them."""
-    return config.step_rule == "legacy" and (not config.compare_on_eval or config.sample_held)
+    two on one common draw, or (sample_held) for the data alone, so that the next fit lies
+    around the policy kept whichever rule compares them. The KL rule keeps every step unless
+    reject_worse, so only then can the held policy differ from the one whose data to fit."""
+    if config.step_rule == "legacy":
+        return not config.compare_on_eval or config.sample_held
+    return config.sample_held and config.reject_worse
 
 
 def decide(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvement, r: dict) -> dict:
