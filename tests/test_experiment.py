@@ -255,6 +255,26 @@ def test_robustness_metrics_by_hand():
     assert np.isnan(r["mean_abs_error_g"][1])  # a NaN rollout is not hidden
 
 
+def test_iteration_row_diagnostics_per_seed_by_hand():
+    """The diagnostics of a row over seeds (their mean; the statuses' worst; the union of the
+    nonfinite masks) and per seed (the same along each seed's conditions), by hand."""
+    K, N, D = 2, 3, 2
+    m = {"errors_g": np.zeros((K, N)), "cost": np.zeros(K), "eval_errors_g": np.ones((K, N, D)),
+         "candidate_eval_errors_g": np.ones((K, N, D)),
+         "accepted": np.array([True, False]),
+         "kl": np.array([[1.0, 2.0, 3.0], [1e10, 0.0, 2e10]]),
+         "ilqg_status": np.array([[0, 1, 0], [0, 0, 3]]),
+         "nonfinite": np.array([0, 5])}
+    row = ex.iteration_row(4, m, 1.0)
+    d, p = row["diagnostics"], row["diagnostics_per_seed"]
+    assert d["accepted"] == 0.5 and p["accepted"] == [1.0, 0.0]
+    assert d["kl"] == pytest.approx((6.0 + 3e10) / 6) and p["kl"] == pytest.approx([2.0, 1e10])
+    assert d["ilqg_status_max"] == 3 and p["ilqg_status_max"] == [1, 3]
+    assert d["nonfinite"] == 5 and p["nonfinite"] == [0, 5]
+    assert "errors_g" not in p and "eval_errors_g" not in p
+    json.dumps(row)  # plain Python numbers
+
+
 def test_checkpoints_kept_with_their_config(full, tmp):
     ckpt = tmp / "full" / "checkpoints"
     steps = sorted(int(p.name) for p in ckpt.iterdir() if p.name.isdigit())

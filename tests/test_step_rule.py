@@ -94,6 +94,10 @@ def test_sample_held_adds_only_the_kept_policys_rollouts(rule):
             st = st.replace(held_cost=jnp.zeros_like(st.held_cost))
         new, m = step(st)
         seen.add(bool(m["accepted"]))
+        if on_eval and i == 0:  # the initial policy, never evaluated, is compared with the
+            # candidate on the common draw (cost_old: its cost there), not on the eval draws
+            assert float(m["cost_old"]) != pytest.approx(float(np.mean(m["eval_cost"])), rel=1e-6)
+            assert float(m["cost"]) <= float(m["cost_old"]) * (1 + 1e-12)
         if on_eval and np.all(np.isfinite(np.asarray(st.held_eval_errors))):  # (before: the
             # initial policy, never evaluated, compared on the common draw)
             kept = float(np.sum(np.asarray(m["eval_cost"]))) <= float(np.sum(np.asarray(st.held_cost)))

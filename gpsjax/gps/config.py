@@ -68,7 +68,8 @@ class GPSConfig:
         rolled out with the same rig keys (the same scale delay and noise), so the
         comparison measures the policies, not the draw of the delay.
     reject_worse: keep the old policy when the new one's summed cost over all
-        conditions (same rig keys; with the KL rule, the eval draws) is higher; the step is retried next iteration
+        conditions (same rig keys; with the KL rule, the eval draws, where the initial policy,
+        never evaluated, is compared on the common draw as with compare_on_eval) is higher; the step is retried next iteration
         with the larger eta_c and the new rollouts as extra data. Without it one bad
         step can tip every condition into never pouring, where the local models
         see no flow and give no way back.

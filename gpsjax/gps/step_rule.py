@@ -60,23 +60,21 @@ def decide(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvemen
     evaluated = jnp.all(jnp.isfinite(state.held_eval_errors))
     held = jnp.where(evaluated, state.held_cost, eval_cost)  # [N] on the eval draws
     actual = held - eval_cost  # [N] measured improvement (0 until evaluated: not measured)
+    if compares_on_one_draw(config):
+        cmp_new, old_cost = new_cost, held_draw_cost
+    elif held_draw_cost is not None:  # on the eval draws; the initial policy on the common draw
+        cmp_new = jnp.where(evaluated, eval_cost, new_cost)
+        old_cost = jnp.where(evaluated, held, held_draw_cost)
+    else:  # (the first candidate is kept: there is nothing to compare it with)
+        cmp_new, old_cost = eval_cost, held
+    accept = (jnp.sum(cmp_new) <= jnp.sum(old_cost)) | (not config.reject_worse)
     if config.step_rule == "legacy":
-        if compares_on_one_draw(config):
-            cmp_new, old_cost = new_cost, held_draw_cost
-        elif held_draw_cost is not None:  # on the eval draws; the initial policy on the common draw
-            cmp_new = jnp.where(evaluated, eval_cost, new_cost)
-            old_cost = jnp.where(evaluated, held, held_draw_cost)
-        else:  # (the first candidate is kept: there is nothing to compare it with)
-            cmp_new, old_cost = eval_cost, held
-        accept = (jnp.sum(cmp_new) <= jnp.sum(old_cost)) | (not config.reject_worse)
         # a rejected step failed as a whole: every condition's next step is smaller
         better = (cmp_new < old_cost) & accept
         eta = jnp.clip(jnp.where(better, state.eta / config.eta_factor, state.eta * config.eta_factor),
                        config.eta_min, config.eta_max)
         step_mult = state.step_mult
     else:
-        old_cost = held
-        accept = (jnp.sum(eval_cost) <= jnp.sum(old_cost)) | (not config.reject_worse)
         eta = imp.infos["eta"][-1]
         step_mult = jnp.where(evaluated,
                               adjust_step(state.step_mult, imp.predicted_improvement, actual,
