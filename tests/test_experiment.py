@@ -167,6 +167,49 @@ def test_newest_rollouts_and_training_points_against_loops():
                 np.testing.assert_array_equal(Pc[j, t], P[i, t])
 
 
+def test_relative_labels_against_numpy():
+    """controller_training_points with pi_old (GPSConfig.relative_labels) against a float64
+    NumPy loop on a nonlinear pi with its analytic Jacobian; and the closed form: a
+    controller equal to pi_old's linearization (K = J, u_hat = pi_old(x_hat)) labels every
+    point with pi_old's own command."""
+    from gpsjax.control.controller import LinearGaussianController, Trajectory
+    rng = np.random.default_rng()
+    N, T, dx, du, R, vmax = 2, 4, 3, 2, 3, 5.0
+    W = rng.normal(size=(du, dx))
+    pi = lambda x, t: jnp.tanh(jnp.asarray(W) @ x) * (1.0 + t)
+    pi_np = lambda x, t: np.tanh(W @ x) * (1.0 + t)
+    jac_np = lambda x, t: (1.0 - np.tanh(W @ x) ** 2)[:, None] * W * (1.0 + t)
+    Xh = rng.normal(size=(N, T + 1, dx))
+    Xv = rng.normal(size=(N, R, T, dx))
+    K = rng.normal(size=(N, T, du, dx))
+    Uh = rng.normal(size=(N, T, du))
+    P = np.broadcast_to(np.eye(du), (N, T, du, du))
+    ctrl = lambda K: LinearGaussianController(K=jnp.asarray(K), k=jnp.zeros((N, T, du)), cov=jnp.asarray(P),
+                                              chol_cov=jnp.asarray(P), inv_cov=jnp.asarray(P))
+    traj = Trajectory(X=jnp.asarray(Xh), U=jnp.asarray(Uh))
+    _, Uc, _, _ = map(np.asarray, gps.controller_training_points(traj, ctrl(K), jnp.asarray(Xv), vmax, pi))
+    for i in range(N):
+        for r in range(R + 1):
+            for t in range(T):
+                x = Xh[i, t] if r == 0 else Xv[i, r - 1, t]
+                d = x - Xh[i, t]
+                want = Uh[i, t] + K[i, t] @ d + pi_np(x, t) - pi_np(Xh[i, t], t) - jac_np(Xh[i, t], t) @ d
+                np.testing.assert_allclose(Uc[i * (R + 1) + r, t], np.clip(want, -vmax, vmax),
+                                           rtol=1e-12, atol=1e-12)
+    J = np.stack([[jac_np(Xh[i, t], t) for t in range(T)] for i in range(N)])
+    U0 = np.stack([[pi_np(Xh[i, t], t) for t in range(T)] for i in range(N)])
+    still = Trajectory(X=jnp.asarray(Xh), U=jnp.asarray(U0))
+    _, Uc, _, _ = map(np.asarray, gps.controller_training_points(still, ctrl(J), jnp.asarray(Xv), vmax, pi))
+    for i in range(N):
+        for r in range(1, R + 1):
+            for t in range(T):
+                np.testing.assert_allclose(Uc[i * (R + 1) + r, t], pi_np(Xv[i, r - 1, t], t), rtol=1e-12,
+                                           atol=1e-12)
+    # without pi_old the same controller asks for the linearization there instead
+    _, Ul, _, _ = map(np.asarray, gps.controller_training_points(still, ctrl(J), jnp.asarray(Xv), vmax))
+    assert np.abs(Ul - Uc).max() > 1e-2
+
+
 def test_gps_config_names_bad_values():
     with pytest.raises(ValueError, match="policy_rollouts=9"):
         GPSConfig(policy_rollouts=9)

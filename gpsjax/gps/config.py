@@ -12,7 +12,8 @@ from gpsjax.policy import NETWORKS, PolicyFitConfig
 STEP_RULES = ("kl", "legacy")
 # What a run's config means where it lacks these fields: it was made before they existed,
 # when the algorithm ran without them (read by scripts that rebuild a GPSConfig from JSON).
-ABSENT_FIELDS = {"sample_held": False, "exact_history": False, "dynamics.mean": "posterior"}
+ABSENT_FIELDS = {"sample_held": False, "exact_history": False, "dynamics.mean": "posterior",
+                 "relative_labels": False}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,6 +102,16 @@ class GPSConfig:
         away: the model's one-step error on new rollouts was 8x its own sd (RESULTS.md;
         on by default since its 10-seed study: the same final error, reached in half the
         iterations; on a long-delay rig 7.5 against 13 g after 30).
+    relative_labels: the policy fit's labels at the visited states (the newest
+        policy_rollouts rollouts' states, far from the iLQG points where the delay spreads
+        the rollouts) are pi_old's own commands there plus the controller's change to
+        pi_old's linearization, instead of the linear controller extrapolated there
+        (gpsjax.gps.improve.controller_training_points). The controller at a large eta is
+        pi_old's linearization around the iLQG points, so its labels ask a nonlinear pi_old
+        to become linear wherever the visited states are far from them: a step that the KL
+        bound sees as small can move the fitted policy far. With this, a step with no change
+        to pi_old's linearization leaves the labels pi_old's commands. Off by default
+        (RESULTS.md).
     exact_history: the dynamics fit models only the newest observation's transition,
         s_{t+1} | [x_t, u_t]; the older copies in x_{t+1} are x_t's shifted, exactly
         (gpsjax.dynamics.niw.expand_history), with no noise. Fitted freely (False, the
@@ -131,6 +142,7 @@ class GPSConfig:
     fit_recent: int = 5
     sample_held: bool = True
     exact_history: bool = True
+    relative_labels: bool = False
     policy_rollouts: int = 5
     network: str = "gated_relu"
     dynamics: DynamicsConfig = DynamicsConfig()
@@ -150,7 +162,7 @@ class GPSConfig:
         check_numbers(self, ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max"), positive=False)
         check_numbers(self, ("eta_factor",))
         check_bools(self, ("reject_worse", "warm_start_prior", "compare_on_eval", "sample_held",
-                           "exact_history"))
+                           "exact_history", "relative_labels"))
         check_instances(self, dynamics=DynamicsConfig, ilqg=ILQGConfig,
                         policy_fit=PolicyFitConfig)
         if not self.eta_factor >= 1.0:

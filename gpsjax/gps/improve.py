@@ -24,17 +24,22 @@ _ETA_BISECTION_STEPS = 10  # halves log eta's bracket (of [1e-2, 1e6] by default
 
 
 def controller_training_points(traj: Trajectory, ctrl: LinearGaussianController, X_visited,
-                               max_velocity: float):
+                               max_velocity: float, pi_old=None):
     """The policy's regression centres: the iLQG points and the visited states.
 
     traj: X [N, T+1, dx], U [N, T, du]; ctrl: K [N, T, du, dx], inv_cov [N, T, du, du];
     X_visited: [N, R, T, dx]. Returns (X_c [N (1+R), T, dx], U_c [N (1+R), T, du],
     K_c [N (1+R), T, du, dx], P_c [N (1+R), T, du, du]) with the labels
     U_c = u_hat + K (x - x_hat) clipped to +-max_velocity (the rig executes no more).
+    With pi_old (x [dx], t -> u [du], the policy that collected the data; see
+    GPSConfig.relative_labels) the labels are pi_old's own commands plus the controller's
+    change to pi_old's linearization: U_c + pi_old(x) - pi_old(x_hat) - J (x - x_hat).
     """
     x_hat = traj.X[:, None, :-1]
     Xc = jnp.concatenate([x_hat, X_visited], axis=1)  # [N, 1+R, T, dx]
     Uc = traj.U[:, None] + jnp.einsum("ntux,nrtx->nrtu", ctrl.K, Xc - x_hat)
+    if pi_old is not None:
+        Uc = Uc + nonlinear_part(pi_old, traj.X[:, :-1], Xc)
     Uc = jnp.clip(Uc, -max_velocity, max_velocity)
     R1 = Xc.shape[1]
     rep = lambda a: jnp.broadcast_to(a[:, None], (a.shape[0], R1) + a.shape[1:]).reshape(
@@ -43,18 +48,33 @@ def controller_training_points(traj: Trajectory, ctrl: LinearGaussianController,
     return flat(Xc), flat(Uc), rep(ctrl.K), rep(ctrl.inv_cov)
 
 
+def nonlinear_part(pi, X_hat, X):
+    """What pi's first-order expansion around x_hat_t misses at the points X:
+    pi(x, t) - pi(x_hat_t, t) - J_t (x - x_hat_t), J_t = d pi / dx at x_hat_t.
+
+    pi: (x [dx], t) -> [du]; X_hat: [N, T, dx]; X: [N, R, T, dx] -> [N, R, T, du]."""
+
+    def at(xh, xs, t):  # xh [dx], xs [R, dx] -> [R, du]
+        u0, J = pi(xh, t), jax.jacfwd(lambda y: pi(y, t))(xh)
+        return jax.vmap(lambda x: pi(x, t) - u0 - J @ (x - xh))(xs)
+
+    over_t = jax.vmap(at, in_axes=(0, 1, 0), out_axes=1)  # xh [T, dx], xs [R, T, dx]
+    return jax.vmap(over_t, in_axes=(0, 0, None))(X_hat, X, jnp.arange(X_hat.shape[1]))
+
+
 def fit_policy_step(params, opt_state, traj: Trajectory, ctrl: LinearGaussianController,
-                    X_visited, key, config: PolicyFitConfig, max_velocity: float):
+                    X_visited, key, config: PolicyFitConfig, max_velocity: float, pi_old=None):
     """The inner loop's policy fit: regress pi onto the controllers at their training points.
 
     traj: X [N, T+1, dx], U [N, T, du]; ctrl: K [N, T, du, dx], inv_cov [N, T, du, du];
     X_visited: [N, R, T, dx] (the newest rollouts' states, see controller_training_points)
-    or None for the paper's set (the iLQG points and samples around them only).
+    or None for the paper's set (the iLQG points and samples around them only); pi_old:
+    see controller_training_points.
     -> (params, opt_state, metrics) as :func:`gpsjax.policy.fit_policy`.
     """
     if X_visited is None:
         return fit_policy_to_controllers(params, opt_state, traj, ctrl, key, config)
-    Xc, Uc, Kc, Pc = controller_training_points(traj, ctrl, X_visited, max_velocity)
+    Xc, Uc, Kc, Pc = controller_training_points(traj, ctrl, X_visited, max_velocity, pi_old)
     return fit_policy(params, opt_state, Xc, Uc, Kc, key, config, Pc if config.use_precision else None)
 
 
@@ -173,7 +193,8 @@ def inner_loop(problem: Problem, config: GPSConfig, state: GPSState, dynamics, k
             step = lambda d, tr, lam, eta: _eta_step(problem, config, pi_old, pi, d, tr, lam, eta)
             traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam, state.eta)
         params, opt_state, fit = fit_policy_step(params, opt_state, traj, ctrl, X_visited, k,
-                                                 config.policy_fit, problem.max_command)
+                                                 config.policy_fit, problem.max_command,
+                                                 pi_old if config.relative_labels else None)
         return (traj, params, opt_state), (ctrl, info, fit)
 
     (traj, params, opt_state), (ctrls, infos, fits) = jax.lax.scan(
