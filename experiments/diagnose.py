@@ -35,6 +35,13 @@ change, as their correlation and the slope of actual on predicted over all seeds
 conditions. It is what the step was meant to improve against what it improved: a model fit
 for planning has both near 1.
 
+    python experiments/diagnose.py runs/pour --probe gps.relative_labels=false,true
+
+runs the next iteration from the checkpoint once per value of one gps field (the same data
+and key, so the same dynamics fit where the field does not touch it) and prints per seed the
+candidate policy's mean |error| and summed cost on the run's eval draws beside the held
+policy's: what the step did, with only that field changed.
+
     python experiments/diagnose.py runs/pour --initial
 
 rebuilds every seed's initial policy (init's clone of the initial controller) and prints its
@@ -206,6 +213,35 @@ def print_initial(run_dir, rig_cfg, task_cfg, gps_cfg, state, step: int) -> None
                    f"{'yes' if c0[k] < hc[k] else 'no'} |")
 
 
+def print_probe(probe: str, rig_cfg, task_cfg, gps_cfg, state, step: int) -> None:
+    """--probe's table: the next iteration from the checkpoint (its data, its key: the same
+    dynamics fit) once per value of one gps field, and per seed the candidate policy on the
+    run's fixed eval draws against the held one: the step's measured effect, with nothing
+    changed but that field."""
+    path, _, values = probe.partition("=")
+    if not path.startswith("gps.") or not values:
+        raise typer.BadParameter(f"{probe!r}: expected gps.FIELD=V1,V2,...", param_hint="'--probe'")
+    K = state.held_cost.shape[0]
+    held = np.abs(np.asarray(state.held_eval_errors)).mean((1, 2))  # [K] (NaN: never evaluated)
+    hc = np.asarray(state.held_cost).sum(1)
+    typer.echo(f"iteration {step + 1} from checkpoint {step}, per value of {path}: the candidate on the "
+               "run's eval draws against the held policy (mean |error| g; summed mean cost)\n")
+    typer.echo(f"| {path} | seed | held policy | candidate | held cost | candidate cost | candidate cheaper | "
+               "kept |\n|---|---:|---:|---:|---:|---:|---|---|")
+    for v in values.split(","):
+        _, _, cfg_v = ex.apply_overrides(rig_cfg, task_cfg, gps_cfg, [f"{path}={v}"])
+        progs = ex.build_programs(rig_cfg, task_cfg, cfg_v, K, 1)
+        _, m = progs.iteration(state)
+        cand = np.abs(np.asarray(m["candidate_eval_errors_g"])).mean((1, 2))
+        cc = np.asarray(m["eval_cost"]).sum(1)
+        kept = np.asarray(m["accepted"]).reshape(K)
+        for k in range(K):
+            typer.echo(f"| {v} | {k} | {held[k]:.2f} | {cand[k]:.2f} | {hc[k]:.0f} | {cc[k]:.0f} | "
+                       f"{'yes' if cc[k] < hc[k] else 'no'} | {'yes' if kept[k] else 'no'} |")
+        typer.echo(f"| {v} | **all** | **{np.nanmean(held):.2f}** | **{cand.mean():.2f}** | | | "
+                   f"**{int(np.sum(cc < hc))} of {K}** | **{int(kept.sum())} of {K}** |")
+
+
 @app.command()
 def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
          step: Optional[int] = typer.Option(None, min=1, help="Checkpoint (default: the latest)."),
@@ -214,7 +250,11 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
          refit: Optional[str] = typer.Option(None, metavar="gps.FIELD=V1,V2,...",
                                              help="Refit with each value of one gps field instead."),
          initial: bool = typer.Option(False, help="Print the initial policy's eval cost against the "
-                                                  "held one's instead.")) -> None:
+                                                  "held one's instead."),
+         probe: Optional[str] = typer.Option(None, metavar="gps.FIELD=V1,V2,...",
+                                             help="Run the next iteration with each value of one gps "
+                                                  "field instead, and compare its candidate with the "
+                                                  "held policy on the eval draws.")) -> None:
     """Print, per seed: policy and controllers on the rig, the model's prediction, and the
     model's one-step error on the rollouts it fitted and on the new ones."""
     rig_cfg, task_cfg, gps_cfg, state, step = load(run_dir, step)
@@ -223,6 +263,8 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
         return print_refit(refit, rig_cfg, task_cfg, gps_cfg, state, new, key_seed)
     if initial:
         return print_initial(run_dir, rig_cfg, task_cfg, gps_cfg, state, step)
+    if probe is not None:
+        return print_probe(probe, rig_cfg, task_cfg, gps_cfg, state, step)
     rig, n, T = make_rig(rig_cfg, task_cfg), gps_cfg.history, task_cfg.horizon
     fills = jnp.asarray(task_cfg.fills)
     keys = jnp.swapaxes(draw_keys(key_seed, draws, len(task_cfg.fills)), 0, 1)  # [N, D, 2]
