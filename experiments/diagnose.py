@@ -236,10 +236,13 @@ def print_probe(probe: str, rig_cfg, task_cfg, gps_cfg, state, step: int) -> Non
         cc = np.asarray(m["eval_cost"]).sum(1)
         kept = np.asarray(m["accepted"]).reshape(K)
         for k in range(K):
+            ev = np.isfinite(held[k])  # the initial policy has no eval cost
             typer.echo(f"| {v} | {k} | {held[k]:.2f} | {cand[k]:.2f} | {hc[k]:.0f} | {cc[k]:.0f} | "
-                       f"{'yes' if cc[k] < hc[k] else 'no'} | {'yes' if kept[k] else 'no'} |")
+                       f"{('yes' if cc[k] < hc[k] else 'no') if ev else 'n/a (initial policy)'} | "
+                       f"{'yes' if kept[k] else 'no'} |")
+        ev = np.isfinite(held)
         typer.echo(f"| {v} | **all** | **{np.nanmean(held):.2f}** | **{cand.mean():.2f}** | | | "
-                   f"**{int(np.sum(cc < hc))} of {K}** | **{int(kept.sum())} of {K}** |")
+                   f"**{int(np.sum((cc < hc) & ev))} of {int(ev.sum())}** | **{int(kept.sum())} of {K}** |")
 
 
 @app.command()

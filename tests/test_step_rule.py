@@ -98,6 +98,11 @@ def test_sample_held_adds_only_the_kept_policys_rollouts(rule):
             # candidate on the common draw (cost_old: its cost there), not on the eval draws
             assert float(m["cost_old"]) != pytest.approx(float(np.mean(m["eval_cost"])), rel=1e-6)
             assert float(m["cost"]) <= float(m["cost_old"]) * (1 + 1e-12)
+            if rule == "kl_reject":  # and the step adapts to the improvement measured there
+                assert np.all(np.asarray(m["actual_improvement"]) != 0.0)
+                want = gps.adjust_step(st.step_mult, m["predicted_improvement"], m["actual_improvement"],
+                                       cfg.step_mult_min, cfg.step_mult_max)
+                np.testing.assert_allclose(np.asarray(new.step_mult), np.asarray(want), rtol=1e-12)
         if on_eval and np.all(np.isfinite(np.asarray(st.held_eval_errors))):  # (before: the
             # initial policy, never evaluated, compared on the common draw)
             kept = float(np.sum(np.asarray(m["eval_cost"]))) <= float(np.sum(np.asarray(st.held_cost)))

@@ -37,7 +37,8 @@ class GPSConfig:
         (clipped to [0.1, 5]) within [step_mult_min, step_mult_max], where predicted
         is the model's improvement of the task cost along the trajectory and actual
         the measured one: the mean cost over the eval_draws fixed scale-delay draws
-        of the new policy against the old one's on the same draws. A step whose model
+        of the new policy against the old one's on the same draws (with reject_worse, against
+        the initial policy, which has no eval cost, their costs on the common draw). A step whose model
         was right grows the next; one that was not shrinks it. Meant with inner_steps
         1, lam 0, reject_worse off, eta_min 1e-2, eta_max 1e6 (MDGPS's C- and S-step).
     kl_step: the base bound, per timestep (2: an RMS change of 2 explore_std).

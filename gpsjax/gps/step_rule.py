@@ -76,7 +76,12 @@ def decide(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvemen
         step_mult = state.step_mult
     else:
         eta = imp.infos["eta"][-1]
-        step_mult = jnp.where(evaluated,
+        measured = evaluated
+        if held_draw_cost is not None:  # (reject_worse) the initial policy, never evaluated,
+            # was compared on the common draw: the step's measured improvement is there
+            actual = jnp.where(evaluated, actual, held_draw_cost - new_cost)
+            measured = True
+        step_mult = jnp.where(measured,
                               adjust_step(state.step_mult, imp.predicted_improvement, actual,
                                           config.step_mult_min, config.step_mult_max), state.step_mult)
     return {"accept": accept, "eta": eta, "step_mult": step_mult, "new_cost": new_cost,
