@@ -271,8 +271,9 @@ def _generalization(progs, evaluate, params, task_cfg: TaskConfig, eval_fills: i
         })
 
 
-def _start(progs, run: _Run, o: dict, devices: int, resumed, compile_s: float) -> tuple:
-    """The state to start from and the results dict so far -> (start, state, results)."""
+def _start(progs, run: _Run, o: dict, devices: int, resumed, compile_s: float, code: dict) -> tuple:
+    """The state to start from and the results dict so far -> (start, state, results); code:
+    versions() as read before the compile."""
     start, state, hist, _ = resumed
     if run.steps:
         rows, timing = hist["rows"], hist["timing"]
@@ -285,13 +286,16 @@ def _start(progs, run: _Run, o: dict, devices: int, resumed, compile_s: float) -
     results = {"config": run.config, "fills_g": o["task_cfg"].fills.tolist(), "iterations": rows,
                "converged_iteration": None, "summary": None, "generalization": None,
                "timing": timing, "device": device(), "devices_used": devices,
-               "versions": versions(), "compilation_cache": use_compilation_cache(None),
+               "versions": code, "compilation_cache": use_compilation_cache(None),
                "status": "running", "stopped": None}
     return start, state, results
 
 
 def _execute(run: _Run, cfgs, o: dict, devices: int) -> dict:
     """The run, once out is locked: resume or start, compile, iterate, evaluate, write."""
+    # the code as imported: read now, since a commit made during the minutes of the compile
+    # is not the code that runs
+    code = versions()
     resumed = run.resumed(cfgs, o, devices)
     # A folder without checkpoints gets its config now: a run killed from here on
     # leaves at most this file (and the lock), which a plain rerun accepts.
@@ -302,7 +306,7 @@ def _execute(run: _Run, cfgs, o: dict, devices: int) -> dict:
     progs, evaluate, compile_s = _compile(cfgs, o["seeds"], devices, o["eval_fills"])
     # Nothing but the lock (and the config of a folder without checkpoints) has been written up to here.
     mngr = run.open_checkpoints(o["overwrite"], resumed[3], o["max_to_keep"], prewritten)
-    start, state, results = _start(progs, run, o, devices, resumed, compile_s)
+    start, state, results = _start(progs, run, o, devices, resumed, compile_s, code)
     bar, show = None, None
     if o["progress"]:
         bar, show = progress_bar(o["iterations"], start, f"compiled in {compile_s:.1f} s"
