@@ -63,6 +63,21 @@ def test_kl_rule_step_stays_within_its_bound():
     assert not np.allclose(np.asarray(s2.step_mult), np.asarray(s1.step_mult))  # it did adjust
 
 
+def test_accepts_by_hand():
+    """The keep decision: the summed cost (reject_worse), and with reject_predicted_worse the
+    summed predicted improvement too (a diverged inner loop's is hugely negative; NaN too)."""
+    base = dataclasses.replace(GPS, reject_worse=True)
+    guard = dataclasses.replace(base, reject_predicted_worse=True)
+    cheaper, dearer = (jnp.array([1.0, 2.0]), jnp.array([2.0, 2.0])), (jnp.array([3.0, 2.0]), jnp.array([2.0, 2.0]))
+    up, down, nan = jnp.array([5.0, -1.0]), jnp.array([1e13, -4e13]), jnp.array([1.0, jnp.nan])
+    assert bool(gps.accepts(base, *cheaper, down)) and not bool(gps.accepts(base, *dearer, up))
+    assert bool(gps.accepts(guard, *cheaper, up))
+    assert not bool(gps.accepts(guard, *cheaper, down)) and not bool(gps.accepts(guard, *cheaper, nan))
+    assert not bool(gps.accepts(guard, *dearer, up))
+    free = dataclasses.replace(guard, reject_worse=False)  # every step, unless the model says worse
+    assert bool(gps.accepts(free, *dearer, up)) and not bool(gps.accepts(free, *dearer, down))
+
+
 # ----------------------------------------------------------------------------- the data of the fit
 
 @pytest.mark.parametrize("rule", ["legacy", "legacy_on_eval", "kl_reject"])

@@ -30,12 +30,12 @@ from gpsjax.gps.improve import (Improvement, controller_training_points, fit_dyn
                                 fit_local_dynamics, fit_policy_step, improve, inner_loop)
 from gpsjax.gps.problem import PolicyNetwork, Problem, history_policy, rig_policy, rollout_cost
 from gpsjax.gps.state import GPSState, insert_rollouts, newest_rollouts, recent_mask
-from gpsjax.gps.step_rule import adjust_step, rolls_out_held, step_rule
+from gpsjax.gps.step_rule import accepts, adjust_step, rolls_out_held, step_rule
 
 __all__ = [
     "ABSENT_FIELDS", "GPSConfig", "GPSFunctions", "GPSState", "Improvement", "PolicyNetwork", "Problem",
     "STEP_RULES",
-    "adjust_step", "collect", "controller_training_points", "evaluate", "fit_dynamics",
+    "accepts", "adjust_step", "collect", "controller_training_points", "evaluate", "fit_dynamics",
     "fit_local_dynamics", "fit_policy_step", "history_policy", "improve", "init", "insert_rollouts",
     "inner_loop", "iteration", "iteration_keys", "make_gps", "newest_rollouts", "recent_mask",
     "rig_policy", "rolls_out_held", "rollout_cost", "step_rule",

@@ -13,7 +13,7 @@ STEP_RULES = ("kl", "legacy")
 # What a run's config means where it lacks these fields: it was made before they existed,
 # when the algorithm ran without them (read by scripts that rebuild a GPSConfig from JSON).
 ABSENT_FIELDS = {"sample_held": False, "exact_history": False, "dynamics.mean": "posterior",
-                 "relative_labels": False}
+                 "relative_labels": False, "reject_predicted_worse": False}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +75,11 @@ class GPSConfig:
         with the larger eta_c and the new rollouts as extra data. Without it one bad
         step can tip every condition into never pouring, where the local models
         see no flow and give no way back.
+    reject_predicted_worse: also keep the old policy when the model's predicted improvement
+        of the step, summed over the conditions, is not positive: the step's own model says it
+        made things worse, as where the inner loop diverged (iLQG's forecast cost 1e7-1e14).
+        On one common draw such a step can still beat the held policy by chance, and seeds
+        that kept one at iteration 1 ended worst (RESULTS.md). Off by default (being measured).
     initial_rollouts: noisy PID rollouts per condition that seed the data.
     pid_noise: their exploration noise (rad/s); clipped with the PID's command by its limit
         (TaskConfig.pid_max_velocity) unless TaskConfig.pid_noise_after_limit.
@@ -134,6 +139,7 @@ class GPSConfig:
     eta_max: float = 1e3
     eta_factor: float = 2.0
     reject_worse: bool = True
+    reject_predicted_worse: bool = False
     initial_rollouts: int = 5
     pid_noise: float = 0.1
     samples_per_iteration: int = 4
@@ -162,8 +168,8 @@ class GPSConfig:
         check_ints(self, ("samples_per_iteration", "policy_rollouts"), lo=0)
         check_numbers(self, ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max"), positive=False)
         check_numbers(self, ("eta_factor",))
-        check_bools(self, ("reject_worse", "warm_start_prior", "compare_on_eval", "sample_held",
-                           "exact_history", "relative_labels"))
+        check_bools(self, ("reject_worse", "reject_predicted_worse", "warm_start_prior", "compare_on_eval",
+                           "sample_held", "exact_history", "relative_labels"))
         check_instances(self, dynamics=DynamicsConfig, ilqg=ILQGConfig,
                         policy_fit=PolicyFitConfig)
         if not self.eta_factor >= 1.0:

@@ -44,6 +44,17 @@ def rolls_out_held(config: GPSConfig) -> bool:
     return config.sample_held and config.reject_worse
 
 
+def accepts(config: GPSConfig, cmp_new, old_cost, predicted):
+    """Whether the candidate is kept -> []: its summed cost cmp_new [N] at most the held
+    policy's old_cost [N] (reject_worse; without it every step is kept), and, with
+    reject_predicted_worse, the model's predicted improvement [N] summed over the conditions
+    positive (a NaN is not)."""
+    keep = (jnp.sum(cmp_new) <= jnp.sum(old_cost)) | (not config.reject_worse)
+    if config.reject_predicted_worse:
+        keep = keep & (jnp.sum(predicted) > 0.0)
+    return keep
+
+
 def decide(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvement, r: dict) -> dict:
     """Keep or not, and the next step's size -> dict of accept [], eta [N], step_mult [N],
     new_cost, old_cost (what new_cost was compared with), eval_cost, actual [N], and
@@ -67,7 +78,7 @@ def decide(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvemen
         old_cost = jnp.where(evaluated, held, held_draw_cost)
     else:  # (the first candidate is kept: there is nothing to compare it with)
         cmp_new, old_cost = eval_cost, held
-    accept = (jnp.sum(cmp_new) <= jnp.sum(old_cost)) | (not config.reject_worse)
+    accept = accepts(config, cmp_new, old_cost, imp.predicted_improvement)
     if config.step_rule == "legacy":
         # a rejected step failed as a whole: every condition's next step is smaller
         better = (cmp_new < old_cost) & accept
