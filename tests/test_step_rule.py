@@ -66,7 +66,7 @@ def test_kl_rule_step_stays_within_its_bound():
 def test_accepts_by_hand():
     """The keep decision: the summed cost (reject_worse), and with reject_predicted_worse the
     summed predicted improvement too (a diverged inner loop's is hugely negative; NaN too)."""
-    base = dataclasses.replace(GPS, reject_worse=True)
+    base = dataclasses.replace(GPS, reject_worse=True, reject_predicted_worse=False)
     guard = dataclasses.replace(base, reject_predicted_worse=True)
     cheaper, dearer = (jnp.array([1.0, 2.0]), jnp.array([2.0, 2.0])), (jnp.array([3.0, 2.0]), jnp.array([2.0, 2.0]))
     up, down, nan = jnp.array([5.0, -1.0]), jnp.array([1e13, -4e13]), jnp.array([1.0, jnp.nan])

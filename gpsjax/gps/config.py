@@ -78,8 +78,10 @@ class GPSConfig:
     reject_predicted_worse: also keep the old policy when the model's predicted improvement
         of the step, summed over the conditions, is not positive: the step's own model says it
         made things worse, as where the inner loop diverged (iLQG's forecast cost 1e7-1e14).
-        On one common draw such a step can still beat the held policy by chance, and seeds
-        that kept one at iteration 1 ended worst (RESULTS.md). Off by default (being measured).
+        On one common draw such a step can still beat the held policy by chance: the two
+        seeds of 10 that kept one at iteration 1 (n = 2) ended worst, at 6.7 and 7.8 g, and
+        with this at 3.7 and 0.5 g, the other seeds unchanged to the last digit (RESULTS.md).
+        In the sane iterations of those runs the predicted improvement was at least 2.
     initial_rollouts: noisy PID rollouts per condition that seed the data.
     pid_noise: their exploration noise (rad/s); clipped with the PID's command by its limit
         (TaskConfig.pid_max_velocity) unless TaskConfig.pid_noise_after_limit.
@@ -139,7 +141,7 @@ class GPSConfig:
     eta_max: float = 1e3
     eta_factor: float = 2.0
     reject_worse: bool = True
-    reject_predicted_worse: bool = False
+    reject_predicted_worse: bool = True
     initial_rollouts: int = 5
     pid_noise: float = 0.1
     samples_per_iteration: int = 4
