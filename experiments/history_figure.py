@@ -26,7 +26,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
-from gpsjax.experiment import TOLERANCE_G, mean_interval
+from gpsjax.experiment import TOLERANCE_G, mean_interval, upgrade_config
 
 LOG_FLOOR_G = 0.01  # on the log axis a band's lower bound <= 0 is drawn at this value
 
@@ -57,7 +57,7 @@ def history_of(results: dict) -> int:
 
 def _setting(results: dict) -> dict:
     """The run's rig and task fields (dotted, JSON text) other than the scale window."""
-    cfg = results["config"]
+    cfg = upgrade_config(results["config"])  # a field made after a run reads as what it ran with
     return {f"{part}.{k}": json.dumps(v, sort_keys=True) for part in ("rig", "task")
             for k, v in cfg.get(part, {}).items() if k not in ("scale_window_min_s", "scale_window_max_s")}
 

@@ -210,7 +210,9 @@ class PouringCost:
 
 # TaskConfig fields made later, as a run recorded before them ran without them
 # (gpsjax.experiment.upgrade_config); dotted: cost.flow is PouringCost.flow
-TASK_ABSENT_FIELDS = {"pid_max_velocity": None, "cost.flow": 0.0}
+TASK_ABSENT_FIELDS = {"pid_max_velocity": None, "cost.flow": 0.0,
+                      # (runs at 457645f..91d4346 added the noise after the limit without it)
+                      "pid_noise_after_limit": False}
 
 
 @dataclasses.dataclass(frozen=True)
