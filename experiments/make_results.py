@@ -102,8 +102,12 @@ def main():
     p.add_argument("--extra", action="append", default=[], metavar="LABEL=DIR",
                    help="another run to tabulate under the main ones (repeatable)")
     a = p.parse_args()
-    lines = ["# Results", "",
-             "Made by `python experiments/make_results.py` from the runs below; rerun it after rerunning them.",
+    status = Path("docs/status.md")  # where GPS stands under the current defaults, kept as written
+    lines = ["# Results", ""]
+    if status.is_file():
+        lines += [status.read_text().strip().replace("](figures/", "](docs/figures/"), "",
+                  "## The paper's experiment under the old defaults (issue 6)", ""]
+    lines += ["Made by `python experiments/make_results.py` from the runs below; rerun it after rerunning them.",
              "Errors are true grams poured (bowl + in flight at the end) minus the 100 g target.", "",
              "Lists are per seed. Every iteration's error is that of one noise-free rollout per condition, "
              "with the scale's delay drawn afresh: a policy that is within 10 g on one draw may miss "
