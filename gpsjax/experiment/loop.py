@@ -272,8 +272,7 @@ def _generalization(progs, evaluate, params, task_cfg: TaskConfig, eval_fills: i
 
 
 def _start(progs, run: _Run, o: dict, devices: int, resumed, compile_s: float, code: dict) -> tuple:
-    """The state to start from and the results dict so far -> (start, state, results); code:
-    versions() as read before the compile."""
+    """The state to start from and the results dict so far (code: its versions) -> (start, state, results)."""
     start, state, hist, _ = resumed
     if run.steps:
         rows, timing = hist["rows"], hist["timing"]
@@ -293,9 +292,7 @@ def _start(progs, run: _Run, o: dict, devices: int, resumed, compile_s: float, c
 
 def _execute(run: _Run, cfgs, o: dict, devices: int) -> dict:
     """The run, once out is locked: resume or start, compile, iterate, evaluate, write."""
-    # the code as imported: read now, since a commit made during the minutes of the compile
-    # is not the code that runs
-    code = versions()
+    code = versions()  # before the compile: a commit made during it is not the code that runs
     resumed = run.resumed(cfgs, o, devices)
     # A folder without checkpoints gets its config now: a run killed from here on
     # leaves at most this file (and the lock), which a plain rerun accepts.
