@@ -80,7 +80,7 @@ class GPSConfig:
         made things worse, as where the inner loop diverged (iLQG's forecast cost 1e7-1e14).
         On one common draw such a step can still beat the held policy by chance: the two
         seeds of 10 that kept one at iteration 1 (n = 2) ended worst, at 6.7 and 7.8 g, and
-        with this at 3.7 and 0.5 g, the other seeds unchanged to the last digit (RESULTS.md).
+        with this at 3.6 and 0.4 g, the other seeds unchanged to the last digit (RESULTS.md).
         In the sane iterations of those runs the predicted improvement was at least 2.
     initial_rollouts: noisy PID rollouts per condition that seed the data.
     pid_noise: their exploration noise (rad/s); clipped with the PID's command by its limit
