@@ -34,7 +34,7 @@ one() {
   case " ${KEEP_CHECKPOINTS:-} " in
     *" $name "*) tar czf "$OUT/ck_$name.tgz" -C "$runs" "$name/checkpoints" ;;
   esac
-  flock /tmp/device_runs.lock bash -c "$(declare -f pack); runs='$runs' OUT='$OUT'; pack"
+  ( flock 9; pack ) 9>/tmp/device_runs.lock  # one pack at a time
   echo "[$name] done at $(date +%T)" >> "$OUT/log.txt"
 }
 while read -r name args; do

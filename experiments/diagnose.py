@@ -163,12 +163,18 @@ def bias_spread(e):
     return np.abs(e.mean(1)).mean(), np.sqrt(np.mean(e.std(1) ** 2))
 
 
+def field_values(text: str, option: str) -> tuple[str, list[str]]:
+    """--refit's and --probe's "gps.FIELD=V1,V2,..." -> ("gps.FIELD", ["V1", "V2", ...])."""
+    path, _, values = text.partition("=")
+    if not path.startswith("gps.") or not values:
+        raise typer.BadParameter(f"{text!r}: expected gps.FIELD=V1,V2,...", param_hint=f"'{option}'")
+    return path, values.split(",")
+
+
 def print_refit(refit: str, rig_cfg, task_cfg, gps_cfg, state, new: int, key_seed: int) -> None:
     """--refit's table: per value, refit_errors (RMS / median / mean over seeds) and the plan's
     response (response_stats over all seeds and conditions, one rig key per condition)."""
-    path, _, values = refit.partition("=")
-    if not path.startswith("gps.") or not values:
-        raise typer.BadParameter(f"{refit!r}: expected gps.FIELD=V1,V2,...", param_hint="'--refit'")
+    path, values = field_values(refit, "--refit")
     rig, n = make_rig(rig_cfg, task_cfg), gps_cfg.history
     fills, key = jnp.asarray(task_cfg.fills), jax.random.PRNGKey(key_seed)
     response = lambda st, dyn: jax.vmap(lambda d, nom, plan, f: plan_response(rig, n, d, nom, plan, f, key))(
@@ -177,7 +183,7 @@ def print_refit(refit: str, rig_cfg, task_cfg, gps_cfg, state, new: int, key_see
                "spectral radius of F_x (max over t) | open-loop forecast of the final r, "
                "error (g) | of the rollouts' mean | plan's response: correlation | slope |\n"
                "|---|---:|---:|---:|---:|---:|---:|---:|")
-    for v in values.split(","):
+    for v in values:
         _, _, cfg_v = ex.apply_overrides(rig_cfg, task_cfg, gps_cfg, [f"{path}={v}"])
         e, rows = refit_errors(state, cfg_v, new, response)
         rms = np.sqrt(np.mean(e[:, :2] ** 2, axis=0))
@@ -218,9 +224,7 @@ def print_probe(probe: str, rig_cfg, task_cfg, gps_cfg, state, step: int) -> Non
     dynamics fit) once per value of one gps field, and per seed the candidate policy on the
     run's fixed eval draws against the held one: the step's measured effect, with nothing
     changed but that field."""
-    path, _, values = probe.partition("=")
-    if not path.startswith("gps.") or not values:
-        raise typer.BadParameter(f"{probe!r}: expected gps.FIELD=V1,V2,...", param_hint="'--probe'")
+    path, values = field_values(probe, "--probe")
     K = state.held_cost.shape[0]
     held = np.abs(np.asarray(state.held_eval_errors)).mean((1, 2))  # [K] (NaN: never evaluated)
     hc = np.asarray(state.held_cost).sum(1)
@@ -228,7 +232,7 @@ def print_probe(probe: str, rig_cfg, task_cfg, gps_cfg, state, step: int) -> Non
                "run's eval draws against the held policy (mean |error| g; summed mean cost)\n")
     typer.echo(f"| {path} | seed | held policy | candidate | held cost | candidate cost | candidate cheaper | "
                "kept |\n|---|---:|---:|---:|---:|---:|---|---|")
-    for v in values.split(","):
+    for v in values:
         _, _, cfg_v = ex.apply_overrides(rig_cfg, task_cfg, gps_cfg, [f"{path}={v}"])
         progs = ex.build_programs(rig_cfg, task_cfg, cfg_v, K, 1)
         _, m = progs.iteration(state)

@@ -8,8 +8,8 @@ overrides (pour.py's syntax: rig., task. or gps. fields), runs init and `--itera
 iterations from `--seed`, and prints per iteration and seed the inner loop's diagnostics,
 each the maximum over the conditions: iLQG's cost before the first and after the last
 inner step (under the model), the step's KL, the predicted improvement, the policy fit's
-loss, and whether the step was kept. results.json keeps only their means over seeds, where
-one diverging seed hides the others. A first fit that cannot identify the command shows as
+loss, and whether the step was kept, without a run folder (a run's results.json has them
+per seed in diagnostics_per_seed, but not the maximum over the conditions). A first fit that cannot identify the command shows as
 costs and KLs many orders above the others.
 """
 

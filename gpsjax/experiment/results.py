@@ -111,9 +111,10 @@ def iteration_row(i: int, metrics: dict, wall_s: float, seed: int = 0) -> dict:
             "nonfinite_seeds": [seed + k for k in range(K) if mask[k]],
             # every other metric of the iteration, as its mean over seeds and conditions
             # (the statuses: the worst; nonfinite: the union of the seeds' masks)
-            "diagnostics": {_WORST.get(k, k): _reduce(k, v) for k, v in _diagnostics(metrics)},
+            "diagnostics": {_WORST.get(k, k): _reduce(k, v.reshape(1, -1))[0].item()
+                            for k, v in _diagnostics(metrics)},
             # the same per seed ([K] lists; with K = 1 too): which seeds diverged, kept a step
-            "diagnostics_per_seed": {_WORST.get(k, k): _reduce(k, np.reshape(v, (K, -1)), axis=1).tolist()
+            "diagnostics_per_seed": {_WORST.get(k, k): _reduce(k, v.reshape(K, -1)).tolist()
                                      for k, v in _diagnostics(metrics)},
         }
     return finite_or_none(row)
@@ -125,17 +126,14 @@ def _diagnostics(metrics: dict):
             if k not in ("errors_g", "cost", "eval_errors_g", "candidate_eval_errors_g")]
 
 
-def _reduce(k: str, v: np.ndarray, axis=None):
-    """A diagnostic over all its entries (axis None: a Python number) or along axis: the
-    statuses by their worst value, nonfinite by the union of its bit masks, the rest by the mean."""
+def _reduce(k: str, v: np.ndarray) -> np.ndarray:
+    """A diagnostic v: [B, M] reduced over M -> [B]: the statuses by their worst value,
+    nonfinite by the union of its bit masks, the rest by the mean."""
     if k in _WORST:
-        r = np.max(v, axis=axis).astype(np.int64)
-    elif k == "nonfinite":
-        v = v.astype(np.int64)
-        r = np.bitwise_or.reduce(v.reshape(-1) if axis is None else v, axis=-1 if axis is None else axis)
-    else:
-        r = np.mean(v, axis=axis)
-    return r.item() if axis is None else r
+        return np.max(v, axis=1).astype(np.int64)
+    if k == "nonfinite":
+        return np.bitwise_or.reduce(v.astype(np.int64), axis=1)
+    return np.mean(v, axis=1)
 
 
 def errors_array(results: dict) -> np.ndarray:

@@ -48,18 +48,24 @@ def controller_training_points(traj: Trajectory, ctrl: LinearGaussianController,
     return flat(Xc), flat(Uc), rep(ctrl.K), rep(ctrl.inv_cov)
 
 
+def linearize(pi, X):
+    """pi's first-order expansion at one point per t: pi: (x [dx], t) -> [du]; X: [T, dx]
+    -> (u [T, du], J [T, du, dx]) with u_t = pi(x_t, t) and J_t = d pi / dx at x_t."""
+    return jax.vmap(lambda x, t: (pi(x, t), jax.jacfwd(lambda y: pi(y, t))(x)))(X, jnp.arange(X.shape[0]))
+
+
 def nonlinear_part(pi, X_hat, X):
     """What pi's first-order expansion around x_hat_t misses at the points X:
     pi(x, t) - pi(x_hat_t, t) - J_t (x - x_hat_t), J_t = d pi / dx at x_hat_t.
 
     pi: (x [dx], t) -> [du]; X_hat: [N, T, dx]; X: [N, R, T, dx] -> [N, R, T, du]."""
 
-    def at(xh, xs, t):  # xh [dx], xs [R, dx] -> [R, du]
-        u0, J = pi(xh, t), jax.jacfwd(lambda y: pi(y, t))(xh)
-        return jax.vmap(lambda x: pi(x, t) - u0 - J @ (x - xh))(xs)
+    def one(xh, xs):  # xh [T, dx], xs [R, T, dx] -> [R, T, du]
+        u0, J = linearize(pi, xh)
+        ts = jnp.arange(xh.shape[0])
+        return jax.vmap(lambda x: jax.vmap(pi)(x, ts) - u0 - jnp.einsum("tux,tx->tu", J, x - xh))(xs)
 
-    over_t = jax.vmap(at, in_axes=(0, 1, 0), out_axes=1)  # xh [T, dx], xs [R, T, dx]
-    return jax.vmap(over_t, in_axes=(0, 0, None))(X_hat, X, jnp.arange(X_hat.shape[1]))
+    return jax.vmap(one)(X_hat, X)
 
 
 def fit_policy_step(params, opt_state, traj: Trajectory, ctrl: LinearGaussianController,
@@ -122,9 +128,7 @@ def _kl_to(config: GPSConfig, pi_old, ref):
     pi_lin(x) = pi_old(x_hat) + J (x - x_hat). It is what the eta term bounds: as eta grows
     iLQG's step goes to pi_lin and this to 0, whatever the model's forecast does (with the
     network itself, a forecast that leaves x_hat keeps it large)."""
-    T = ref.U.shape[0]
-    u_hat, J = jax.vmap(lambda x, t: (pi_old(x, t), jax.jacfwd(lambda y: pi_old(y, t))(x)))(
-        ref.X[:-1], jnp.arange(T))
+    u_hat, J = linearize(pi_old, ref.X[:-1])
 
     def kl(tr):
         lin = u_hat + jnp.einsum("tux,tx->tu", J, tr.X[:-1] - ref.X[:-1])
