@@ -5,16 +5,22 @@ import os
 import sys
 from pathlib import Path
 
-# LLVM's optimizations off for the tests' programs: the suite is bound by compiling
-# (tiny problems, each program run a few times), and -O0 halves XLA's CPU compile of the
-# GPS iteration (16 s -> 8 s for the stand-in rig's, 58 s -> 37 s with the MJX rig's
-# init and iteration) for a 3x slower run (0.05 -> 0.14 s an iteration); the numbers
-# move by rounding only (1.6e-10 relative after three tiny iterations). Set before JAX
-# starts its backend, and in os.environ so that every subprocess (the CLI's children,
-# the notebooks' kernels, the sharding child) compiles alike: XLA's flags are part of
-# the compilation cache's key.
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
-if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+# Two compile-time flags for the tests' programs: the suite is bound by compiling (tiny
+# problems, each program run a few times).
+# - LLVM's optimizations off (-O0): halves XLA's CPU compile of the GPS iteration (16 s -> 8 s
+#   for the stand-in rig's, 58 s -> 37 s with the MJX rig's init and iteration) for a 3x
+#   slower run (0.05 -> 0.14 s an iteration).
+# - XLA:CPU's MLIR fusion emitters off (the older loop emitters): at -O0 the stand-in rig's
+#   init + iteration compile in 8.9 s instead of 17.2 s, the MJX rig's tiny ones in 22 s
+#   instead of 29 s; the whole suite on a cold cache took 459 s instead of 799 s (2 cores,
+#   same machine, one after the other). At -O3 (pour.py's programs) it compiles slower
+#   and runs slower, so only the tests use it.
+# The numbers move by rounding only (1.6e-10 and 1e-11 relative after three tiny
+# iterations). Set before JAX starts its backend, and in os.environ so that every
+# subprocess (the CLI's children, the notebooks' kernels, the sharding child) compiles
+# alike: XLA's flags are part of the compilation cache's key.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):  # (both flags, as one string)
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
 
 
