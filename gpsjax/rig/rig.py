@@ -148,6 +148,23 @@ class Rollout(NamedTuple):
 Policy = Callable[[Any, jax.Array, jax.Array, jax.Array], tuple[Any, jax.Array]]
 
 
+def _per_lane(state: RigState, fill) -> RigState:
+    """state with every leaf made to depend on fill (+ 0: the same values).
+
+    Why: under vmap, a lax.scan finds which of its carries are batched by a fixed point,
+    batching its body again each round, and its nested loops (the scale samples, the
+    physics substeps, MJX's solver) do the same inside each round. The fields reset leaves
+    equal on every lane (mjx.make_data's zeros) become per-lane after one step, so every
+    level took extra rounds. Batched from the start, each level batches its body once:
+    tracing a 10-lane rollout took 2.7 s instead of 3.8-4.7 s, and a 1-seed GPS iteration
+    compiled in 31 s instead of 37 s (BENCHMARKS.md, "Tracing the rig"). Without vmap it
+    adds a few no-op additions.
+    """
+    zero = jnp.zeros_like(jnp.asarray(fill, jnp.float64))
+    lane = lambda x: x if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x + zero.astype(x.dtype)
+    return jax.tree.map(lane, state)
+
+
 def rollout(rig: Rig, policy: Policy, carry0, fill, key) -> Rollout:
     """Run `policy` for T control steps from an upright cup holding `fill` grams.
 
@@ -156,7 +173,7 @@ def rollout(rig: Rig, policy: Policy, carry0, fill, key) -> Rollout:
     """
     T = rig.task_cfg.horizon
     k_reset, k_policy = jax.random.split(key)
-    state0 = reset(rig, fill, k_reset)
+    state0 = _per_lane(reset(rig, fill, k_reset), fill)
     lim = rig.rig_cfg.max_velocity
 
     def body(c, inp):
