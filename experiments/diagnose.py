@@ -164,10 +164,16 @@ def bias_spread(e):
 
 
 def field_values(text: str, option: str) -> tuple[str, list[str]]:
-    """--refit's and --probe's "gps.FIELD=V1,V2,..." -> ("gps.FIELD", ["V1", "V2", ...])."""
+    """--refit's and --probe's "gps.FIELD=V1,V2,..." -> ("gps.FIELD", ["V1", "V2", ...]), each
+    value checked as an override of the default GPSConfig (a BadParameter naming it)."""
     path, _, values = text.partition("=")
     if not path.startswith("gps.") or not values:
         raise typer.BadParameter(f"{text!r}: expected gps.FIELD=V1,V2,...", param_hint=f"'{option}'")
+    for v in values.split(","):
+        try:
+            ex.apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), [f"{path}={v}"])
+        except ValueError as e:
+            raise typer.BadParameter(f"{path}={v}: {e}", param_hint=f"'{option}'") from None
     return path, values.split(",")
 
 
@@ -264,6 +270,9 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
                                                   "held policy on the eval draws.")) -> None:
     """Print, per seed: policy and controllers on the rig, the model's prediction, and the
     model's one-step error on the rollouts it fitted and on the new ones."""
+    for option, text in (("--refit", refit), ("--probe", probe)):
+        if text is not None:
+            field_values(text, option)  # a bad value fails before the run is loaded
     rig_cfg, task_cfg, gps_cfg, state, step = load(run_dir, step)
     new = 1 + gps_cfg.samples_per_iteration + (0 if gps_cfg.sample_held else 1)
     if refit is not None:

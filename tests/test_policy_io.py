@@ -461,6 +461,20 @@ def test_diagnose_forecast_and_bias_spread_by_hand():
     assert d.response_stats(rows) == pytest.approx((-1.0, -1.0))
 
 
+def test_diagnose_names_a_bad_refit_or_probe_before_loading_the_run(tmp_path):
+    """--refit and --probe check every value against GPSConfig first: a missing run is not
+    what a typo reports."""
+    d = experiment_script("diagnose")
+    missing = str(tmp_path / "no_run")
+    for args, named in ((["--probe", "gps.fit_recnt=5"], "fit_recnt"),
+                        (["--refit", "gps.fit_recent=5,x"], "gps.fit_recent=x"),
+                        (["--probe", "fit_recent=5"], "expected gps.FIELD=V1,V2")):
+        res = runner.invoke(d.app, [missing, *args])
+        assert res.exit_code == 2 and named in res.output and args[0] in res.output, res.output
+    res = runner.invoke(d.app, [missing, "--probe", "gps.fit_recent=5,10"])  # valid: the run is looked for
+    assert isinstance(res.exception, FileNotFoundError) and "no_run" in str(res.exception)
+
+
 def test_first_iteration_rows_by_hand():
     """experiments/first_iteration.py: per seed, each diagnostic's largest |value| over the
     conditions (a [K] one as it is), then kept as 0/1."""
