@@ -80,16 +80,23 @@ def one_step_r_error(dyn, X, U):
     return jnp.sqrt(jnp.mean((X[:, 1:, 1] - pred[..., 1]) ** 2))
 
 
-def load(run_dir: Path, step: Optional[int]):
-    """(rig_cfg, task_cfg, gps_cfg, state [K, ...], step) of a run's checkpoint."""
+def load_configs(run_dir: Path):
+    """(rig_cfg, task_cfg, gps_cfg, seeds) of a run, from its config file alone."""
     from gpsjax.trained import run_config
 
     cfg = run_config(run_dir)  # in this version's layout (experiment.upgrade_config)
-    rig_cfg, task_cfg = from_json(RigConfig, cfg["rig"]), from_json(TaskConfig, cfg["task"])
-    gps_cfg = from_json(GPSConfig, cfg["gps"])
+    return (from_json(RigConfig, cfg["rig"]), from_json(TaskConfig, cfg["task"]),
+            from_json(GPSConfig, cfg["gps"]), int(cfg["experiment"]["seeds"]))
+
+
+def load(run_dir: Path, step: Optional[int]):
+    """(rig_cfg, task_cfg, gps_cfg, state [K, ...], step) of a run's checkpoint."""
+    rig_cfg, task_cfg, gps_cfg, K = load_configs(run_dir)
     steps = ex.checkpoint_steps(run_dir / "checkpoints")
+    if not steps or (step is not None and step not in steps):
+        raise FileNotFoundError(f"{str(run_dir)!r}: no checkpoint {step or ''} in its checkpoints/ "
+                                f"(it has {steps or 'none'})")
     step = steps[-1] if step is None else step
-    K = int(cfg["experiment"]["seeds"])
     state, _ = ex._restore(ex._manager(run_dir / "checkpoints", 1000), step,
                            ex.state_shape(rig_cfg, task_cfg, gps_cfg, K))
     return rig_cfg, task_cfg, gps_cfg, state, step
@@ -163,15 +170,16 @@ def bias_spread(e):
     return np.abs(e.mean(1)).mean(), np.sqrt(np.mean(e.std(1) ** 2))
 
 
-def field_values(text: str, option: str) -> tuple[str, list[str]]:
-    """--refit's and --probe's "gps.FIELD=V1,V2,..." -> ("gps.FIELD", ["V1", "V2", ...]), each
-    value checked as an override of the default GPSConfig (a BadParameter naming it)."""
+def field_values(text: str, option: str, cfgs=None) -> tuple[str, list[str]]:
+    """--refit's and --probe's "gps.FIELD=V1,V2,..." -> ("gps.FIELD", ["V1", "V2", ...]); with
+    cfgs (a run's rig, task and gps configs) each value is checked as an override of them.
+    A BadParameter names the option and the bad value."""
     path, _, values = text.partition("=")
     if not path.startswith("gps.") or not values:
         raise typer.BadParameter(f"{text!r}: expected gps.FIELD=V1,V2,...", param_hint=f"'{option}'")
-    for v in values.split(","):
+    for v in values.split(",") if cfgs is not None else ():
         try:
-            ex.apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), [f"{path}={v}"])
+            ex.apply_overrides(*cfgs, [f"{path}={v}"])
         except ValueError as e:
             raise typer.BadParameter(f"{path}={v}: {e}", param_hint=f"'{option}'") from None
     return path, values.split(",")
@@ -270,9 +278,13 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
                                                   "held policy on the eval draws.")) -> None:
     """Print, per seed: policy and controllers on the rig, the model's prediction, and the
     model's one-step error on the rollouts it fitted and on the new ones."""
-    for option, text in (("--refit", refit), ("--probe", probe)):
-        if text is not None:
-            field_values(text, option)  # a bad value fails before the run is loaded
+    # a bad --refit or --probe fails before the checkpoint is restored (and the programs built)
+    options = [(o, t) for o, t in (("--refit", refit), ("--probe", probe)) if t is not None]
+    for option, text in options:
+        field_values(text, option)
+    cfgs = load_configs(run_dir)[:3]
+    for option, text in options:
+        field_values(text, option, cfgs)
     rig_cfg, task_cfg, gps_cfg, state, step = load(run_dir, step)
     new = 1 + gps_cfg.samples_per_iteration + (0 if gps_cfg.sample_held else 1)
     if refit is not None:

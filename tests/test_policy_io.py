@@ -461,18 +461,27 @@ def test_diagnose_forecast_and_bias_spread_by_hand():
     assert d.response_stats(rows) == pytest.approx((-1.0, -1.0))
 
 
-def test_diagnose_names_a_bad_refit_or_probe_before_loading_the_run(tmp_path):
-    """--refit and --probe check every value against GPSConfig first: a missing run is not
-    what a typo reports."""
+def test_diagnose_names_a_bad_refit_or_probe_before_restoring_the_run(tmp_path):
+    """--refit and --probe check their values against the run's own configs (its config file)
+    before the checkpoint is restored: a typo is what is reported, not a restore error."""
+    from gpsjax.experiment.configs import experiment_config
+
     d = experiment_script("diagnose")
-    missing = str(tmp_path / "no_run")
+    rig, task, gps_cfg = nbu.gps_configs(small=True)
+    run = tmp_path / "run"  # a config and no checkpoint: restoring it would fail
+    (run / "checkpoints").mkdir(parents=True)
+    cfg = experiment_config(rig, task, gps_cfg, iterations=1, seeds=1, seed=0, eval_fills=0)
+    (run / "checkpoints" / ex.CONFIG_FILE).write_text(json.dumps(cfg))
     for args, named in ((["--probe", "gps.fit_recnt=5"], "fit_recnt"),
                         (["--refit", "gps.fit_recent=5,x"], "gps.fit_recent=x"),
-                        (["--probe", "fit_recent=5"], "expected gps.FIELD=V1,V2")):
-        res = runner.invoke(d.app, [missing, *args])
+                        (["--probe", "fit_recent=5"], "expected gps.FIELD=V1,V2"),
+                        (["--probe", f"gps.policy_rollouts={gps_cfg.initial_rollouts + 2}"], "policy_rollouts")):
+        res = runner.invoke(d.app, [str(run), *args])
         assert res.exit_code == 2 and named in res.output and args[0] in res.output, res.output
-    res = runner.invoke(d.app, [missing, "--probe", "gps.fit_recent=5,10"])  # valid: the run is looked for
-    assert isinstance(res.exception, FileNotFoundError) and "no_run" in str(res.exception)
+    res = runner.invoke(d.app, [str(run), "--probe", "gps.fit_recent=2,3"])  # valid: then the restore
+    assert isinstance(res.exception, FileNotFoundError) and "no checkpoint" in str(res.exception)
+    res = runner.invoke(d.app, [str(run), "--step", "3"])
+    assert isinstance(res.exception, FileNotFoundError) and "no checkpoint 3" in str(res.exception)
 
 
 def test_first_iteration_rows_by_hand():
