@@ -5,10 +5,11 @@ XLA_FLAGS=--xla_force_host_platform_device_count=4, which must be set before
 jax is imported; this process has one CPU device and checks the validation.
 
 The 8-seed GPS run uses the stand-in rig of tests/toy_rig.py (a few lines of jnp
-behind the same rollout_fn protocol), the sharding does not see what the rig is; the experiment
-runner's check (gpsjax.experiment with devices=4) runs the MJX rig on the tiny
-configuration of test_experiment. experiments/bench_sharding.py times the real
-rig sharded.
+behind the same rollout_fn protocol), the sharding does not see what the rig is. The experiment
+runner's check runs the MJX rig on the tiny configuration of test_experiment: 2 seeds on 2 of
+the child's devices against the same run on this process's one device, which is
+test_experiment's two_seeds run (the same programs: the suite compiles them once, and the
+child compiles only its own). experiments/bench_sharding.py times the real rig sharded.
 """
 
 from __future__ import annotations
@@ -32,6 +33,9 @@ from toy_rig import toy_gps
 
 REPO = Path(__file__).resolve().parent.parent
 NUM_DEVICES, NUM_SEEDS, ITERS = 4, 8, 2
+# The experiment runner's check: 2 seeds (test_experiment's two_seeds run, whose programs the
+# parent reuses) on 2 of the child's devices.
+EXP_SEEDS, EXP_DEVICES, EVAL_FILLS = 2, 2, [250.0, 350.0]
 # Sharded and unsharded programs differ in XLA's fusion and loop order for a batch of
 # S / D vs S, so the rounding differs; the ill-conditioned NIW intercept f amplifies it
 # to ~1e-9 of its scale after two iterations (one device running 2-seed chunks differs
@@ -89,7 +93,7 @@ def layouts(tree) -> dict:
     return out
 
 
-def child() -> dict:
+def child(resume_dir: Path) -> dict:
     """The checks on 4 devices; returns what the parent asserts on."""
     report = {"devices": len(jax.devices())}
     mesh = sh.seed_mesh()
@@ -134,32 +138,30 @@ def child() -> dict:
                                     got_m),
         "errors_g_ref": np.asarray(ref_m[-1]["errors_g"]).tolist(),
     }
-    report["experiment"] = experiment_child()
+    report["experiment"] = experiment_child(resume_dir)
     return report
 
 
-def experiment_child() -> dict:
-    """The experiment runner on the MJX rig (the test_experiment tiny config): 4 seeds split
-    over the 4 devices against the same run on one device, and a run resumed on 4 devices
-    from a checkpoint written on one."""
+def experiment_child(resume_dir: Path) -> dict:
+    """The experiment runner on the MJX rig (the test_experiment tiny config): 2 seeds split
+    over 2 devices, the run checkpointed on one device by the parent (resume_dir) resumed on
+    2, and the evaluation; the parent compares them with its one-device run."""
     import tempfile
 
     from gpsjax import experiment as ex
     from test_experiment import GPS, RIG, TASK
 
-    kw = dict(seeds=NUM_DEVICES, seed=0, eval_fills=2, progress=False, figures=False)
+    kw = dict(seeds=EXP_SEEDS, seed=0, eval_fills=0, progress=False, figures=False)
     out = Path(tempfile.mkdtemp())
-    runs = {name: ex.run_experiment(RIG, TASK, GPS, out=out / name, iterations=2, devices=d, **kw)
-            for name, d in (("one", 1), ("four", NUM_DEVICES))}
-    # checkpointed on one device, resumed on four
-    first = ex.run_experiment(RIG, TASK, GPS, out=out / "resumed", iterations=1, devices=1, **kw)
-    runs["resumed"] = ex.run_experiment(RIG, TASK, GPS, out=out / "resumed", iterations=2,
-                                        devices=NUM_DEVICES, resume=True, **kw)
-    progs = ex.build_programs(RIG, TASK, GPS, NUM_DEVICES, NUM_DEVICES)
-    state = progs.init(progs.place(ex.seed_keys(0, NUM_DEVICES)))
+    runs = {"split": ex.run_experiment(RIG, TASK, GPS, out=out / "split", iterations=2,
+                                       devices=EXP_DEVICES, **kw),
+            "resumed": ex.run_experiment(RIG, TASK, GPS, out=resume_dir, iterations=2,
+                                         devices=EXP_DEVICES, resume=True, **kw)}
+    progs = ex.build_programs(RIG, TASK, GPS, EXP_SEEDS, EXP_DEVICES)
+    state = progs.init(progs.place(ex.seed_keys(0, EXP_SEEDS)))
     state1, metrics = progs.iteration(state)
     evaluate, _ = progs.evaluate(2)
-    errors = evaluate(state1.params, jnp.asarray([250.0, 350.0]), progs.place(ex.seed_keys(0, NUM_DEVICES)))
+    errors = evaluate(state1.params, jnp.asarray(EVAL_FILLS), progs.place(ex.seed_keys(0, EXP_SEEDS)))
     try:
         ex.run_experiment(RIG, TASK, GPS, out=out / "bad", iterations=1, devices=3, **kw)
         bad = None
@@ -168,20 +170,43 @@ def experiment_child() -> dict:
     return {
         "devices_used": {k: r["devices_used"] for k, r in runs.items()},
         "errors_g": {k: ex.errors_array(r).tolist() for k, r in runs.items()},
-        "generalization": {k: r["generalization"]["errors_g"] for k, r in runs.items()},
+        "resumed_rows": runs["resumed"]["iterations"],
+        "evaluation": np.asarray(sh.gather(errors)).tolist(),
         "state_layout": layouts((state, state1, metrics, errors)),
-        # the resumed run's first row is the checkpointed one, not recomputed
-        "resumed_first_row": runs["resumed"]["iterations"][0] == first["iterations"][0],
         "three_devices": bad, "bad_dir_exists": (out / "bad").exists(),
     }
 
 
+def one_device_runs(out: Path) -> dict:
+    """This process's one device: test_experiment's two_seeds run (the same programs, so the
+    suite compiles them once), a 1-iteration run checkpointed into out / "resumed" for the
+    child to resume, and the evaluation of the first iteration's policy on EVAL_FILLS."""
+    from gpsjax import experiment as ex
+    from test_experiment import GPS, RIG, TASK
+
+    kw = dict(seeds=EXP_SEEDS, seed=0, eval_fills=0, progress=False, figures=False)
+    full = ex.run_experiment(RIG, TASK, GPS, out=out / "one", iterations=2, **kw)
+    first = ex.run_experiment(RIG, TASK, GPS, out=out / "resumed", iterations=1, **kw)
+    progs = ex.build_programs(RIG, TASK, GPS, EXP_SEEDS, 1)
+    state1, _ = progs.iteration(progs.init(ex.seed_keys(0, EXP_SEEDS)))
+    evaluate, _ = progs.evaluate(2)
+    errors = evaluate(state1.params, jnp.asarray(EVAL_FILLS), ex.seed_keys(0, EXP_SEEDS))
+    return {"errors_g": ex.errors_array(full), "first_row": first["iterations"][0],
+            "evaluation": np.asarray(errors), "resume_dir": out / "resumed"}
+
+
 @pytest.fixture(scope="module")
-def report():
+def one_device(tmp_path_factory):
+    return one_device_runs(tmp_path_factory.mktemp("one_device"))
+
+
+@pytest.fixture(scope="module")
+def report(one_device):
     env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=xla_flags_with_devices(NUM_DEVICES),
                JAX_COMPILATION_CACHE_DIR=str(REPO / ".jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0.5",
                PYTHONPATH=os.pathsep.join([str(REPO), str(REPO / "notebooks"), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.run([sys.executable, str(Path(__file__).resolve())], env=env, cwd=REPO,
+    proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), str(one_device["resume_dir"])],
+                          env=env, cwd=REPO,
                           capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stderr[-5000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -239,27 +264,29 @@ def test_gps_outputs_sharded_over_four_devices(report):
     _assert_seed_layout(report["gps"]["layout"])
 
 
-def test_experiment_seeds_split_over_devices_match_one_device(report):
+def test_experiment_seeds_split_over_devices_match_one_device(report, one_device):
     r = report["experiment"]
-    assert r["devices_used"] == {"one": 1, "four": NUM_DEVICES, "resumed": NUM_DEVICES}
-    one, four, resumed = (np.asarray(r["errors_g"][k]) for k in ("one", "four", "resumed"))
-    assert one.shape == (2, NUM_DEVICES, 3) and np.all(np.isfinite(one))
+    assert r["devices_used"] == {"split": EXP_DEVICES, "resumed": EXP_DEVICES}
+    one = one_device["errors_g"]
+    split, resumed = (np.asarray(r["errors_g"][k]) for k in ("split", "resumed"))
+    assert one.shape == (2, EXP_SEEDS, 3) and np.all(np.isfinite(one))
     # grams; the seeds differ by O(10 g), rounding by far less
-    np.testing.assert_allclose(four, one, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(resumed, four, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(split, one, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(resumed, one, rtol=0, atol=1e-6)
     assert np.max(np.abs(np.roll(one, 1, axis=1) - one)) > 1e-3
-    np.testing.assert_allclose(r["generalization"]["four"], r["generalization"]["one"], rtol=0, atol=1e-6)
-    np.testing.assert_allclose(r["generalization"]["resumed"], r["generalization"]["four"], rtol=0, atol=1e-6)
-    assert r["resumed_first_row"]
+    np.testing.assert_allclose(r["evaluation"], one_device["evaluation"], rtol=0, atol=1e-6)
+    assert np.ptp(one_device["evaluation"]) > 1e-3
+    # the resumed run's first row is the one checkpointed on one device, not recomputed
+    assert r["resumed_rows"][0] == one_device["first_row"]
     layout = r["state_layout"]  # init, iteration (state and metrics) and evaluation outputs
     assert any(p.startswith("[3]") for p in layout) and any("errors_g" in p for p in layout)
     for path, (ndev, spec, rows) in layout.items():
-        assert (ndev, spec, rows) == (NUM_DEVICES, str(sh.P(sh.SEEDS)), [1]), path
+        assert (ndev, spec, rows) == (EXP_DEVICES, str(sh.P(sh.SEEDS)), [1]), path
 
 
 def test_experiment_devices_must_divide_seeds(report):
     msg = report["experiment"]["three_devices"]
-    assert msg is not None and "devices=3" in msg and "seeds=4" in msg
+    assert msg is not None and "devices=3" in msg and f"seeds={EXP_SEEDS}" in msg
     assert not report["experiment"]["bad_dir_exists"]
 
 
@@ -319,4 +346,4 @@ def test_initialize_distributed_validates_and_skips_one_process():
 
 
 if __name__ == "__main__":
-    print(json.dumps(child()))
+    print(json.dumps(child(Path(sys.argv[1]))))
