@@ -127,6 +127,9 @@ def main():
     p.add_argument("--seeds", default="1", help="GPS seed counts")
     p.add_argument("--old-seeds", default=None, help="seed counts also run on the old code (default all)")
     p.add_argument("--pour", action="store_true", help="also time the whole pour.py (CPU)")
+    p.add_argument("--old-cache", action="store_true",
+                   help="with --pour: the old code has --cache-dir too (after 2026-12-15): time it "
+                        "cold and warm in its own empty cache folder")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--timeout", type=float, default=1800.0, help="seconds per measurement")
     p.add_argument("--note", default="")
@@ -168,13 +171,20 @@ def main():
         cache = Path(tempfile.mkdtemp(prefix="gpsjax_cache_"))
         cold, warm = pour_time(ROOT, cache, a.timeout), pour_time(ROOT, cache, a.timeout)
         print("pour new", cold, warm, flush=True)
-        old = pour_time(trees["old"], None, a.timeout) if "old" in trees else None
-        print("pour old", old, flush=True)
+        # the old code gets its own empty cache folder too: code that has a persistent cache would
+        # otherwise read the user's (~/.cache/gpsjax/jax), warm from earlier runs; code that has
+        # none has no --cache-dir option, so it is passed only with --old-cache
+        old_cache = Path(tempfile.mkdtemp(prefix="gpsjax_cache_old_")) if a.old_cache else None
+        old = old_warm = None
+        if "old" in trees:
+            old = pour_time(trees["old"], old_cache, a.timeout)
+            old_warm = pour_time(trees["old"], old_cache, a.timeout) if old_cache else old
+        print("pour old", old, old_warm, flush=True)
         rows.append({"measurement": "python experiments/pour.py (make pour after the install), "
                                     "cold compilation cache", "new_run_s": cold, "old_run_s": old,
                      "speedup": f"{old / cold:.2f}x" if old else ""})
         rows.append({"measurement": "the same, warm compilation cache (second run)", "new_run_s": warm,
-                     "old_run_s": old, "speedup": f"{old / warm:.2f}x" if old else ""})
+                     "old_run_s": old_warm, "speedup": f"{old_warm / warm:.2f}x" if old_warm else ""})
 
     sys.path.insert(0, str(HERE))
     import jax
