@@ -36,6 +36,7 @@ NUM_DEVICES, NUM_SEEDS, ITERS = 4, 8, 2
 # The experiment runner's check: 2 seeds (test_experiment's two_seeds run, whose programs the
 # parent reuses) on 2 of the child's devices.
 EXP_SEEDS, EXP_DEVICES, EVAL_FILLS = 2, 2, [250.0, 350.0]
+EXP_RUN = dict(seeds=EXP_SEEDS, seed=0, eval_fills=0, progress=False, figures=False)  # as two_seeds
 # Sharded and unsharded programs differ in XLA's fusion and loop order for a batch of
 # S / D vs S, so the rounding differs; the ill-conditioned NIW intercept f amplifies it
 # to ~1e-9 of its scale after two iterations (one device running 2-seed chunks differs
@@ -151,19 +152,14 @@ def experiment_child(resume_dir: Path) -> dict:
     from gpsjax import experiment as ex
     from test_experiment import GPS, RIG, TASK
 
-    kw = dict(seeds=EXP_SEEDS, seed=0, eval_fills=0, progress=False, figures=False)
     out = Path(tempfile.mkdtemp())
     runs = {"split": ex.run_experiment(RIG, TASK, GPS, out=out / "split", iterations=2,
-                                       devices=EXP_DEVICES, **kw),
+                                       devices=EXP_DEVICES, **EXP_RUN),
             "resumed": ex.run_experiment(RIG, TASK, GPS, out=resume_dir, iterations=2,
-                                         devices=EXP_DEVICES, resume=True, **kw)}
-    progs = ex.build_programs(RIG, TASK, GPS, EXP_SEEDS, EXP_DEVICES)
-    state = progs.init(progs.place(ex.seed_keys(0, EXP_SEEDS)))
-    state1, metrics = progs.iteration(state)
-    evaluate, _ = progs.evaluate(2)
-    errors = evaluate(state1.params, jnp.asarray(EVAL_FILLS), progs.place(ex.seed_keys(0, EXP_SEEDS)))
+                                         devices=EXP_DEVICES, resume=True, **EXP_RUN)}
+    state, state1, metrics, errors = first_iteration_evaluated(EXP_DEVICES)
     try:
-        ex.run_experiment(RIG, TASK, GPS, out=out / "bad", iterations=1, devices=3, **kw)
+        ex.run_experiment(RIG, TASK, GPS, out=out / "bad", iterations=1, devices=3, **EXP_RUN)
         bad = None
     except ValueError as e:
         bad = str(e)
@@ -177,6 +173,20 @@ def experiment_child(resume_dir: Path) -> dict:
     }
 
 
+def first_iteration_evaluated(devices: int):
+    """The runner's programs for EXP_SEEDS seeds on `devices` devices: (init state, state and
+    metrics after one iteration, that policy's errors on EVAL_FILLS [EXP_SEEDS, 2])."""
+    from gpsjax import experiment as ex
+    from test_experiment import GPS, RIG, TASK
+
+    progs = ex.build_programs(RIG, TASK, GPS, EXP_SEEDS, devices)
+    keys = progs.place(ex.seed_keys(0, EXP_SEEDS))
+    state = progs.init(keys)
+    state1, metrics = progs.iteration(state)
+    evaluate, _ = progs.evaluate(len(EVAL_FILLS))
+    return state, state1, metrics, evaluate(state1.params, jnp.asarray(EVAL_FILLS), keys)
+
+
 def one_device_runs(out: Path) -> dict:
     """This process's one device: test_experiment's two_seeds run (the same programs, so the
     suite compiles them once), a 1-iteration run checkpointed into out / "resumed" for the
@@ -184,13 +194,9 @@ def one_device_runs(out: Path) -> dict:
     from gpsjax import experiment as ex
     from test_experiment import GPS, RIG, TASK
 
-    kw = dict(seeds=EXP_SEEDS, seed=0, eval_fills=0, progress=False, figures=False)
-    full = ex.run_experiment(RIG, TASK, GPS, out=out / "one", iterations=2, **kw)
-    first = ex.run_experiment(RIG, TASK, GPS, out=out / "resumed", iterations=1, **kw)
-    progs = ex.build_programs(RIG, TASK, GPS, EXP_SEEDS, 1)
-    state1, _ = progs.iteration(progs.init(ex.seed_keys(0, EXP_SEEDS)))
-    evaluate, _ = progs.evaluate(2)
-    errors = evaluate(state1.params, jnp.asarray(EVAL_FILLS), ex.seed_keys(0, EXP_SEEDS))
+    full = ex.run_experiment(RIG, TASK, GPS, out=out / "one", iterations=2, **EXP_RUN)
+    first = ex.run_experiment(RIG, TASK, GPS, out=out / "resumed", iterations=1, **EXP_RUN)
+    errors = first_iteration_evaluated(1)[-1]
     return {"errors_g": ex.errors_array(full), "first_row": first["iterations"][0],
             "evaluation": np.asarray(errors), "resume_dir": out / "resumed"}
 
