@@ -331,6 +331,35 @@ def test_checkpoints_kept_with_their_config(full, tmp):
     assert hist["rows"] == full["iterations"]
 
 
+def test_checkpoint_of_an_older_state_restores_upgraded(full, tmp):
+    """A checkpoint written before GPSState had held_since (as the older code wrote it: the
+    same fields, by name, without it) restores with held_since = count, the value that
+    reproduces the older code's fits, and every other field as saved; one lacking a field
+    that no upgrade fills is refused by the field's name."""
+    shape = ex.build_programs(RIG, TASK, GPS, 1).state_shape
+    mngr = ex._manager(tmp / "full" / "checkpoints", 3)
+    state, hist = ex._restore(mngr, 3, shape)
+    mngr.close()
+    fields = {f: getattr(state, f) for f in type(state).__dataclass_fields__}
+    for drop, ok in (("held_since", True), ("held_cost", False)):
+        out = tmp / f"older_{drop}"
+        mngr = ex._manager(out, 3)
+        ex._save(mngr, 3, {f: v for f, v in fields.items() if f != drop}, hist)
+        mngr.wait_until_finished()
+        if ok:
+            old, old_hist = ex._restore(mngr, 3, shape)
+            np.testing.assert_array_equal(np.asarray(old.held_since), np.asarray(state.count))
+            assert old_hist == hist
+            for f in fields:
+                if f != drop:
+                    for a, b in zip(jax.tree.leaves(getattr(old, f)), jax.tree.leaves(getattr(state, f))):
+                        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        else:
+            with pytest.raises(ValueError, match="lacks the fields \\['held_cost'\\]"):
+                ex._restore(mngr, 3, shape)
+        mngr.close()
+
+
 def test_figure3_written_and_drawn_from_the_results(full, tmp):
     for name in ("fig3a_errors.png", "fig3b_mean_std.png"):
         data = (tmp / "full" / name).read_bytes()

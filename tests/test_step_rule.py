@@ -125,6 +125,9 @@ def test_sample_held_adds_only_the_kept_policys_rollouts(rule):
             want = np.where(kept, np.asarray(m["eval_cost"]), np.asarray(st.held_cost))
             np.testing.assert_array_equal(np.asarray(new.held_cost), want)
         assert np.all(np.asarray(new.count - st.count) == 1 + S)
+        # the held policy's rollouts start where the kept one's were written (fit_held)
+        np.testing.assert_array_equal(np.asarray(new.held_since),
+                                      np.asarray(st.count if bool(m["accepted"]) else st.held_since))
         newest = gps.newest_rollouts(new.X, new.count, 1 + S)  # [N, 1+S, T+1, dx], newest first
         newest_U = gps.newest_rollouts(new.U, new.count, 1 + S)
         X0, U0 = newest[:, S], newest_U[:, S]  # the noise-free one is written first
@@ -136,6 +139,41 @@ def test_sample_held_adds_only_the_kept_policys_rollouts(rule):
         assert np.abs(np.asarray(newest_U[:, :S]) - want[:, None]).max() > 1e-3
         st = new
     assert False in seen, seen
+
+
+def test_fit_window_by_hand():
+    """fit_held's window: the held policy's own rollouts (count - held_since), at least
+    fit_recent and at most fit_held; off (fit_held <= fit_recent) it is fit_recent."""
+    count, since = jnp.array([40, 40, 40, 12]), jnp.array([35, 25, 0, 12])
+    on = dataclasses.replace(GPS, fit_recent=5, fit_held=20, max_rollouts=30)
+    np.testing.assert_array_equal(np.asarray(gps.fit_window(on, count, since)), [5, 15, 20, 5])
+    for held in (0, 5):
+        off = dataclasses.replace(on, fit_held=held)
+        np.testing.assert_array_equal(np.asarray(gps.fit_window(off, count, since)), [5] * 4)
+    for bad, match in ((31, "fit_held=31: must be at most max_rollouts=30"), (-1, "fit_held=-1")):
+        with pytest.raises(ValueError, match=match):
+            dataclasses.replace(on, fit_held=bad)
+
+
+def test_fit_window_per_condition_is_each_conditions_own_fit():
+    """A window per condition ([N]) fits each condition as the same window for all would:
+    condition c with window w_c is the fit with w_c everywhere, and a window holds the newest
+    w rollouts (recent_mask, by hand)."""
+    cfg = dataclasses.replace(GPS, sample_held=True)
+    st = jax.jit(toy_gps(cfg).init)(jax.random.PRNGKey(0))  # the initial rollouts only
+    N = st.count.shape[0]
+    windows = np.array([2, 4, 6] * N)[:N]
+    key = jax.random.PRNGKey(3)
+    fit = jax.jit(lambda w: gps.fit_local_dynamics(st.X, st.U, st.valid, st.count, key, cfg, None, w)[0])
+    per = fit(jnp.asarray(windows))
+    for w in sorted(set(windows)):
+        same = fit(jnp.full((N,), w))
+        c = windows == w
+        for a, b in zip(jax.tree.leaves(per), jax.tree.leaves(same)):
+            np.testing.assert_allclose(np.asarray(a)[c], np.asarray(b)[c], rtol=1e-12, atol=1e-12)
+    # recent_mask by hand: M = 5 slots, 7 written (newest in slot 1), windows 2 and 4
+    got = gps.recent_mask(jnp.ones((2, 5), bool), jnp.array([7, 7]), jnp.array([2, 4]))
+    np.testing.assert_array_equal(np.asarray(got), [[1, 1, 0, 0, 0], [1, 1, 0, 1, 1]])
 
 
 # ----------------------------------------------------------------------------- a known optimum

@@ -109,9 +109,18 @@ def _save(mngr, step: int, state, history: dict) -> None:
 def _restore(mngr, step: int, state_shape):
     import orbax.checkpoint as ocp
 
-    r = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(state_shape),
+    from gpsjax.gps.state import upgrade_fields
+
+    # a checkpoint of an older GPSState lacks fields added since: restore those it has
+    # (their shapes as now) and fill in the rest as the older code behaved
+    saved = mngr.item_metadata(step)["state"]
+    saved = getattr(saved, "tree", saved)
+    names = list(state_shape.__dataclass_fields__)
+    older = isinstance(saved, dict) and not set(names) <= set(saved)
+    target = {f: getattr(state_shape, f) for f in names if f in saved} if older else state_shape
+    r = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target),
                                                    history=ocp.args.JsonRestore()))
-    return r["state"], r["history"]
+    return (upgrade_fields(r["state"]) if older else r["state"]), r["history"]
 
 
 def checkpoint_steps(ckpt: Path) -> list[int]:

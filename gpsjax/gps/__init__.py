@@ -29,7 +29,7 @@ from gpsjax.gps.core import GPSFunctions, init, iteration, iteration_keys, make_
 from gpsjax.gps.improve import (Improvement, controller_training_points, fit_dynamics,
                                 fit_local_dynamics, fit_policy_step, improve, inner_loop)
 from gpsjax.gps.problem import PolicyNetwork, Problem, history_policy, rig_policy, rollout_cost
-from gpsjax.gps.state import GPSState, insert_rollouts, newest_rollouts, recent_mask
+from gpsjax.gps.state import GPSState, fit_window, insert_rollouts, newest_rollouts, recent_mask
 from gpsjax.gps.step_rule import accepts, adjust_step, rolls_out_held, step_rule
 
 __all__ = [
@@ -37,6 +37,6 @@ __all__ = [
     "STEP_RULES",
     "accepts", "adjust_step", "collect", "controller_training_points", "evaluate", "fit_dynamics",
     "fit_local_dynamics", "fit_policy_step", "history_policy", "improve", "init", "insert_rollouts",
-    "inner_loop", "iteration", "iteration_keys", "make_gps", "newest_rollouts", "recent_mask",
+    "fit_window", "inner_loop", "iteration", "iteration_keys", "make_gps", "newest_rollouts", "recent_mask",
     "rig_policy", "rolls_out_held", "rollout_cost", "step_rule",
 ]

@@ -99,6 +99,11 @@ class GPSConfig:
         linear model is only valid near the trajectory it linearizes; old rollouts
         of other controllers visit other states at the same t and would blur it
         (cbfinn/gps fits the current samples with the prior over a buffer, too).
+    fit_held: with fit_held > fit_recent, the NIW fits use all of the held policy's own
+        rollouts (with sample_held, those written since it was kept), at least fit_recent and
+        at most fit_held: a policy held through several rejected steps is fitted on all its
+        data, while one just kept is fitted on its own rollouts only (a fixed larger window,
+        fit_recent=20, mixes several policies' rollouts; RESULTS.md). 0: off.
     sample_held: the legacy rule (and the KL rule with reject_worse; without it the KL rule
         keeps every step, and adds the candidate's rollouts only) rolls the held policy out too, noise-free and samples_per_iteration
         noisy rollouts on the candidate's rig keys, and adds to the data only the 1 +
@@ -149,6 +154,7 @@ class GPSConfig:
     max_rollouts: int = 30
     warm_start_prior: bool = True
     fit_recent: int = 5
+    fit_held: int = 0
     sample_held: bool = True
     exact_history: bool = True
     relative_labels: bool = False
@@ -167,7 +173,10 @@ class GPSConfig:
         if not self.step_mult_min <= 1.0 <= self.step_mult_max:
             raise ValueError(f"step_mult_min={self.step_mult_min!r}, step_mult_max={self.step_mult_max!r}: "
                              f"must bracket 1 (the first step is kl_step)")
-        check_ints(self, ("samples_per_iteration", "policy_rollouts"), lo=0)
+        check_ints(self, ("samples_per_iteration", "policy_rollouts", "fit_held"), lo=0)
+        if self.fit_held > self.max_rollouts:
+            raise ValueError(f"fit_held={self.fit_held!r}: must be at most max_rollouts="
+                             f"{self.max_rollouts} (the rollouts kept)")
         check_numbers(self, ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max"), positive=False)
         check_numbers(self, ("eta_factor",))
         check_bools(self, ("reject_worse", "reject_predicted_worse", "warm_start_prior", "compare_on_eval",

@@ -79,6 +79,7 @@ def init_state(problem: Problem, config: GPSConfig, keys, X, U, lam=None, eta=No
                     step_mult=f64(1.0), held_cost=f64(0.0),
                     # not measured until a policy is kept (NaN: never counted as within)
                     held_eval_errors=jnp.full((N, config.eval_draws), jnp.nan, jnp.float64),
+                    held_since=count,  # the initial data counts as the initial policy's
                     eval_key=eval_key, params=params, opt_state=opt_state, key=key,
                     iteration=jnp.zeros((), jnp.int32))
 

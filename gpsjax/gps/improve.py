@@ -17,7 +17,7 @@ from gpsjax.control.ilqg import ilqg_step
 from gpsjax.dynamics import GMM, fit_dynamics_from_gmm, fit_prior_gmm, fit_shared_prior
 from gpsjax.gps.config import GPSConfig
 from gpsjax.gps.problem import Problem, rollout_cost
-from gpsjax.gps.state import GPSState, newest_rollouts, recent_mask
+from gpsjax.gps.state import GPSState, fit_window, newest_rollouts, recent_mask
 from gpsjax.policy import PolicyFitConfig, fit_policy, fit_policy_to_controllers
 
 _ETA_BISECTION_STEPS = 10  # halves log eta's bracket (of [1e-2, 1e6] by default) to 2 %
@@ -84,10 +84,12 @@ def fit_policy_step(params, opt_state, traj: Trajectory, ctrl: LinearGaussianCon
     return fit_policy(params, opt_state, Xc, Uc, Kc, key, config, Pc if config.use_precision else None)
 
 
-def fit_local_dynamics(X, U, valid, count, key, config: "GPSConfig", prior: GMM | None = None):
-    """Every condition's dynamics: NIW on the newest `fit_recent` rollouts, GMM prior on all kept.
+def fit_local_dynamics(X, U, valid, count, key, config: "GPSConfig", prior: GMM | None = None,
+                       recent=None):
+    """Every condition's dynamics: NIW on the newest `recent` rollouts (default fit_recent;
+    see gpsjax.gps.state.fit_window), GMM prior on all kept.
 
-    X: [N, M, T+1, dx], U: [N, M, T, du], valid: [N, M], count: [N]; prior: the mixtures
+    X: [N, M, T+1, dx], U: [N, M, T, du], valid: [N, M], count: [N]; recent: int or [N]; prior: the mixtures
     of the last fit (leading [N]; or one mixture with config.dynamics.shared_prior) to
     warm-start EM from, None for k-means++. With a shared prior the one mixture is fitted
     over the recent rollouts of all conditions.
@@ -95,7 +97,7 @@ def fit_local_dynamics(X, U, valid, count, key, config: "GPSConfig", prior: GMM 
     iterations run: [N] (or [] shared)).
     """
     dyn = config.dynamics
-    recent = recent_mask(valid, count, config.fit_recent)
+    recent = recent_mask(valid, count, config.fit_recent if recent is None else recent)
     # exact_history: the state is history-stacked in blocks of dx / n, newest first
     block = X.shape[-1] // config.history if config.exact_history and config.history > 1 else None
     if dyn.shared_prior:
@@ -119,7 +121,8 @@ def fit_dynamics(config: GPSConfig, state: GPSState, key):
     iterations): see fit_local_dynamics (warm-started from state.prior when
     config.warm_start_prior)."""
     warm = state.prior if config.warm_start_prior else None
-    return fit_local_dynamics(state.X, state.U, state.valid, state.count, key, config, warm)
+    window = fit_window(config, state.count, state.held_since)
+    return fit_local_dynamics(state.X, state.U, state.valid, state.count, key, config, warm, window)
 
 
 def _kl_to(config: GPSConfig, pi_old, ref):

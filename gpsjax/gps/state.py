@@ -25,7 +25,9 @@ class GPSState:
     sweep over them is one program); step_mult: [N] the KL rule's step multipliers;
     held_cost: [N] the held policy's mean cost over the eval draws (0 before the first
     iteration) and held_eval_errors: [N, D] its errors there (NaN until an iteration keeps
-    a policy: the initial one is not evaluated); eval_key: the key of the run's fixed eval
+    a policy: the initial one is not evaluated); held_since: [N] the count at which the held
+    policy's first rollout was written (with sample_held, the rollouts written since are all
+    its own: GPSConfig.fit_held); eval_key: the key of the run's fixed eval
     draws. params, opt_state: the policy and its optimizer.
     key; iteration.
     """
@@ -44,11 +46,30 @@ class GPSState:
     step_mult: jax.Array
     held_cost: jax.Array
     held_eval_errors: jax.Array
+    held_since: jax.Array
     eval_key: jax.Array
     params: Any  # the policy network's parameters (PolicyParams by default)
     opt_state: Any
     key: jax.Array
     iteration: jax.Array
+
+
+# Fields a newer GPSState has and an older checkpoint lacks: each one's value from the
+# restored older fields, as the older code behaved (gpsjax.experiment's restore fills them).
+ADDED_FIELDS = {
+    # 2026-12-17, for fit_held: the older code's window never looked back (fit_recent)
+    "held_since": lambda fields: fields["count"],
+}
+
+
+def upgrade_fields(fields: dict) -> GPSState:
+    """A GPSState from the top-level fields of an older checkpoint (a dict by field name),
+    the fields it lacks filled in by ADDED_FIELDS; ValueError naming any other that lacks."""
+    missing = [f for f in GPSState.__dataclass_fields__ if f not in fields]
+    unknown = [f for f in missing if f not in ADDED_FIELDS]
+    if unknown:
+        raise ValueError(f"the checkpoint's state lacks the fields {unknown}, which no upgrade fills")
+    return GPSState(**fields, **{f: ADDED_FIELDS[f](fields) for f in missing})
 
 
 def insert_rollouts(state_X, state_U, valid, count, X_new, U_new):
@@ -61,11 +82,21 @@ def insert_rollouts(state_X, state_U, valid, count, X_new, U_new):
             valid.at[rows, slots].set(True), count + S)
 
 
-def recent_mask(valid, count, recent: int):
-    """valid: [N, M], count: [N] -> [N, M]: the slots of the `recent` newest rollouts."""
+def recent_mask(valid, count, recent):
+    """valid: [N, M], count: [N], recent: int or [N] -> [N, M]: the slots of the `recent`
+    newest rollouts."""
     M = valid.shape[1]
     age = (count[:, None] - 1 - jnp.arange(M)[None, :]) % M  # 0 = newest
-    return valid & (age < recent)
+    return valid & (age < jnp.reshape(recent, (-1, 1)))
+
+
+def fit_window(config, count, held_since):
+    """count, held_since: [N] -> [N]: how many newest rollouts the NIW fits use: fit_recent,
+    or with fit_held > fit_recent all of the held policy's own (count - held_since), at
+    least fit_recent and at most fit_held."""
+    if config.fit_held <= config.fit_recent:
+        return jnp.full_like(count, config.fit_recent)
+    return jnp.clip(count - held_since, config.fit_recent, config.fit_held)
 
 
 def newest_rollouts(X, count, R: int):

@@ -121,13 +121,14 @@ def step_rule(problem: Problem, config: GPSConfig, state: GPSState, imp: Improve
         X_in, U_in = Xn, Un
     held_cost = jnp.where(accept, d["eval_cost"], state.held_cost)  # on the eval draws
     held_eval_errors = jnp.where(accept, r["eval_errors"], state.held_eval_errors)
+    held_since = jnp.where(accept, state.count, state.held_since)  # its rollouts start here
     # newest last: the new policy's rollouts are what fit_recent sees first
     bX, bU, valid, count = insert_rollouts(state.X, state.U, state.valid, state.count, X_in, U_in)
     new = state.replace(X=bX, U=bU, valid=valid, count=count,
                         nominal=nominal, dynamics=imp.dynamics, prior=imp.prior,
                         trajectory=imp.trajectory, controller=imp.controller, eta=d["eta"],
                         step_mult=d["step_mult"], held_cost=held_cost,
-                        held_eval_errors=held_eval_errors, params=params, opt_state=opt_state,
+                        held_eval_errors=held_eval_errors, held_since=held_since, params=params, opt_state=opt_state,
                         key=key, iteration=state.iteration + 1)
     return new, iteration_metrics(config, state, imp, r, d, errors, held_eval_errors)
 
