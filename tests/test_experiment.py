@@ -331,11 +331,13 @@ def test_checkpoints_kept_with_their_config(full, tmp):
     assert hist["rows"] == full["iterations"]
 
 
-def test_checkpoint_of_an_older_state_restores_upgraded(full, tmp):
+def test_checkpoint_of_an_older_state_restores_upgraded(full, tmp, caplog):
     """A checkpoint written before GPSState had held_since (as the older code wrote it: the
     same fields, by name, without it) restores with held_since = count, the value that
     reproduces the older code's fits, and every other field as saved; one lacking a field
-    that no upgrade fills is refused by the field's name."""
+    that no upgrade fills is refused by the field's name. Reading the metadata logs nothing."""
+    import logging
+    caplog.set_level(logging.WARNING)
     shape = ex.build_programs(RIG, TASK, GPS, 1).state_shape
     mngr = ex._manager(tmp / "full" / "checkpoints", 3)
     state, hist = ex._restore(mngr, 3, shape)
@@ -358,6 +360,7 @@ def test_checkpoint_of_an_older_state_restores_upgraded(full, tmp):
             with pytest.raises(ValueError, match="lacks the fields \\['held_cost'\\]"):
                 ex._restore(mngr, 3, shape)
         mngr.close()
+    assert not [r for r in caplog.records if "could not be restored" in r.getMessage()]
 
 
 def test_figure3_written_and_drawn_from_the_results(full, tmp):

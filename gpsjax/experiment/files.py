@@ -95,8 +95,11 @@ def write_outputs(out: Path, results: dict) -> None:
 def _manager(ckpt_dir: Path, max_to_keep: int):
     import orbax.checkpoint as ocp
 
+    # the items' handlers named up front, so that reading a checkpoint's metadata (_restore)
+    # knows how to read them
     return ocp.CheckpointManager(
-        ckpt_dir.absolute(), options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True))
+        ckpt_dir.absolute(), options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+        item_handlers={"state": ocp.StandardCheckpointHandler(), "history": ocp.JsonCheckpointHandler()})
 
 
 def _save(mngr, step: int, state, history: dict) -> None:
