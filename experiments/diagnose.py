@@ -40,7 +40,9 @@ for planning has both near 1.
 runs the next iteration from the checkpoint once per value of one gps field (the same data
 and key, so the same dynamics fit where the field does not touch it) and prints per seed the
 candidate policy's mean |error| and summed cost on the run's eval draws beside the held
-policy's: what the step did, with only that field changed.
+policy's: what the step did, with only that field changed. `--probe gps.eta=1e3,1e4,1e6` sets
+the iteration's trust-region weight (the state's eta, every condition) to each value: how the
+candidate depends on the size of the step.
 
     python experiments/diagnose.py runs/pour --initial
 
@@ -51,6 +53,7 @@ that kept one step and froze, whether the eval draws would have kept that step t
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Optional
 
@@ -170,6 +173,21 @@ def bias_spread(e):
     return np.abs(e.mean(1)).mean(), np.sqrt(np.mean(e.std(1) ** 2))
 
 
+def overrides_for(path: str, value: str, gps_cfg: GPSConfig) -> list[str]:
+    """The --set overrides of one --refit / --probe value: path=value, and for gps.eta (which
+    a probe sets as the iteration's trust-region weight, state.eta) eta_max raised to it
+    where it lies above."""
+    out = [f"{path}={value}"]
+    if path == "gps.eta":
+        try:
+            eta = float(value)
+        except ValueError:
+            return out  # (apply_overrides names it)
+        if eta > gps_cfg.eta_max:
+            out.append(f"gps.eta_max={eta!r}")
+    return out
+
+
 def field_values(text: str, option: str, cfgs=None) -> tuple[str, list[str]]:
     """--refit's and --probe's "gps.FIELD=V1,V2,..." -> ("gps.FIELD", ["V1", "V2", ...]); with
     cfgs (a run's rig, task and gps configs) each value is checked as an override of them.
@@ -179,7 +197,7 @@ def field_values(text: str, option: str, cfgs=None) -> tuple[str, list[str]]:
         raise typer.BadParameter(f"{text!r}: expected gps.FIELD=V1,V2,...", param_hint=f"'{option}'")
     for v in values.split(",") if cfgs is not None else ():
         try:
-            ex.apply_overrides(*cfgs, [f"{path}={v}"])
+            ex.apply_overrides(*cfgs, overrides_for(path, v, cfgs[2]))
         except ValueError as e:
             raise typer.BadParameter(f"{path}={v}: {e}", param_hint=f"'{option}'") from None
     return path, values.split(",")
@@ -246,10 +264,18 @@ def print_probe(probe: str, rig_cfg, task_cfg, gps_cfg, state, step: int) -> Non
                "run's eval draws against the held policy (mean |error| g; summed mean cost)\n")
     typer.echo(f"| {path} | seed | held policy | candidate | held cost | candidate cost | candidate cheaper | "
                "kept |\n|---|---:|---:|---:|---:|---:|---|---|")
+    progs, built = None, None
     for v in values:
-        _, _, cfg_v = ex.apply_overrides(rig_cfg, task_cfg, gps_cfg, [f"{path}={v}"])
-        progs = ex.build_programs(rig_cfg, task_cfg, cfg_v, K, 1)
-        _, m = progs.iteration(state)
+        _, _, cfg_v = ex.apply_overrides(rig_cfg, task_cfg, gps_cfg, overrides_for(path, v, gps_cfg))
+        st = state
+        if path == "gps.eta":  # the weight of this iteration's step: the state's (traced, so
+            # one program serves every value)
+            st = state.replace(eta=jnp.full_like(state.eta, cfg_v.eta))
+            cfg_v = dataclasses.replace(cfg_v, eta=gps_cfg.eta, eta_max=max(float(x) for x in values
+                                                                            + [gps_cfg.eta_max]))
+        if cfg_v != built:
+            progs, built = ex.build_programs(rig_cfg, task_cfg, cfg_v, K, 1), cfg_v
+        _, m = progs.iteration(st)
         cand = np.abs(np.asarray(m["candidate_eval_errors_g"])).mean((1, 2))
         cc = np.asarray(m["eval_cost"]).sum(1)
         kept = np.asarray(m["accepted"]).reshape(K)

@@ -478,8 +478,16 @@ def test_diagnose_names_a_bad_refit_or_probe_before_restoring_the_run(tmp_path):
                         (["--probe", f"gps.policy_rollouts={gps_cfg.initial_rollouts + 2}"], "policy_rollouts")):
         res = runner.invoke(d.app, [str(run), *args])
         assert res.exit_code == 2 and named in res.output and args[0] in res.output, res.output
-    res = runner.invoke(d.app, [str(run), "--probe", "gps.fit_recent=2,3"])  # valid: then the restore
-    assert isinstance(res.exception, FileNotFoundError) and "no checkpoint" in str(res.exception)
+    # an eta below eta_min is named; above eta_max it is the iteration's weight, eta_max raised
+    res = runner.invoke(d.app, [str(run), "--probe", f"gps.eta={gps_cfg.eta_min / 2}"])
+    assert res.exit_code == 2 and f"gps.eta={gps_cfg.eta_min / 2}" in res.output and "must lie in" in res.output, \
+        res.output
+    assert d.overrides_for("gps.eta", "1e6", gps_cfg) == ["gps.eta=1e6", "gps.eta_max=1000000.0"]
+    assert d.overrides_for("gps.eta", str(gps_cfg.eta_max), gps_cfg) == [f"gps.eta={gps_cfg.eta_max}"]
+    assert d.overrides_for("gps.lam", "1e6", gps_cfg) == ["gps.lam=1e6"]
+    for valid in ("gps.fit_recent=2,3", f"gps.eta={gps_cfg.eta_max * 1e3},{gps_cfg.eta_min}"):
+        res = runner.invoke(d.app, [str(run), "--probe", valid])  # valid: then the restore
+        assert isinstance(res.exception, FileNotFoundError) and "no checkpoint" in str(res.exception)
     res = runner.invoke(d.app, [str(run), "--step", "3"])
     assert isinstance(res.exception, FileNotFoundError) and "no checkpoint 3" in str(res.exception)
 

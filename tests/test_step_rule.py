@@ -176,6 +176,48 @@ def test_fit_window_per_condition_is_each_conditions_own_fit():
     np.testing.assert_array_equal(np.asarray(got), [[1, 1, 0, 0, 0], [1, 1, 0, 1, 1]])
 
 
+def test_state_trust_region_by_hand_and_it_binds():
+    """The state trust region's cost term and the fitted spread against NumPy on random
+    inputs; on the toy, the inner loop's plans stay closer to the nominal (in the fit's
+    units) as state_trust grows, at the same eta, and 0 leaves the inner loop as it was."""
+    from gpsjax.gps.improve import state_deviation_cost, state_inv_var
+
+    rng = np.random.default_rng(7)
+    R, T, dx = 5, 6, 4
+    X = rng.normal(size=(R, T + 1, dx))
+    X[:, 0, 2] = 1.5  # a state all rollouts share at t = 0: floored, not infinite
+    var_t, pooled = X.var(0), X.reshape(-1, dx).var(0)
+    want = 1.0 / np.maximum(var_t, 1e-2 * pooled + 1e-12)
+    got = np.asarray(state_inv_var(jnp.asarray(X)))
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert np.isfinite(got).all() and got[0, 2] == pytest.approx(1.0 / (1e-2 * pooled[2] + 1e-12))
+    ref, x, u = rng.normal(size=(T + 1, dx)), rng.normal(size=dx), rng.normal(size=2)
+    l = lambda x, u, t: jnp.sum(u**2) + t
+    c = state_deviation_cost(l, jnp.asarray(ref), jnp.asarray(want), 0.3)
+    for t in (0, 3, T):
+        assert float(c(jnp.asarray(x), jnp.asarray(u), t)) == pytest.approx(
+            u @ u + t + 0.3 * np.sum((x - ref[t]) ** 2 * want[t]), rel=1e-12)
+
+    cfg = dataclasses.replace(GPS, inner_steps=2)
+    fns = toy_gps(cfg)  # (init and the fit do not see state_trust)
+    st = jax.jit(fns.init)(jax.random.PRNGKey(0))
+    st = st.replace(eta=jnp.full_like(st.eta, 30.0))
+    dyn, _, _ = jax.jit(fns.fit_dynamics)(st, jax.random.PRNGKey(1))
+    inv = jax.vmap(state_inv_var)(gps.newest_rollouts(st.X, st.count, cfg.fit_recent))
+
+    def deviation(trust):  # the plans' mean squared deviation from the nominal, in fit units
+        inner = toy_gps(dataclasses.replace(cfg, state_trust=trust)).inner_loop
+        traj = jax.jit(inner)(st, dyn, jax.random.PRNGKey(2))[0]
+        return float(jnp.mean((traj.X - st.nominal.X) ** 2 * inv))
+
+    d0, d10 = deviation(0.0), deviation(10.0)
+    assert d10 < 0.5 * d0, (d0, d10)
+    with pytest.raises(ValueError, match="state_trust=1.0: only the legacy step rule"):
+        dataclasses.replace(GPS, step_rule="kl", state_trust=1.0)
+    with pytest.raises(ValueError, match="state_trust=-1"):
+        dataclasses.replace(GPS, state_trust=-1.0)
+
+
 # ----------------------------------------------------------------------------- a known optimum
 
 

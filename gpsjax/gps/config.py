@@ -103,7 +103,16 @@ class GPSConfig:
         rollouts (with sample_held, those written since it was kept), at least fit_recent and
         at most fit_held: a policy held through several rejected steps is fitted on all its
         data, while one just kept is fitted on its own rollouts only (a fixed larger window,
-        fit_recent=20, mixes several policies' rollouts; RESULTS.md). 0: off.
+        fit_recent=20, mixes several policies' rollouts). 0: off. Negative so far: at 20 on the
+        wide cup 6 of 10 seeds met issue 12's bar against 7, on the default rig 1.14 against
+        0.84 g (RESULTS.md).
+    state_trust: the legacy rule's trust region in the states (0: off, the default): iLQG's
+        cost also pays eta_c * state_trust * explore_std^2 * sum_i (x_i - x_nom,i)^2 / var_t,i
+        along the plan, x_nom the nominal (the held policy's rollout, where iLQG starts) and
+        var_t,i the spread of the fitted rollouts at t (gpsjax.gps.improve.state_inv_var). At 1
+        a one-sd move of the state costs what a one-explore_std change of the command does. The
+        command's trust region does not bound how far the plan's states move, and where the
+        flow rises steeply with the angle the model is wrong away from its data (RESULTS.md).
     sample_held: the legacy rule (and the KL rule with reject_worse; without it the KL rule
         keeps every step, and adds the candidate's rollouts only) rolls the held policy out too, noise-free and samples_per_iteration
         noisy rollouts on the candidate's rig keys, and adds to the data only the 1 +
@@ -155,6 +164,7 @@ class GPSConfig:
     warm_start_prior: bool = True
     fit_recent: int = 5
     fit_held: int = 0
+    state_trust: float = 0.0
     sample_held: bool = True
     exact_history: bool = True
     relative_labels: bool = False
@@ -177,7 +187,11 @@ class GPSConfig:
         if self.fit_held > self.max_rollouts:
             raise ValueError(f"fit_held={self.fit_held!r}: must be at most max_rollouts="
                              f"{self.max_rollouts} (the rollouts kept)")
-        check_numbers(self, ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max"), positive=False)
+        check_numbers(self, ("lam", "pid_noise", "explore_std", "eta", "eta_min", "eta_max", "state_trust"),
+                      positive=False)
+        if self.state_trust > 0 and self.step_rule != "legacy":
+            raise ValueError(f"state_trust={self.state_trust!r}: only the legacy step rule has it "
+                             f"(step_rule={self.step_rule!r})")
         check_numbers(self, ("eta_factor",))
         check_bools(self, ("reject_worse", "reject_predicted_worse", "warm_start_prior", "compare_on_eval",
                            "sample_held", "exact_history", "relative_labels"))

@@ -140,9 +140,34 @@ def _kl_to(config: GPSConfig, pi_old, ref):
     return kl
 
 
-def _ilqg(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, eta):
-    """One iLQG step of one condition on l + lam ||u - pi||^2 + eta ||u - pi_old||^2."""
+def state_deviation_cost(l, X_ref, inv_var, weight):
+    """l(x, u, t) + weight * sum_i (x_i - X_ref[t, i])^2 inv_var[t, i]: a trust region in the
+    states, around X_ref: [T+1, dx] (the nominal) in units of the fitted rollouts' spread
+    (inv_var: [T+1, dx]); weight: scalar (may be traced)."""
+
+    def l_x(x, u, t):
+        dev = x - X_ref[t]
+        return l(x, u, t) + weight * jnp.sum(dev**2 * inv_var[t])
+
+    return l_x
+
+
+def state_inv_var(X, floor: float = 1e-2):
+    """X: [R, T+1, dx] the fitted rollouts -> [T+1, dx]: 1 / their variance at each t, the
+    variance floored at `floor` times the dimension's variance over all t (a state that the
+    rollouts share exactly at some t, as x_0's history, is not pinned there)."""
+    var_t = jnp.var(X, axis=0)
+    pooled = jnp.var(X.reshape(-1, X.shape[-1]), axis=0)
+    return 1.0 / jnp.maximum(var_t, floor * pooled + 1e-12)
+
+
+def _ilqg(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, eta, ref=None):
+    """One iLQG step of one condition on l + lam ||u - pi||^2 + eta ||u - pi_old||^2 (with
+    ref = (X_ref, inv_var) and config.state_trust > 0, + eta state_trust explore_std^2
+    ||x - X_ref||^2 in units of the fitted spread: see GPSConfig.state_trust)."""
     anchored = policy_deviation_cost(problem.cost, pi_old, eta, problem.T)
+    if ref is not None and config.state_trust > 0:
+        anchored = state_deviation_cost(anchored, *ref, eta * config.state_trust * config.explore_std**2)
     return ilqg_step(d, anchored, tr, pi, lam, config.ilqg)
 
 
@@ -171,11 +196,11 @@ def _bounded_step(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, b
                       "model_cost_old": total_cost(problem.cost, stay.X, stay.U)}
 
 
-def _eta_step(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, eta):
+def _eta_step(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, eta, ref=None):
     """The legacy rule's iLQG step at the trust-region weight eta."""
     old = total_cost(problem.cost, tr.X, tr.U)  # the nominal's (the old policy's rollout)
     kl = _kl_to(config, pi_old, tr)
-    tr, ctrl, info = _ilqg(problem, config, pi_old, pi, d, tr, lam, eta)
+    tr, ctrl, info = _ilqg(problem, config, pi_old, pi, d, tr, lam, eta, ref)
     return tr, ctrl, {**info, "eta": eta, "kl": kl(tr), "model_cost_old": old}
 
 
@@ -187,6 +212,10 @@ def inner_loop(problem: Problem, config: GPSConfig, state: GPSState, dynamics, k
     X_visited = newest_rollouts(state.X, state.count, R)[:, :, :-1] if R else None
     apply = problem.policy.apply
     pi_old = lambda x, t: apply(state.params, x)
+    ref = None  # the state trust region (legacy rule): around the nominal, in the fit's units
+    if config.state_trust > 0 and config.step_rule == "legacy":
+        window = newest_rollouts(state.X, state.count, config.fit_recent)  # [N, R, T+1, dx]
+        ref = (state.nominal.X, jax.vmap(state_inv_var)(window))
 
     def inner(carry, inp):
         traj, params, opt_state = carry
@@ -196,6 +225,9 @@ def inner_loop(problem: Problem, config: GPSConfig, state: GPSState, dynamics, k
             bound = config.kl_step * state.step_mult
             step = lambda d, tr, lam, b: _bounded_step(problem, config, pi_old, pi, d, tr, lam, b)
             traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam, bound)
+        elif ref is not None:
+            step = lambda d, tr, lam, eta, rf: _eta_step(problem, config, pi_old, pi, d, tr, lam, eta, rf)
+            traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam, state.eta, ref)
         else:
             step = lambda d, tr, lam, eta: _eta_step(problem, config, pi_old, pi, d, tr, lam, eta)
             traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam, state.eta)
