@@ -178,8 +178,8 @@ def test_fit_window_per_condition_is_each_conditions_own_fit():
 
 def test_state_trust_region_by_hand_and_it_binds():
     """The state trust region's cost term and the fitted spread against NumPy on random
-    inputs; on the toy, the inner loop's plans stay closer to the nominal (in the fit's
-    units) as state_trust grows, at the same eta, and 0 leaves the inner loop as it was."""
+    inputs; on the toy, the inner loop's plans stay closer to the fitted rollouts' mean (in
+    their units) with state_trust than without, at the same eta."""
     from gpsjax.gps.improve import state_deviation_cost, state_inv_var
 
     rng = np.random.default_rng(7)
@@ -205,10 +205,12 @@ def test_state_trust_region_by_hand_and_it_binds():
     dyn, _, _ = jax.jit(fns.fit_dynamics)(st, jax.random.PRNGKey(1))
     inv = jax.vmap(state_inv_var)(gps.newest_rollouts(st.X, st.count, cfg.fit_recent))
 
-    def deviation(trust):  # the plans' mean squared deviation from the nominal, in fit units
+    window = gps.newest_rollouts(st.X, st.count, cfg.fit_recent)
+
+    def deviation(trust):  # the plans' mean squared deviation from the data's mean, in its units
         inner = toy_gps(dataclasses.replace(cfg, state_trust=trust)).inner_loop
         traj = jax.jit(inner)(st, dyn, jax.random.PRNGKey(2))[0]
-        return float(jnp.mean((traj.X - st.nominal.X) ** 2 * inv))
+        return float(jnp.mean((traj.X - window.mean(1)) ** 2 * inv))
 
     d0, d10 = deviation(0.0), deviation(10.0)
     assert d10 < 0.5 * d0, (d0, d10)

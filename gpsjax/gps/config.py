@@ -107,12 +107,15 @@ class GPSConfig:
         wide cup 6 of 10 seeds met issue 12's bar against 7, on the default rig 1.14 against
         0.84 g (RESULTS.md).
     state_trust: the legacy rule's trust region in the states (0: off, the default): iLQG's
-        cost also pays eta_c * state_trust * explore_std^2 * sum_i (x_i - x_nom,i)^2 / var_t,i
-        along the plan, x_nom the nominal (the held policy's rollout, where iLQG starts) and
-        var_t,i the spread of the fitted rollouts at t (gpsjax.gps.improve.state_inv_var). At 1
+        cost also pays eta_c * state_trust * explore_std^2 * sum_i (x_i - mu_t,i)^2 / var_t,i
+        along the plan, mu_t and var_t the mean and the spread of the fitted rollouts at t
+        (gpsjax.gps.improve.state_inv_var): the model's data. At 1
         a one-sd move of the state costs what a one-explore_std change of the command does. The
         command's trust region does not bound how far the plan's states move, and where the
-        flow rises steeply with the angle the model is wrong away from its data (RESULTS.md).
+        flow rises steeply with the angle the model is wrong away from its data. Negative so
+        far: it does not stop a frozen seed's candidates being worse than its held policy, and
+        around the nominal instead of the data's mean it slowed learning on every rig tried
+        (RESULTS.md).
     sample_held: the legacy rule (and the KL rule with reject_worse; without it the KL rule
         keeps every step, and adds the candidate's rollouts only) rolls the held policy out too, noise-free and samples_per_iteration
         noisy rollouts on the candidate's rig keys, and adds to the data only the 1 +

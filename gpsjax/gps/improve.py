@@ -212,10 +212,12 @@ def inner_loop(problem: Problem, config: GPSConfig, state: GPSState, dynamics, k
     X_visited = newest_rollouts(state.X, state.count, R)[:, :, :-1] if R else None
     apply = problem.policy.apply
     pi_old = lambda x, t: apply(state.params, x)
-    ref = None  # the state trust region (legacy rule): around the nominal, in the fit's units
+    ref = None  # the state trust region (legacy rule): around the fitted rollouts' mean, in
+    # units of their spread (around the nominal, one draw's rollout, the plans had to copy its
+    # delayed readings: RESULTS.md)
     if config.state_trust > 0 and config.step_rule == "legacy":
         window = newest_rollouts(state.X, state.count, config.fit_recent)  # [N, R, T+1, dx]
-        ref = (state.nominal.X, jax.vmap(state_inv_var)(window))
+        ref = (jnp.mean(window, axis=1), jax.vmap(state_inv_var)(window))
 
     def inner(carry, inp):
         traj, params, opt_state = carry
