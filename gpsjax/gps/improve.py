@@ -142,8 +142,8 @@ def _kl_to(config: GPSConfig, pi_old, ref):
 
 def state_deviation_cost(l, X_ref, inv_var, weight):
     """l(x, u, t) + weight * sum_i (x_i - X_ref[t, i])^2 inv_var[t, i]: a trust region in the
-    states, around X_ref: [T+1, dx] (the nominal) in units of the fitted rollouts' spread
-    (inv_var: [T+1, dx]); weight: scalar (may be traced)."""
+    states, around X_ref: [T+1, dx] (the fitted rollouts' mean) in units of their spread
+    (inv_var: [T+1, dx], state_inv_var); weight: scalar (may be traced)."""
 
     def l_x(x, u, t):
         dev = x - X_ref[t]
@@ -215,7 +215,8 @@ def inner_loop(problem: Problem, config: GPSConfig, state: GPSState, dynamics, k
     ref = None  # the state trust region (legacy rule): around the fitted rollouts' mean, in
     # units of their spread (around the nominal, one draw's rollout, the plans had to copy its
     # delayed readings: RESULTS.md)
-    if config.state_trust > 0 and config.step_rule == "legacy":
+    if config.state_trust > 0 and config.step_rule == "legacy":  # (the fit_recent newest,
+        # also under fit_held: the window's size must be static here)
         window = newest_rollouts(state.X, state.count, config.fit_recent)  # [N, R, T+1, dx]
         ref = (jnp.mean(window, axis=1), jax.vmap(state_inv_var)(window))
 
@@ -227,12 +228,9 @@ def inner_loop(problem: Problem, config: GPSConfig, state: GPSState, dynamics, k
             bound = config.kl_step * state.step_mult
             step = lambda d, tr, lam, b: _bounded_step(problem, config, pi_old, pi, d, tr, lam, b)
             traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam, bound)
-        elif ref is not None:
+        else:  # (ref None: vmap passes it through)
             step = lambda d, tr, lam, eta, rf: _eta_step(problem, config, pi_old, pi, d, tr, lam, eta, rf)
             traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam, state.eta, ref)
-        else:
-            step = lambda d, tr, lam, eta: _eta_step(problem, config, pi_old, pi, d, tr, lam, eta)
-            traj, ctrl, info = jax.vmap(step)(dynamics, traj, state.lam, state.eta)
         params, opt_state, fit = fit_policy_step(params, opt_state, traj, ctrl, X_visited, k,
                                                  config.policy_fit, problem.max_command,
                                                  pi_old if config.relative_labels else None)
