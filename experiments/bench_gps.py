@@ -42,10 +42,13 @@ def run(seeds=(1,), parts=True) -> list[dict]:
         dyn = fit(state, key)[0]
         c, r = time_call(jax.jit(g.inner_loop), state, dyn, key, repeats=3)
         rows.append({"part": "inner loop (10 x iLQG + policy fit)", "seeds": 1, "compile_s": c, "run_s": r})
-        both = jax.jit(lambda p, k: g.collect(p, k, p))  # new and old policy, one batch
+        # as the iteration collects: new and held policy, and the new one on the eval draws
+        both = jax.jit(lambda p, k: g.collect(p, k, p, state.eval_key))
         c, r = time_call(both, state.params, key, repeats=3)
-        rows.append({"part": "rollouts (new policy 1 + 4, old 1, per condition)", "seeds": 1,
-                     "compile_s": c, "run_s": r})
+        cfg = GPSConfig()
+        S, D = cfg.samples_per_iteration, cfg.eval_draws
+        rows.append({"part": f"rollouts (new and held policy 1 + {S} each, new on {D} eval draws, "
+                             f"per condition)", "seeds": 1, "compile_s": c, "run_s": r})
         for row in rows[-3:]:
             print(row, flush=True)
     return rows
