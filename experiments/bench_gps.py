@@ -23,7 +23,8 @@ COLUMNS = ["part", "seeds", "compile_s", "run_s", "seed_iterations_per_s"]
 
 
 def run(seeds=(1,), parts=True) -> list[dict]:
-    g = make_gps(make_pouring(RigConfig(), TaskConfig(), GPSConfig()).problem, GPSConfig())
+    cfg = GPSConfig()
+    g = make_gps(make_pouring(RigConfig(), TaskConfig(), cfg).problem, cfg)
     rows = []
     for K in seeds:
         keys = jax.random.split(jax.random.PRNGKey(0), K)
@@ -45,7 +46,6 @@ def run(seeds=(1,), parts=True) -> list[dict]:
         # as the iteration collects: new and held policy, and the new one on the eval draws
         both = jax.jit(lambda p, k: g.collect(p, k, p, state.eval_key))
         c, r = time_call(both, state.params, key, repeats=3)
-        cfg = GPSConfig()
         S, D = cfg.samples_per_iteration, cfg.eval_draws
         rows.append({"part": f"rollouts (new and held policy 1 + {S} each, new on {D} eval draws, "
                              f"per condition)", "seeds": 1, "compile_s": c, "run_s": r})

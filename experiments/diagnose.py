@@ -92,9 +92,10 @@ def load_configs(run_dir: Path):
             from_json(GPSConfig, cfg["gps"]), int(cfg["experiment"]["seeds"]))
 
 
-def load(run_dir: Path, step: Optional[int]):
-    """(rig_cfg, task_cfg, gps_cfg, state [K, ...], step) of a run's checkpoint."""
-    rig_cfg, task_cfg, gps_cfg, K = load_configs(run_dir)
+def load(run_dir: Path, step: Optional[int], configs=None):
+    """(rig_cfg, task_cfg, gps_cfg, state [K, ...], step) of a run's checkpoint; configs: the
+    run's load_configs, when read already."""
+    rig_cfg, task_cfg, gps_cfg, K = load_configs(run_dir) if configs is None else configs
     steps = ex.checkpoint_steps(run_dir / "checkpoints")
     if not steps or (step is not None and step not in steps):
         raise FileNotFoundError(f"{str(run_dir)!r}: no checkpoint {step or ''} in its checkpoints/ "
@@ -203,10 +204,10 @@ def field_values(text: str, option: str, cfgs=None) -> tuple[str, list[str]]:
     return path, values.split(",")
 
 
-def print_refit(refit: str, rig_cfg, task_cfg, gps_cfg, state, new: int, key_seed: int) -> None:
+def print_refit(path: str, values: list[str], rig_cfg, task_cfg, gps_cfg, state, new: int,
+                key_seed: int) -> None:
     """--refit's table: per value, refit_errors (RMS / median / mean over seeds) and the plan's
     response (response_stats over all seeds and conditions, one rig key per condition)."""
-    path, values = field_values(refit, "--refit")
     rig, n = make_rig(rig_cfg, task_cfg), gps_cfg.history
     fills, key = jnp.asarray(task_cfg.fills), jax.random.PRNGKey(key_seed)
     response = lambda st, dyn: jax.vmap(lambda d, nom, plan, f: plan_response(rig, n, d, nom, plan, f, key))(
@@ -251,12 +252,11 @@ def print_initial(run_dir, rig_cfg, task_cfg, gps_cfg, state, step: int) -> None
                    f"{'yes' if c0[k] < hc[k] else 'no'} |")
 
 
-def print_probe(probe: str, rig_cfg, task_cfg, gps_cfg, state, step: int) -> None:
+def print_probe(path: str, values: list[str], rig_cfg, task_cfg, gps_cfg, state, step: int) -> None:
     """--probe's table: the next iteration from the checkpoint (its data, its key: the same
     dynamics fit) once per value of one gps field, and per seed the candidate policy on the
     run's fixed eval draws against the held one: the step's measured effect, with nothing
     changed but that field."""
-    path, values = field_values(probe, "--probe")
     K = state.held_cost.shape[0]
     held = np.abs(np.asarray(state.held_eval_errors)).mean((1, 2))  # [K] (NaN: never evaluated)
     hc = np.asarray(state.held_cost).sum(1)
@@ -266,13 +266,12 @@ def print_probe(probe: str, rig_cfg, task_cfg, gps_cfg, state, step: int) -> Non
                "kept |\n|---|---:|---:|---:|---:|---:|---|---|")
     progs, built = None, None
     for v in values:
-        _, _, cfg_v = ex.apply_overrides(rig_cfg, task_cfg, gps_cfg, overrides_for(path, v, gps_cfg))
-        st = state
         if path == "gps.eta":  # the weight of this iteration's step: the state's (traced, so
-            # one program serves every value)
-            st = state.replace(eta=jnp.full_like(state.eta, cfg_v.eta))
-            cfg_v = dataclasses.replace(cfg_v, eta=gps_cfg.eta, eta_max=max(float(x) for x in values
-                                                                            + [gps_cfg.eta_max]))
+            # one program, with eta_max above every value, serves them all)
+            st = state.replace(eta=jnp.full_like(state.eta, float(v)))
+            cfg_v = dataclasses.replace(gps_cfg, eta_max=max([gps_cfg.eta_max] + [float(x) for x in values]))
+        else:
+            st, (_, _, cfg_v) = state, ex.apply_overrides(rig_cfg, task_cfg, gps_cfg, [f"{path}={v}"])
         if cfg_v != built:
             progs, built = ex.build_programs(rig_cfg, task_cfg, cfg_v, K, 1), cfg_v
         _, m = progs.iteration(st)
@@ -304,21 +303,21 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
                                                   "held policy on the eval draws.")) -> None:
     """Print, per seed: policy and controllers on the rig, the model's prediction, and the
     model's one-step error on the rollouts it fitted and on the new ones."""
-    # a bad --refit or --probe fails before the checkpoint is restored (and the programs built)
+    # a bad --refit or --probe fails before the checkpoint is restored (and the programs built):
+    # its form before the run's config is read, its values against that config
     options = [(o, t) for o, t in (("--refit", refit), ("--probe", probe)) if t is not None]
     for option, text in options:
         field_values(text, option)
-    cfgs = load_configs(run_dir)[:3]
-    for option, text in options:
-        field_values(text, option, cfgs)
-    rig_cfg, task_cfg, gps_cfg, state, step = load(run_dir, step)
+    configs = load_configs(run_dir)
+    parsed = {option: field_values(text, option, configs[:3]) for option, text in options}
+    rig_cfg, task_cfg, gps_cfg, state, step = load(run_dir, step, configs)
     new = 1 + gps_cfg.samples_per_iteration + (0 if gps_cfg.sample_held else 1)
     if refit is not None:
-        return print_refit(refit, rig_cfg, task_cfg, gps_cfg, state, new, key_seed)
+        return print_refit(*parsed["--refit"], rig_cfg, task_cfg, gps_cfg, state, new, key_seed)
     if initial:
         return print_initial(run_dir, rig_cfg, task_cfg, gps_cfg, state, step)
     if probe is not None:
-        return print_probe(probe, rig_cfg, task_cfg, gps_cfg, state, step)
+        return print_probe(*parsed["--probe"], rig_cfg, task_cfg, gps_cfg, state, step)
     rig, n, T = make_rig(rig_cfg, task_cfg), gps_cfg.history, task_cfg.horizon
     fills = jnp.asarray(task_cfg.fills)
     keys = jnp.swapaxes(draw_keys(key_seed, draws, len(task_cfg.fills)), 0, 1)  # [N, D, 2]

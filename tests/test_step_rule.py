@@ -203,9 +203,8 @@ def test_state_trust_region_by_hand_and_it_binds():
     st = jax.jit(fns.init)(jax.random.PRNGKey(0))
     st = st.replace(eta=jnp.full_like(st.eta, 30.0))
     dyn, _, _ = jax.jit(fns.fit_dynamics)(st, jax.random.PRNGKey(1))
-    inv = jax.vmap(state_inv_var)(gps.newest_rollouts(st.X, st.count, cfg.fit_recent))
-
     window = gps.newest_rollouts(st.X, st.count, cfg.fit_recent)
+    inv = jax.vmap(state_inv_var)(window)
 
     def deviation(trust):  # the plans' mean squared deviation from the data's mean, in its units
         inner = toy_gps(dataclasses.replace(cfg, state_trust=trust)).inner_loop

@@ -128,8 +128,8 @@ def step_rule(problem: Problem, config: GPSConfig, state: GPSState, imp: Improve
                         nominal=nominal, dynamics=imp.dynamics, prior=imp.prior,
                         trajectory=imp.trajectory, controller=imp.controller, eta=d["eta"],
                         step_mult=d["step_mult"], held_cost=held_cost,
-                        held_eval_errors=held_eval_errors, held_since=held_since, params=params, opt_state=opt_state,
-                        key=key, iteration=state.iteration + 1)
+                        held_eval_errors=held_eval_errors, held_since=held_since, params=params,
+                        opt_state=opt_state, key=key, iteration=state.iteration + 1)
     return new, iteration_metrics(config, state, imp, r, d, errors, held_eval_errors)
 
 
