@@ -11,7 +11,7 @@ import jax.numpy as jnp
 
 from gpsjax import history
 from gpsjax.gps.config import GPSConfig
-from gpsjax.gps.problem import Problem, rig_policy, rollout_cost
+from gpsjax.gps.problem import Problem, policy_carry, rig_policy, rollout_cost
 
 
 def roll(problem: Problem, n: int, policy_of, lanes, carry0, conditions, keys):
@@ -78,11 +78,11 @@ def collect(problem: Problem, config: GPSConfig, params, key, old_params=None, e
     old: (X [N, 1 (+S with sample_held), T+1, dx], U, errors [N] (the noise-free one)) or
     None; eval_errors [N, D], eval_cost [N, D] (the cost of each eval rollout) or None.
     """
-    n = config.history
+    n, rho = config.history, config.explore_corr
     lanes, keys = collect_lanes(problem, config, params, key, old_params, eval_key)
-    s0 = jnp.zeros((n, problem.obs_dim))
+    s0 = policy_carry(n, problem.obs_dim, problem.du, rho)
     apply = problem.policy.apply
-    X, U, err = roll(problem, n, lambda lane: rig_policy(lane[0], n, lane[1], apply), lanes, s0,
+    X, U, err = roll(problem, n, lambda lane: rig_policy(lane[0], n, lane[1], apply, rho), lanes, s0,
                      problem.conditions, keys)
     return split_lanes(problem, config, X, U, err, old_params is not None, eval_key is not None)
 

@@ -88,6 +88,13 @@ class GPSConfig:
     samples_per_iteration: noisy policy rollouts per condition and iteration,
         beside the noise-free evaluation rollout (also kept as data).
     explore_std: their exploration noise (rad/s).
+    explore_corr: its correlation from one control step to the next, rho in [0, 1): an
+        AR(1) process of unit variance per step (gpsjax.gps.problem.history_policy), so the
+        KL and the trust region, which read explore_std as the per-step spread, are unchanged.
+        0 (the default): independent per step. A command change that persists for about
+        1 / (1 - rho) steps moves the angle, and the delayed reading that answers it, further
+        than one that does not (for the fit: the rig's answer to the angle seen above the
+        delay's spread).
     max_rollouts: rollouts kept per condition; the oldest go first.
     warm_start_prior: start each iteration's EM from the last iteration's mixture (it
         changes little: a sixth of the buffer is new), not from k-means++; with
@@ -163,6 +170,7 @@ class GPSConfig:
     pid_noise: float = 0.1
     samples_per_iteration: int = 4
     explore_std: float = 0.05
+    explore_corr: float = 0.0
     max_rollouts: int = 30
     warm_start_prior: bool = True
     fit_recent: int = 5
@@ -195,6 +203,9 @@ class GPSConfig:
         if self.state_trust > 0 and self.step_rule != "legacy":
             raise ValueError(f"state_trust={self.state_trust!r}: only the legacy step rule has it "
                              f"(step_rule={self.step_rule!r})")
+        check_numbers(self, ("explore_corr",), positive=False)
+        if not self.explore_corr < 1.0:
+            raise ValueError(f"explore_corr={self.explore_corr!r}: must lie in [0, 1)")
         check_numbers(self, ("eta_factor",))
         check_bools(self, ("reject_worse", "reject_predicted_worse", "warm_start_prior", "compare_on_eval",
                            "sample_held", "exact_history", "relative_labels"))

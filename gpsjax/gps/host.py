@@ -25,7 +25,7 @@ from gpsjax.gps.collect import collect_lanes, split_lanes
 from gpsjax.gps.config import GPSConfig
 from gpsjax.gps.core import init_keys, init_state, iteration_keys
 from gpsjax.gps.improve import improve
-from gpsjax.gps.problem import Problem, rig_policy
+from gpsjax.gps.problem import Problem, policy_carry, rig_policy
 from gpsjax.gps.step_rule import rolls_out_held, step_rule
 
 
@@ -53,7 +53,8 @@ class HostGPS:
     def __init__(self, problem: Problem, config: GPSConfig, rig):
         self.problem, self.config, self.rig = problem, config, rig
         n, apply = config.history, problem.policy.apply
-        self._policy_step = jax.jit(lambda lane, carry, s, t, k: rig_policy(lane[0], n, lane[1], apply)(
+        rho = config.explore_corr
+        self._policy_step = jax.jit(lambda lane, carry, s, t, k: rig_policy(lane[0], n, lane[1], apply, rho)(
             carry, s, t, k))
         ctrl = problem.initial_controller
         self._initial_step = jax.jit(lambda sd, carry, s, t, k: ctrl(sd)(carry, s, t, k))
@@ -91,7 +92,7 @@ class HostGPS:
         imp = self._improve(state, k_dyn, k_fit)
         held = rolls_out_held(self.config)
         lanes, keys = self._lanes(imp.params, k_roll, state.params if held else None, state.eval_key)
-        s0 = jnp.zeros((self.config.history, self.problem.obs_dim))
+        s0 = policy_carry(self.config.history, self.problem.obs_dim, self.problem.du, self.config.explore_corr)
         X, U, err = self.roll(self._policy_step, lanes, s0, keys)
         r = self._split(X, U, err, held, True)
         return self._step_rule(state, imp, r, key)

@@ -66,24 +66,45 @@ class Problem:
         return int(self.conditions.shape[0])
 
 
-def history_policy(action, n: int, noise_std=0.0):
+def history_policy(action, n: int, noise_std=0.0, noise_corr: float = 0.0):
     """A rig policy from action(x: [obs_dim n], t) -> u: [du] on the augmented state.
 
     The carry is the history [n, obs_dim] of observations, padded at t = 0 with copies of
-    s_0 (gpsjax.history); noise_std adds Gaussian exploration noise to u.
+    s_0 (gpsjax.history); noise_std adds Gaussian exploration noise to u. With noise_corr
+    = rho > 0 (a Python float in [0, 1)) the noise is a stationary AR(1) process, eps_t =
+    rho eps_{t-1} + sqrt(1 - rho^2) xi_t (eps_0 = xi_0, every eps_t of unit variance), and
+    the carry is (history, eps_{t-1}: [du]): see :func:`policy_carry`.
     """
+    if noise_corr == 0.0:
+        def policy(hist, s, t, key):
+            hist = jnp.where(t == 0, history.init_history(s, n), history.push(hist, s))
+            u = action(history.flatten(hist), t)
+            return hist, u + noise_std * jax.random.normal(key, u.shape, u.dtype)
 
-    def policy(hist, s, t, key):
+        return policy
+    rho = float(noise_corr)
+
+    def correlated(carry, s, t, key):
+        hist, eps = carry
         hist = jnp.where(t == 0, history.init_history(s, n), history.push(hist, s))
         u = action(history.flatten(hist), t)
-        return hist, u + noise_std * jax.random.normal(key, u.shape, u.dtype)
+        xi = jax.random.normal(key, u.shape, u.dtype)
+        eps = jnp.where(t == 0, xi, rho * eps + (1.0 - rho**2) ** 0.5 * xi)
+        return (hist, eps), u + noise_std * eps
 
-    return policy
+    return correlated
 
 
-def rig_policy(params: Any, n: int, noise_std=0.0, apply: Callable = policy_apply):
-    """The network policy as the rig runs it."""
-    return history_policy(lambda x, t: apply(params, x), n, noise_std)
+def policy_carry(n: int, obs_dim: int, du: int, noise_corr: float = 0.0):
+    """The initial carry of history_policy(..., n, noise_corr=noise_corr): zeros [n, obs_dim],
+    and with noise_corr > 0 the pair (that, zeros [du]) (the values are not read at t = 0)."""
+    hist = jnp.zeros((n, obs_dim))
+    return hist if noise_corr == 0.0 else (hist, jnp.zeros((du,)))
+
+
+def rig_policy(params: Any, n: int, noise_std=0.0, apply: Callable = policy_apply, noise_corr: float = 0.0):
+    """The network policy as the rig runs it (noise_corr: history_policy's)."""
+    return history_policy(lambda x, t: apply(params, x), n, noise_std, noise_corr)
 
 
 def rollout_cost(problem: Problem, X, U):
