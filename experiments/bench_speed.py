@@ -20,6 +20,7 @@ import json
 import os
 import subprocess
 import sys
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -136,14 +137,27 @@ def main():
     p.add_argument("--name", default="speed", help="benchmarks/<name>[_<platform>].{json,md}")
     a = p.parse_args()
     trees = {"new": ROOT}
+    worktree = None
     if a.baseline_commit:
-        a.baseline = Path(tempfile.mkdtemp(prefix="gpsjax_base_")) / "tree"
+        worktree = a.baseline = Path(tempfile.mkdtemp(prefix="gpsjax_base_")) / "tree"
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(a.baseline),
                         a.baseline_commit], check=True, capture_output=True)
-    if a.baseline is not None:
-        if not (a.baseline / "gpsjax").is_dir():
-            p.error(f"--baseline {a.baseline}: holds no gpsjax/ package")
-        trees["old"] = a.baseline.resolve()
+    try:
+        if a.baseline is not None:
+            if not (a.baseline / "gpsjax").is_dir():
+                p.error(f"--baseline {a.baseline}: holds no gpsjax/ package")
+            trees["old"] = a.baseline.resolve()
+        compare(a, trees)
+    finally:  # the checkout of the old commit goes, and git forgets it
+        if worktree is not None:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(worktree)],
+                           capture_output=True)
+            shutil.rmtree(worktree.parent, ignore_errors=True)
+
+
+def compare(a, trees: dict) -> None:
+    """The measurements of main's arguments a on trees {"new": ..., "old": ...}; writes the
+    table (and the seed figure)."""
     old_seeds = None if a.old_seeds is None else {int(s) for s in a.old_seeds.split(",") if s}
     rows, seed_rows = [], []
 
@@ -191,7 +205,8 @@ def main():
     from bench_common import write
 
     plat = jax.devices()[0].platform
-    note = (f"old = {trees['old']}, new = this tree; every number from a fresh subprocess. "
+    old_name = f"commit {a.baseline_commit}" if a.baseline_commit else trees.get("old")
+    note = (f"old = {old_name}, new = this tree; every number from a fresh subprocess. "
             if "old" in trees else "") + (f"Device: {device}. " if device else "") + a.note
     print(write(a.name, rows, COLUMNS, f"Old code against new ({plat})",
                 suffix="" if plat == "cpu" else f"_{plat}", note=note))
