@@ -44,6 +44,14 @@ policy's: what the step did, with only that field changed. `--probe gps.eta=1e3,
 the iteration's trust-region weight (the state's eta, every condition) to each value: how the
 candidate depends on the size of the step.
 
+    python experiments/diagnose.py runs/pour --same-delay
+
+refits every seed on fit_recent (or --fit-rollouts) new noisy rollouts of its held policy per condition, twice:
+with their scale-delay windows drawn apart (as the rig draws them) and with one window shared
+by all of a condition's rollouts (a diagnostic only: no real rig can share it), and prints
+each fit's one-step error and the plan's response as --refit does: whether the spread of the
+delay across the fitted rollouts is what keeps the model from the rig's answer to the controls.
+
     python experiments/diagnose.py runs/pour --initial
 
 rebuilds every seed's initial policy (init's clone of the initial controller) and prints its
@@ -288,6 +296,68 @@ def print_probe(path: str, values: list[str], rig_cfg, task_cfg, gps_cfg, state,
                    f"**{int(np.sum((cc < hc) & ev))} of {int(ev.sum())}** | **{int(kept.sum())} of {K}** |")
 
 
+def delay_split_fit(rig, gps_cfg, st, fills, key, shared: bool, fit: int = 5, fresh: int = 5):
+    """One seed's state st: fit the dynamics (the run's prior mixture, its buffer plus `fit`
+    new rollouts, fit_recent = fit) on `fit` noisy rollouts of the held policy per condition,
+    their delay windows drawn apart or, with shared, one per condition for all of them; ->
+    (one-step r error on those [N], on `fresh` more drawn alike [N], the model's own sd [N],
+    plan_response rows [N, 4] of the checkpoint's plan under the new fit)."""
+    from gpsjax import history
+
+    n = gps_cfg.history
+    pol = gps.rig_policy(st.params, n, gps_cfg.explore_std)
+    N = fills.shape[0]
+    k_roll, k_reset, k_fit, k_resp = jax.random.split(key, 4)
+    keys = jax.random.split(k_roll, (N, fit + fresh))
+    rkeys = jax.random.split(k_reset, N)
+
+    def one(f, k, kr):
+        r = rollout(rig, pol, jnp.zeros((n, 4)), f, k, kr if shared else None)
+        return history.augment(r.S, n), r.U
+
+    X, U = jax.vmap(lambda f, ks, kr: jax.vmap(lambda k: one(f, k, kr))(ks))(fills, keys, rkeys)
+    cfg = dataclasses.replace(gps_cfg, fit_recent=fit, fit_held=0)
+    bX, bU, valid, count = gps.insert_rollouts(st.X, st.U, st.valid, st.count, X[:, :fit], U[:, :fit])
+    dyn, _, _ = gps.fit_local_dynamics(bX, bU, valid, count, k_fit, cfg, st.prior)
+    e_fit = jax.vmap(one_step_r_error)(dyn, X[:, :fit], U[:, :fit])
+    e_new = jax.vmap(one_step_r_error)(dyn, X[:, fit:], U[:, fit:])
+    sd = jnp.sqrt(jnp.mean(dyn.Sigma[:, :, 1, 1], axis=1))
+    rows = jax.vmap(lambda d, nom, plan, f: plan_response(rig, n, d, nom, plan, f, k_resp))(
+        dyn, st.nominal, st.trajectory, fills)
+    return e_fit, e_new, sd, rows
+
+
+def print_same_delay(rig_cfg, task_cfg, gps_cfg, state, step: int, key_seed: int, fit: int) -> None:
+    """--same-delay's table: per seed, the fit of delay_split_fit with the delay windows drawn
+    apart (as the rig draws them) and shared: the model's one-step error and the plan's
+    response (the checkpoint's plan against its nominal, open loop on the rig, against the
+    new fit's forecast of that change). Where only the shared windows give a model whose
+    forecast of a change of the controls holds, the spread of the delay across the fitted
+    rollouts is what spoils the fit."""
+    rig = make_rig(rig_cfg, task_cfg)
+    fills, key = jnp.asarray(task_cfg.fills), jax.random.PRNGKey(key_seed)
+    K = jax.tree.leaves(state)[0].shape[0]
+    fns = {sh: jax.jit(lambda st, sh=sh: delay_split_fit(rig, gps_cfg, st, fills, key, sh, fit)) for sh in (False, True)}
+    typer.echo(f"checkpoint {step}: {fit} noisy rollouts of the held policy per condition "
+               "refitted, delay windows drawn apart / shared; one-step error on r (g, RMS), the plan's "
+               "response (correlation, slope over the conditions)\n")
+    typer.echo("| seed | apart: fitted | new | own sd | correlation | slope | shared: fitted | new | own sd | "
+               "correlation | slope |\n|---:|" + "---:|" * 10)
+    allrows = {False: [], True: []}
+    for k in range(K):
+        st = jax.tree.map(lambda a: a[k], state)
+        cells = []
+        for sh in (False, True):
+            e_fit, e_new, sd, rows = (np.asarray(a) for a in fns[sh](st))
+            allrows[sh].append(rows)
+            rms = lambda e: float(np.sqrt(np.mean(e**2)))
+            cells += [rms(e_fit), rms(e_new), rms(sd), *response_stats(rows)]
+        typer.echo(f"| {k} | " + " | ".join(f"{v:.2f}" for v in cells) + " |")
+    tot = [response_stats(np.concatenate(allrows[sh])) for sh in (False, True)]
+    typer.echo(f"| **all** | | | | **{tot[0][0]:.2f}** | **{tot[0][1]:.2f}** | | | | **{tot[1][0]:.2f}** | "
+               f"**{tot[1][1]:.2f}** |")
+
+
 @app.command()
 def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
          step: Optional[int] = typer.Option(None, min=1, help="Checkpoint (default: the latest)."),
@@ -300,7 +370,12 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
          probe: Optional[str] = typer.Option(None, metavar="gps.FIELD=V1,V2,...",
                                              help="Run the next iteration with each value of one gps "
                                                   "field instead, and compare its candidate with the "
-                                                  "held policy on the eval draws.")) -> None:
+                                                  "held policy on the eval draws."),
+         same_delay: bool = typer.Option(False, help="Refit on new rollouts of the held policy whose "
+                                                     "delay windows are drawn apart and shared instead, "
+                                                     "and compare the fits."),
+         fit_rollouts: Optional[int] = typer.Option(None, min=1, help="--same-delay: rollouts per "
+                                                    "condition to fit (default the run's fit_recent).")) -> None:
     """Print, per seed: policy and controllers on the rig, the model's prediction, and the
     model's one-step error on the rollouts it fitted and on the new ones."""
     # a bad --refit or --probe fails before the checkpoint is restored (and the programs built):
@@ -316,6 +391,9 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
         return print_refit(*parsed["--refit"], rig_cfg, task_cfg, gps_cfg, state, new, key_seed)
     if initial:
         return print_initial(run_dir, rig_cfg, task_cfg, gps_cfg, state, step)
+    if same_delay:
+        return print_same_delay(rig_cfg, task_cfg, gps_cfg, state, step, key_seed,
+                                fit_rollouts or gps_cfg.fit_recent)
     if probe is not None:
         return print_probe(*parsed["--probe"], rig_cfg, task_cfg, gps_cfg, state, step)
     rig, n, T = make_rig(rig_cfg, task_cfg), gps_cfg.history, task_cfg.horizon

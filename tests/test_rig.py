@@ -301,3 +301,16 @@ def test_fast_head_rollouts_equal_bisection_rollouts(monkeypatch):
     np.testing.assert_allclose(np.diff(np.asarray(fast.poured), axis=1),
                                np.diff(np.asarray(ref.poured), axis=1), rtol=0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(fast.angle), np.asarray(ref.angle), rtol=0, atol=1e-8)
+
+
+def test_a_shared_reset_key_shares_the_delay_window_and_noise():
+    """rollout(..., reset_key=k): the rig's draws (the delay window, the scale's noise) come
+    from k, whatever the key; k = the first half of a key's split reproduces that key's rollout."""
+    U = jnp.full((T, 1), 0.3)
+    k1, k2 = jax.random.PRNGKey(11), jax.random.PRNGKey(12)
+    shared = jax.jit(jax.vmap(lambda k, rk: rollout(RIG, open_loop, U, 320.0, k, rk), (0, None)))
+    r = shared(jnp.stack([k1, k2]), jax.random.split(k1)[0])
+    np.testing.assert_array_equal(np.asarray(r.S[0]), np.asarray(r.S[1]))
+    a, b = roll(U, 320.0, 11), roll(U, 320.0, 12)
+    np.testing.assert_allclose(np.asarray(r.S[0]), np.asarray(a.S), atol=1e-9)
+    assert np.max(np.abs(np.asarray(a.S[:, 1]) - np.asarray(b.S[:, 1]))) > 0.1  # apart: other readings

@@ -165,14 +165,18 @@ def _per_lane(state: RigState, fill) -> RigState:
     return jax.tree.map(lane, state)
 
 
-def rollout(rig: Rig, policy: Policy, carry0, fill, key) -> Rollout:
+def rollout(rig: Rig, policy: Policy, carry0, fill, key, reset_key=None) -> Rollout:
     """Run `policy` for T control steps from an upright cup holding `fill` grams.
 
     A single rollout; vmap over (carry0, fill, key) for conditions, and again
-    for seeds or samples.
+    for seeds or samples. key draws the scale's delay window and noise (its first half)
+    and the policy's keys; reset_key, when given, draws the rig's part instead (rollouts that
+    share it share the delay window: a diagnostic, no rig the learner runs on can do that).
     """
     T = rig.task_cfg.horizon
     k_reset, k_policy = jax.random.split(key)
+    if reset_key is not None:
+        k_reset = reset_key
     state0 = _per_lane(reset(rig, fill, k_reset), fill)
     lim = rig.rig_cfg.max_velocity
 
