@@ -51,6 +51,8 @@ with their scale-delay windows drawn apart (as the rig draws them) and with one 
 by all of a condition's rollouts (a diagnostic only: no real rig can share it), and prints
 each fit's one-step error and the plan's response as --refit does: whether the spread of the
 delay across the fitted rollouts is what keeps the model from the rig's answer to the controls.
+`--per-t 0,1` adds those seeds' shared-window fits per timestep, beside the true flow and its
+spread over the rollouts.
 
     python experiments/diagnose.py runs/pour --initial
 
@@ -301,7 +303,9 @@ def delay_split_fit(rig, gps_cfg, st, fills, key, shared: bool, fit: int = 5, fr
     new rollouts, fit_recent = fit) on `fit` noisy rollouts of the held policy per condition,
     their delay windows drawn apart or, with shared, one per condition for all of them; ->
     (one-step r error on those [N], on `fresh` more drawn alike [N], the model's own sd [N],
-    plan_response rows [N, 4] of the checkpoint's plan under the new fit)."""
+    plan_response rows [N, 4] of the checkpoint's plan under the new fit, and per timestep:
+    the one-step errors on r [N, fit + fresh, T], the grams poured [N, fit + fresh, T+1], the
+    wrist angles [N, fit + fresh, T+1] and the model's sd [N, T])."""
     from gpsjax import history
 
     n = gps_cfg.history
@@ -313,9 +317,9 @@ def delay_split_fit(rig, gps_cfg, st, fills, key, shared: bool, fit: int = 5, fr
 
     def one(f, k, kr):
         r = rollout(rig, pol, jnp.zeros((n, 4)), f, k, kr if shared else None)
-        return history.augment(r.S, n), r.U
+        return history.augment(r.S, n), r.U, r.poured, r.angle
 
-    X, U = jax.vmap(lambda f, ks, kr: jax.vmap(lambda k: one(f, k, kr))(ks))(fills, keys, rkeys)
+    X, U, P, A = jax.vmap(lambda f, ks, kr: jax.vmap(lambda k: one(f, k, kr))(ks))(fills, keys, rkeys)
     cfg = dataclasses.replace(gps_cfg, fit_recent=fit, fit_held=0)
     bX, bU, valid, count = gps.insert_rollouts(st.X, st.U, st.valid, st.count, X[:, :fit], U[:, :fit])
     dyn, _, _ = gps.fit_local_dynamics(bX, bU, valid, count, k_fit, cfg, st.prior)
@@ -324,10 +328,37 @@ def delay_split_fit(rig, gps_cfg, st, fills, key, shared: bool, fit: int = 5, fr
     sd = jnp.sqrt(jnp.mean(dyn.Sigma[:, :, 1, 1], axis=1))
     rows = jax.vmap(lambda d, nom, plan, f: plan_response(rig, n, d, nom, plan, f, k_resp))(
         dyn, st.nominal, st.trajectory, fills)
-    return e_fit, e_new, sd, rows
+    XU = jnp.concatenate([X[:, :, :-1], U], -1)
+    err_t = X[:, :, 1:, 1] - (jnp.einsum("ntij,nrtj->nrti", dyn.F, XU) + dyn.f[:, None])[..., 1]
+    return e_fit, e_new, sd, rows, (err_t, P, A, jnp.sqrt(dyn.Sigma[:, :, 1, 1]))
 
 
-def print_same_delay(rig_cfg, task_cfg, gps_cfg, state, step: int, key_seed: int, fit: int) -> None:
+def per_t_rows(fit: int, err_t, P, A, sd_t) -> np.ndarray:
+    """delay_split_fit's per-timestep arrays -> [T, 6]: the one-step r error (RMS over the
+    conditions) on the fresh rollouts and on the fitted ones, the model's sd, the mean true
+    flow (g per step), its sd over a condition's rollouts, the mean angle (rad)."""
+    err_t, P, A, sd_t = (np.asarray(a) for a in (err_t, P, A, sd_t))
+    flow = np.diff(P, axis=2)
+    rms = lambda e: np.sqrt(np.mean(e**2, axis=(0, 1)))
+    return np.stack([rms(err_t[:, fit:]), rms(err_t[:, :fit]), np.sqrt(np.mean(sd_t**2, 0)),
+                     flow.mean((0, 1)), flow.std(1).mean(0), A[:, :, :-1].mean((0, 1))], 1)
+
+
+def per_t_seeds(text):
+    """--per-t's "0,1" -> [0, 1] (None: none); a BadParameter names a bad value."""
+    if not text:
+        return None
+    try:
+        seeds = [int(x) for x in text.split(",")]
+    except ValueError:
+        seeds = None
+    if not seeds or min(seeds) < 0:
+        raise typer.BadParameter(f"{text!r}: expected seed indices like 0,1", param_hint="'--per-t'")
+    return seeds
+
+
+def print_same_delay(rig_cfg, task_cfg, gps_cfg, state, step: int, key_seed: int, fit: int,
+                     per_t=None) -> None:
     """--same-delay's table: per seed, the fit of delay_split_fit with the delay windows drawn
     apart (as the rig draws them) and shared: the model's one-step error and the plan's
     response (the checkpoint's plan against its nominal, open loop on the rig, against the
@@ -337,6 +368,8 @@ def print_same_delay(rig_cfg, task_cfg, gps_cfg, state, step: int, key_seed: int
     rig = make_rig(rig_cfg, task_cfg)
     fills, key = jnp.asarray(task_cfg.fills), jax.random.PRNGKey(key_seed)
     K = jax.tree.leaves(state)[0].shape[0]
+    if per_t and max(per_t) >= K:
+        raise typer.BadParameter(f"seed {max(per_t)}: the run has seeds 0..{K - 1}", param_hint="'--per-t'")
     fns = {sh: jax.jit(lambda st, sh=sh: delay_split_fit(rig, gps_cfg, st, fills, key, sh, fit)) for sh in (False, True)}
     typer.echo(f"checkpoint {step}: {fit} noisy rollouts of the held policy per condition "
                "refitted, delay windows drawn apart / shared; one-step error on r (g, RMS), the plan's "
@@ -348,7 +381,7 @@ def print_same_delay(rig_cfg, task_cfg, gps_cfg, state, step: int, key_seed: int
         st = jax.tree.map(lambda a: a[k], state)
         cells = []
         for sh in (False, True):
-            e_fit, e_new, sd, rows = (np.asarray(a) for a in fns[sh](st))
+            e_fit, e_new, sd, rows = (np.asarray(a) for a in fns[sh](st)[:4])
             allrows[sh].append(rows)
             rms = lambda e: float(np.sqrt(np.mean(e**2)))
             cells += [rms(e_fit), rms(e_new), rms(sd), *response_stats(rows)]
@@ -356,6 +389,13 @@ def print_same_delay(rig_cfg, task_cfg, gps_cfg, state, step: int, key_seed: int
     tot = [response_stats(np.concatenate(allrows[sh])) for sh in (False, True)]
     typer.echo(f"| **all** | | | | **{tot[0][0]:.2f}** | **{tot[0][1]:.2f}** | | | | **{tot[1][0]:.2f}** | "
                f"**{tot[1][1]:.2f}** |")
+    for k in per_t or ():  # where in time the shared-window fit misses, beside the flow
+        rows = per_t_rows(fit, *fns[True](jax.tree.map(lambda a: a[k], state))[4])
+        typer.echo(f"\nseed {k}, delay windows shared, per timestep (conditions pooled):\n\n"
+                   "| t | one-step error on r, new rollouts (g) | fitted ones | model's sd | true flow "
+                   "(g per step) | its sd over the rollouts | angle (rad) |\n|---:|" + "---:|" * 6)
+        for t, r in enumerate(rows):
+            typer.echo(f"| {t} | " + " | ".join(f"{v:.2f}" for v in r) + " |")
 
 
 @app.command()
@@ -375,7 +415,9 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
                                                      "delay windows are drawn apart and shared instead, "
                                                      "and compare the fits."),
          fit_rollouts: Optional[int] = typer.Option(None, min=1, help="--same-delay: rollouts per "
-                                                    "condition to fit (default the run's fit_recent).")) -> None:
+                                                    "condition to fit (default the run's fit_recent)."),
+         per_t: Optional[str] = typer.Option(None, metavar="SEEDS", help="--same-delay: also print "
+                                             "these seeds' (comma-separated) fits per timestep.")) -> None:
     """Print, per seed: policy and controllers on the rig, the model's prediction, and the
     model's one-step error on the rollouts it fitted and on the new ones."""
     # a bad --refit or --probe fails before the checkpoint is restored (and the programs built):
@@ -383,6 +425,7 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
     options = [(o, t) for o, t in (("--refit", refit), ("--probe", probe)) if t is not None]
     for option, text in options:
         field_values(text, option)
+    seeds = per_t_seeds(per_t)
     configs = load_configs(run_dir)
     parsed = {option: field_values(text, option, configs[:3]) for option, text in options}
     rig_cfg, task_cfg, gps_cfg, state, step = load(run_dir, step, configs)
@@ -393,7 +436,7 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
         return print_initial(run_dir, rig_cfg, task_cfg, gps_cfg, state, step)
     if same_delay:
         return print_same_delay(rig_cfg, task_cfg, gps_cfg, state, step, key_seed,
-                                fit_rollouts or gps_cfg.fit_recent)
+                                fit_rollouts or gps_cfg.fit_recent, seeds)
     if probe is not None:
         return print_probe(*parsed["--probe"], rig_cfg, task_cfg, gps_cfg, state, step)
     rig, n, T = make_rig(rig_cfg, task_cfg), gps_cfg.history, task_cfg.horizon

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -459,6 +460,31 @@ def test_diagnose_forecast_and_bias_spread_by_hand():
     assert corr == pytest.approx(1.0) and slope == pytest.approx(3.0)
     rows[:, 1] = 2.0 - pred  # the opposite way
     assert d.response_stats(rows) == pytest.approx((-1.0, -1.0))
+
+
+def test_diagnose_per_t_rows_by_hand_and_bad_seeds():
+    """--same-delay --per-t: the per-timestep table of hand-made arrays, and a bad seed list
+    named."""
+    import typer
+
+    d = experiment_script("diagnose")
+    rng = np.random.default_rng(5)
+    N, R, T, fit = 2, 4, 3, 2
+    err = rng.normal(size=(N, R, T))
+    P = np.cumsum(rng.uniform(size=(N, R, T + 1)), axis=2)
+    A = rng.uniform(size=(N, R, T + 1))
+    sd = rng.uniform(size=(N, T))
+    rows = d.per_t_rows(fit, err, P, A, sd)
+    t = 1
+    flow = P[:, :, t + 1] - P[:, :, t]
+    want = [np.sqrt(np.mean(err[:, fit:, t] ** 2)), np.sqrt(np.mean(err[:, :fit, t] ** 2)),
+            np.sqrt(np.mean(sd[:, t] ** 2)), flow.mean(), np.mean([flow[c].std() for c in range(N)]),
+            A[:, :, t].mean()]
+    np.testing.assert_allclose(rows[t], want, rtol=1e-12)
+    assert d.per_t_seeds("0,3") == [0, 3] and d.per_t_seeds(None) is None
+    for bad in ("a", "1,-2", ","):
+        with pytest.raises(typer.BadParameter, match=re.escape(repr(bad))):
+            d.per_t_seeds(bad)
 
 
 def test_diagnose_names_a_bad_refit_or_probe_before_restoring_the_run(tmp_path):
