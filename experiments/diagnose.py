@@ -152,18 +152,20 @@ def response_stats(rows) -> tuple[float, float]:
     return float(np.corrcoef(pred, act)[0, 1]), float(np.polyfit(pred, act, 1)[0])
 
 
-def refit_errors(state, gps_cfg, new: int, response):
+def refit_errors(state, gps_cfg, new: int, response, warm: bool = True):
     """Refit every seed's dynamics as the iteration did (the buffer without its `new` newest
     rollouts, the run's prior mixture) with gps_cfg: [K, 5] of the one-step r errors (RMS) on
     the fit_recent rollouts fitted and on the `new` newest, and forecast_stats on the fitted
     ones (the spectral radius as the median over conditions, the errors as their mean); and
-    response (st, dyn -> plan_response rows [N, 4]) of the refit -> ([K, 5], [K, N, 4])."""
+    response (st, dyn -> plan_response rows [N, 4]) of the refit -> ([K, 5], [K, N, 4]).
+    warm: EM starts from the run's mixtures (False: from k-means++, for a value that changes
+    the mixtures' layout, gps.dynamics.shared_prior)."""
     @jax.jit
     def one(st):
         M = st.valid.shape[1]
         age = (st.count[:, None] - 1 - jnp.arange(M)[None]) % M
         dyn, _, _ = gps.fit_local_dynamics(st.X, st.U, st.valid & (age >= new), st.count - new,
-                                           jax.random.PRNGKey(0), gps_cfg, st.prior)
+                                           jax.random.PRNGKey(0), gps_cfg, st.prior if warm else None)
         nx = lambda A, R, off: gps.newest_rollouts(A, st.count, R + off)[:, off:]
         R = gps_cfg.fit_recent
         e_fit = jax.vmap(one_step_r_error)(dyn, nx(st.X, R, new), nx(st.U, R, new))
@@ -228,7 +230,8 @@ def print_refit(path: str, values: list[str], rig_cfg, task_cfg, gps_cfg, state,
                "|---|---:|---:|---:|---:|---:|---:|---:|")
     for v in values:
         _, _, cfg_v = ex.apply_overrides(rig_cfg, task_cfg, gps_cfg, [f"{path}={v}"])
-        e, rows = refit_errors(state, cfg_v, new, response)
+        e, rows = refit_errors(state, cfg_v, new, response,
+                               warm=cfg_v.dynamics.shared_prior == gps_cfg.dynamics.shared_prior)
         rms = np.sqrt(np.mean(e[:, :2] ** 2, axis=0))
         corr, slope = response_stats(rows)
         typer.echo(f"| {v} | {rms[0]:.2f} | {rms[1]:.2f} | {np.median(e[:, 2]):.2f} | "
