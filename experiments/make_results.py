@@ -2,6 +2,10 @@
 
     python experiments/make_results.py [--main runs/pour] [--ablation runs/ablation_n1] [--baseline-seed 0]
         [--extra LABEL=DIR ...]
+    python experiments/make_results.py --update docs [--update baselines]   # no runs needed
+
+--update docs copies docs/status.md and docs/study.md (written by hand from the studies'
+commands) into the existing RESULTS.md; --update baselines recomputes its Baselines section.
 
 The numbers come from these commands (each writes its --out directory):
 
@@ -94,6 +98,54 @@ def ablation_line(main: dict | None, ablation: dict | None) -> str:
             "do not settle it.")
 
 
+STUDY_HEAD = "## Robustness on fixed delay draws"  # docs/study.md's first section
+OLD_DEFAULTS_HEAD = "## The paper's experiment under the old defaults (issue 6)"
+
+
+def baselines_lines(seed: int) -> list[str]:
+    """RESULTS.md's Baselines section: both baselines, one noise-free rollout per condition
+    under the rig key of `seed`, with the current defaults."""
+    lines = ["## Baselines", "",
+             f"`python experiments/baselines.py --seed {seed}` (no exploration noise):", "",
+             "| controller | final mean / max abs error (g) | errors per condition (g) |", "|---|---|---|"]
+    rig_cfg, task_cfg = RigConfig(), TaskConfig()
+    rig = make_rig(rig_cfg, task_cfg)
+    base = baseline_controllers(rig_cfg, task_cfg)
+    limit = base["PID"].max_velocity
+    for name, ctrl in [(f"PID on the delayed reading at {limit:g} rad/s (GPS's initial controller)", base["PID"]),
+                       ("Onset pour (hand-tuned, knows the cup's geometry)", base["OnsetPour"])]:
+        e = np.asarray(run_controller(rig, ctrl, task_cfg.fills, jax.random.PRNGKey(seed)).error)
+        lines.append(f"| {name} | {np.abs(e).mean():.1f} / {np.abs(e).max():.1f} | "
+                     + " ".join(f"{x:+.1f}" for x in e) + " |")
+    return lines
+
+
+def replace_section(text: str, start: str, end: str, new: str) -> str:
+    """text with the part from the line `start` up to the line `end` (kept) replaced by new."""
+    i, j = text.index(start), text.index(end)
+    if j < i:
+        raise ValueError(f"{end!r} comes before {start!r}")
+    return text[:i] + new.strip() + "\n\n" + text[j:]
+
+
+def update(path: Path, parts, baseline_seed: int) -> str:
+    """Rewrite parts of an existing RESULTS.md in place: "docs" (the status from
+    docs/status.md and the studies from docs/study.md, as written) and "baselines" (recomputed)."""
+    text = path.read_text()
+    fix = lambda t: t.strip().replace("](figures/", "](docs/figures/")
+    if "docs" in parts:
+        text = replace_section(text, "# Results\n", OLD_DEFAULTS_HEAD,
+                               "# Results\n\n" + fix(Path("docs/status.md").read_text()))
+        study = fix(Path("docs/study.md").read_text())
+        if not study.startswith(STUDY_HEAD):
+            raise ValueError(f"docs/study.md must begin with {STUDY_HEAD!r}")
+        text = replace_section(text, STUDY_HEAD, "## Baselines", study)
+    if "baselines" in parts:
+        text = replace_section(text, "## Baselines", "## Figures", "\n".join(baselines_lines(baseline_seed)))
+    path.write_text(text)
+    return text
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--main", default="runs/pour")
@@ -101,12 +153,19 @@ def main():
     p.add_argument("--baseline-seed", type=int, default=0)
     p.add_argument("--extra", action="append", default=[], metavar="LABEL=DIR",
                    help="another run to tabulate under the main ones (repeatable)")
+    p.add_argument("--update", action="append", choices=["docs", "baselines"], default=[],
+                   help="only rewrite these parts of the existing RESULTS.md (repeatable): the "
+                        "status and studies from docs/, or the baselines; no runs needed")
     a = p.parse_args()
+    if a.update:
+        update(Path("RESULTS.md"), a.update, a.baseline_seed)
+        print(f"updated {', '.join(a.update)} in RESULTS.md")
+        return
     status = Path("docs/status.md")  # where GPS stands under the current defaults, kept as written
     lines = ["# Results", ""]
     if status.is_file():
         lines += [status.read_text().strip().replace("](figures/", "](docs/figures/"), "",
-                  "## The paper's experiment under the old defaults (issue 6)", ""]
+                  OLD_DEFAULTS_HEAD, ""]
     lines += ["Made by `python experiments/make_results.py` from the runs below; rerun it after rerunning them.",
              "Errors are true grams poured (bowl + in flight at the end) minus the 100 g target.", "",
              "Lists are per seed. Every iteration's error is that of one noise-free rollout per condition, "
@@ -159,17 +218,7 @@ def main():
     study = Path("docs/study.md")  # the multi-seed studies (experiments/study_table.py), kept as written
     if study.is_file():
         lines += ["", study.read_text().strip().replace("](figures/", "](docs/figures/")]  # its links, from here
-    lines += ["", "## Baselines", "",
-              f"`python experiments/baselines.py --seed {a.baseline_seed}` (no exploration noise):", "",
-              "| controller | final mean / max abs error (g) | errors per condition (g) |", "|---|---|---|"]
-    rig_cfg, task_cfg = RigConfig(), TaskConfig()
-    rig = make_rig(rig_cfg, task_cfg)
-    base = baseline_controllers(rig_cfg, task_cfg)
-    for name, ctrl in [("PID on the delayed reading (GPS's initial controller)", base["PID"]),
-                       ("Onset pour (hand-tuned, knows the cup's geometry)", base["OnsetPour"])]:
-        e = np.asarray(run_controller(rig, ctrl, task_cfg.fills, jax.random.PRNGKey(a.baseline_seed)).error)
-        lines.append(f"| {name} | {np.abs(e).mean():.1f} / {np.abs(e).max():.1f} | "
-                     + " ".join(f"{x:+.1f}" for x in e) + " |")
+    lines += ["", *baselines_lines(a.baseline_seed)]
     lines += ["", "## Figures", "",
               "The paper's Figure 3, drawn by the runs above and copied to docs/figures/ by this script.", ""]
     figdir = Path("docs/figures")
