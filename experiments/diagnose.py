@@ -312,14 +312,16 @@ def delay_split_fit(rig, gps_cfg, st, fills, key, shared: bool, fit: int = 5, fr
     from gpsjax import history
 
     n = gps_cfg.history
-    pol = gps.rig_policy(st.params, n, gps_cfg.explore_std)
+    rho = gps_cfg.explore_corr  # the run's exploration, as collect draws it
+    pol = gps.rig_policy(st.params, n, gps_cfg.explore_std, noise_corr=rho)
+    carry0 = gps.policy_carry(n, 4, 1, rho)
     N = fills.shape[0]
     k_roll, k_reset, k_fit, k_resp = jax.random.split(key, 4)
     keys = jax.random.split(k_roll, (N, fit + fresh))
     rkeys = jax.random.split(k_reset, N)
 
     def one(f, k, kr):
-        r = rollout(rig, pol, jnp.zeros((n, 4)), f, k, kr if shared else None)
+        r = rollout(rig, pol, carry0, f, k, kr if shared else None)
         return history.augment(r.S, n), r.U, r.poured, r.angle
 
     X, U, P, A = jax.vmap(lambda f, ks, kr: jax.vmap(lambda k: one(f, k, kr))(ks))(fills, keys, rkeys)
