@@ -74,6 +74,8 @@ def main():
         f = Path(d) / "results.json"
         if not f.is_file():
             f = Path(d)  # a results.json given directly
+        if not f.is_file():
+            p.error(f"{item!r}: {d!r} holds no results.json (nor is one)")
         res = json.loads(f.read_text())
         if a.at is not None:
             if len(res["iterations"]) < a.at:

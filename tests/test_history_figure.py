@@ -78,3 +78,11 @@ def test_labelled_runs_on_two_rigs(tmp_path):
     np.testing.assert_allclose([four.lines[0].get_ydata()[0], four.lines[1].get_ydata()[0]], [8.0, 4.0])
     with pytest.raises(ValueError, match="two runs labelled 'zeta'"):
         hf.main([f"zeta={runs[0]}", f"zeta={runs[1]}", "--out", str(tmp_path / "g.png")])
+
+
+def test_study_table_names_a_run_folder_without_results(tmp_path, monkeypatch, capsys):
+    st = experiment_script("study_table")
+    monkeypatch.setattr("sys.argv", ["study_table.py", f"a run={tmp_path / 'nothing'}"])
+    with pytest.raises(SystemExit):
+        st.main()
+    assert "holds no results.json" in capsys.readouterr().err
