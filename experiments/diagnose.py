@@ -86,11 +86,16 @@ from gpsjax.rig.rig import make_rig, rollout
 app = typer.Typer(add_completion=False, rich_markup_mode=None)
 
 
-def one_step_r_error(dyn, X, U):
-    """RMS over rollouts and t of the model's one-step error on r (x[1]). X: [R, T+1, dx]."""
+def one_step_r_residuals(dyn, X, U):
+    """The model's one-step errors on r (x[1]): X: [R, T+1, dx], U: [R, T, du] -> [R, T]."""
     XU = jnp.concatenate([X[:, :-1], U], -1)
     pred = jnp.einsum("tij,rtj->rti", dyn.F, XU) + dyn.f
-    return jnp.sqrt(jnp.mean((X[:, 1:, 1] - pred[..., 1]) ** 2))
+    return X[:, 1:, 1] - pred[..., 1]
+
+
+def one_step_r_error(dyn, X, U):
+    """RMS over rollouts and t of the model's one-step error on r (x[1]). X: [R, T+1, dx]."""
+    return jnp.sqrt(jnp.mean(one_step_r_residuals(dyn, X, U) ** 2))
 
 
 def load_configs(run_dir: Path):
@@ -328,14 +333,13 @@ def delay_split_fit(rig, gps_cfg, st, fills, key, shared: bool, fit: int = 5, fr
     cfg = dataclasses.replace(gps_cfg, fit_recent=fit, fit_held=0)
     bX, bU, valid, count = gps.insert_rollouts(st.X, st.U, st.valid, st.count, X[:, :fit], U[:, :fit])
     dyn, _, _ = gps.fit_local_dynamics(bX, bU, valid, count, k_fit, cfg, st.prior)
-    e_fit = jax.vmap(one_step_r_error)(dyn, X[:, :fit], U[:, :fit])
-    e_new = jax.vmap(one_step_r_error)(dyn, X[:, fit:], U[:, fit:])
-    sd = jnp.sqrt(jnp.mean(dyn.Sigma[:, :, 1, 1], axis=1))
+    err_t = jax.vmap(one_step_r_residuals)(dyn, X, U)  # [N, fit + fresh, T]
+    rms = lambda e: jnp.sqrt(jnp.mean(e**2, axis=(1, 2)))
+    sd_t = jnp.sqrt(dyn.Sigma[:, :, 1, 1])  # [N, T]
     rows = jax.vmap(lambda d, nom, plan, f: plan_response(rig, n, d, nom, plan, f, k_resp))(
         dyn, st.nominal, st.trajectory, fills)
-    XU = jnp.concatenate([X[:, :, :-1], U], -1)
-    err_t = X[:, :, 1:, 1] - (jnp.einsum("ntij,nrtj->nrti", dyn.F, XU) + dyn.f[:, None])[..., 1]
-    return e_fit, e_new, sd, rows, (err_t, P, A, jnp.sqrt(dyn.Sigma[:, :, 1, 1]))
+    return (rms(err_t[:, :fit]), rms(err_t[:, fit:]), jnp.sqrt(jnp.mean(sd_t**2, axis=1)), rows,
+            (err_t, P, A, sd_t))
 
 
 def per_t_rows(fit: int, err_t, P, A, sd_t) -> np.ndarray:
@@ -381,21 +385,24 @@ def print_same_delay(rig_cfg, task_cfg, gps_cfg, state, step: int, key_seed: int
                "response (correlation, slope over the conditions)\n")
     typer.echo("| seed | apart: fitted | new | own sd | correlation | slope | shared: fitted | new | own sd | "
                "correlation | slope |\n|---:|" + "---:|" * 10)
-    allrows = {False: [], True: []}
+    allrows, timesteps = {False: [], True: []}, {}
+    rms = lambda e: float(np.sqrt(np.mean(e**2)))
     for k in range(K):
         st = jax.tree.map(lambda a: a[k], state)
         cells = []
         for sh in (False, True):
-            e_fit, e_new, sd, rows = (np.asarray(a) for a in fns[sh](st)[:4])
+            out = fns[sh](st)
+            e_fit, e_new, sd, rows = (np.asarray(a) for a in out[:4])
+            if sh and k in (per_t or ()):
+                timesteps[k] = per_t_rows(fit, *out[4])
             allrows[sh].append(rows)
-            rms = lambda e: float(np.sqrt(np.mean(e**2)))
             cells += [rms(e_fit), rms(e_new), rms(sd), *response_stats(rows)]
         typer.echo(f"| {k} | " + " | ".join(f"{v:.2f}" for v in cells) + " |")
     tot = [response_stats(np.concatenate(allrows[sh])) for sh in (False, True)]
     typer.echo(f"| **all** | | | | **{tot[0][0]:.2f}** | **{tot[0][1]:.2f}** | | | | **{tot[1][0]:.2f}** | "
                f"**{tot[1][1]:.2f}** |")
     for k in per_t or ():  # where in time the shared-window fit misses, beside the flow
-        rows = per_t_rows(fit, *fns[True](jax.tree.map(lambda a: a[k], state))[4])
+        rows = timesteps[k]
         typer.echo(f"\nseed {k}, delay windows shared, per timestep (conditions pooled):\n\n"
                    "| t | one-step error on r, new rollouts (g) | fitted ones | model's sd | true flow "
                    "(g per step) | its sd over the rollouts | angle (rad) |\n|---:|" + "---:|" * 6)
@@ -431,6 +438,8 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
     for option, text in options:
         field_values(text, option)
     seeds = per_t_seeds(per_t)
+    if (seeds or fit_rollouts) and not same_delay:
+        raise typer.BadParameter("--per-t and --fit-rollouts go with --same-delay", param_hint="'--same-delay'")
     configs = load_configs(run_dir)
     parsed = {option: field_values(text, option, configs[:3]) for option, text in options}
     rig_cfg, task_cfg, gps_cfg, state, step = load(run_dir, step, configs)

@@ -128,15 +128,19 @@ def replace_section(text: str, start: str, end: str, new: str) -> str:
     return text[:i] + new.strip() + "\n\n" + text[j:]
 
 
+def from_docs(path: Path) -> str:
+    """A file of docs/ as RESULTS.md holds it: its figure links made relative to the top."""
+    return path.read_text().strip().replace("](figures/", "](docs/figures/")
+
+
 def update(path: Path, parts, baseline_seed: int) -> str:
     """Rewrite parts of an existing RESULTS.md in place: "docs" (the status from
     docs/status.md and the studies from docs/study.md, as written) and "baselines" (recomputed)."""
     text = path.read_text()
-    fix = lambda t: t.strip().replace("](figures/", "](docs/figures/")
     if "docs" in parts:
         text = replace_section(text, "# Results\n", OLD_DEFAULTS_HEAD,
-                               "# Results\n\n" + fix(Path("docs/status.md").read_text()))
-        study = fix(Path("docs/study.md").read_text())
+                               "# Results\n\n" + from_docs(Path("docs/status.md")))
+        study = from_docs(Path("docs/study.md"))
         if not study.startswith(STUDY_HEAD):
             raise ValueError(f"docs/study.md must begin with {STUDY_HEAD!r}")
         text = replace_section(text, STUDY_HEAD, "## Baselines", study)
@@ -164,7 +168,7 @@ def main():
     status = Path("docs/status.md")  # where GPS stands under the current defaults, kept as written
     lines = ["# Results", ""]
     if status.is_file():
-        lines += [status.read_text().strip().replace("](figures/", "](docs/figures/"), "",
+        lines += [from_docs(status), "",
                   OLD_DEFAULTS_HEAD, ""]
     lines += ["Made by `python experiments/make_results.py` from the runs below; rerun it after rerunning them.",
              "Errors are true grams poured (bowl + in flight at the end) minus the 100 g target.", "",
@@ -217,7 +221,7 @@ def main():
                   "rejected, so eta sits at eta_max for most of a run and sets the late step size."]
     study = Path("docs/study.md")  # the multi-seed studies (experiments/study_table.py), kept as written
     if study.is_file():
-        lines += ["", study.read_text().strip().replace("](figures/", "](docs/figures/")]  # its links, from here
+        lines += ["", from_docs(study)]
     lines += ["", *baselines_lines(a.baseline_seed)]
     lines += ["", "## Figures", "",
               "The paper's Figure 3, drawn by the runs above and copied to docs/figures/ by this script.", ""]

@@ -75,21 +75,22 @@ def history_policy(action, n: int, noise_std=0.0, noise_corr: float = 0.0):
     rho eps_{t-1} + sqrt(1 - rho^2) xi_t (eps_0 = xi_0, every eps_t of unit variance), and
     the carry is (history, eps_{t-1}: [du]): see :func:`policy_carry`.
     """
+    def act(hist, s, t, key):  # -> (history, noise-free command, standard normal draw)
+        hist = jnp.where(t == 0, history.init_history(s, n), history.push(hist, s))
+        u = action(history.flatten(hist), t)
+        return hist, u, jax.random.normal(key, u.shape, u.dtype)
+
     if noise_corr == 0.0:
         def policy(hist, s, t, key):
-            hist = jnp.where(t == 0, history.init_history(s, n), history.push(hist, s))
-            u = action(history.flatten(hist), t)
-            return hist, u + noise_std * jax.random.normal(key, u.shape, u.dtype)
+            hist, u, xi = act(hist, s, t, key)
+            return hist, u + noise_std * xi
 
         return policy
     rho = float(noise_corr)
 
     def correlated(carry, s, t, key):
-        hist, eps = carry
-        hist = jnp.where(t == 0, history.init_history(s, n), history.push(hist, s))
-        u = action(history.flatten(hist), t)
-        xi = jax.random.normal(key, u.shape, u.dtype)
-        eps = jnp.where(t == 0, xi, rho * eps + (1.0 - rho**2) ** 0.5 * xi)
+        hist, u, xi = act(carry[0], s, t, key)
+        eps = jnp.where(t == 0, xi, rho * carry[1] + (1.0 - rho**2) ** 0.5 * xi)
         return (hist, eps), u + noise_std * eps
 
     return correlated
