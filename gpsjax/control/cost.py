@@ -124,8 +124,15 @@ def quadratize(l: Cost, X: jax.Array, U: jax.Array) -> QuadraticCost:
     )
 
 
-def total_cost(l: Cost, X: jax.Array, U: jax.Array) -> jax.Array:
-    """sum_{t<T} l(X_t, U_t, t) + l(X_T, 0, T). X: [T+1, dx]; U: [T, du] -> scalar."""
+def stage_costs(l: Cost, X: jax.Array, U: jax.Array) -> jax.Array:
+    """[l(X_0, U_0, 0), ..., l(X_{T-1}, U_{T-1}, T-1), l(X_T, 0, T)]. X: [T+1, dx]; U: [T, du]
+    -> [T+1]."""
     T, du = U.shape
     running = jax.vmap(l)(X[:-1], U, jnp.arange(T))
-    return jnp.sum(running) + l(X[-1], jnp.zeros((du,), U.dtype), T)
+    return jnp.append(running, l(X[-1], jnp.zeros((du,), U.dtype), T))
+
+
+def total_cost(l: Cost, X: jax.Array, U: jax.Array) -> jax.Array:
+    """sum_{t<T} l(X_t, U_t, t) + l(X_T, 0, T). X: [T+1, dx]; U: [T, du] -> scalar."""
+    c = stage_costs(l, X, U)
+    return jnp.sum(c[:-1]) + c[-1]  # (the running sum, then the terminal cost: as it always summed)

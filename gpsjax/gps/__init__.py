@@ -29,6 +29,7 @@ from gpsjax.gps.core import GPSFunctions, init, iteration, iteration_keys, make_
 from gpsjax.gps.improve import (Improvement, controller_training_points, fit_dynamics,
                                 fit_local_dynamics, fit_policy_step, improve, inner_loop)
 from gpsjax.gps.problem import PolicyNetwork, Problem, history_policy, policy_carry, rig_policy, rollout_cost
+from gpsjax.gps.sample_step import cost_to_go, held_rollouts, pi2_change, pi2_weights, sample_step, uses_sample_step
 from gpsjax.gps.state import GPSState, fit_window, insert_rollouts, newest_rollouts, recent_mask
 from gpsjax.gps.step_rule import accepts, adjust_step, rolls_out_held, step_rule
 
@@ -38,6 +39,6 @@ __all__ = [
     "accepts", "adjust_step", "collect", "controller_training_points", "evaluate", "fit_dynamics",
     "fit_local_dynamics", "fit_policy_step", "history_policy", "improve", "init", "insert_rollouts",
     "fit_window", "inner_loop", "iteration", "iteration_keys", "make_gps", "newest_rollouts", "policy_carry",
-    "recent_mask",
+    "recent_mask", "cost_to_go", "held_rollouts", "pi2_change", "pi2_weights", "sample_step", "uses_sample_step",
     "rig_policy", "rolls_out_held", "rollout_cost", "step_rule",
 ]

@@ -144,6 +144,21 @@ class GPSConfig:
         bound sees as small can move the fitted policy far. With this, a step with no change
         to pi_old's linearization leaves the labels pi_old's commands. Off by default
         (RESULTS.md).
+    sample_step_after: A > 0: once a step was kept and the held policy has written A
+        iterations' rollouts (the
+        iteration that kept it and every rejected one since) the candidate is the
+        sample-based step instead of the model-based one (gpsjax.gps.sample_step: PI2 on
+        the held policy's own rollouts, the policy regressed onto its commands plus the
+        weighted exploration), until a candidate is kept; after a kept sample step the next
+        candidate is a sample step too, and after one rejected the model's steps have their
+        A - 1 tries again. For a seed whose model-based steps
+        keep failing where the local model is wrong (the wide cup's hover at the lip:
+        RESULTS.md). The model's guard (reject_predicted_worse) does not apply to it, and
+        under the one-draw comparison it is compared with the held policy over the eval
+        draws instead (hence only once a step was kept: the initial policy has no eval
+        cost). Needs the legacy rule and sample_held (the
+        rollouts since held_since must be the held policy's). 0 (the default): off.
+    sample_step_h: PI2's sensitivity h: the best rollout at t weighs e^h times the worst.
     exact_history: the dynamics fit models only the newest observation's transition,
         s_{t+1} | [x_t, u_t]; the older copies in x_{t+1} are x_t's shifted, exactly
         (gpsjax.dynamics.niw.expand_history), with no noise. Fitted freely (False, the
@@ -179,6 +194,8 @@ class GPSConfig:
     sample_held: bool = True
     exact_history: bool = True
     relative_labels: bool = False
+    sample_step_after: int = 0
+    sample_step_h: float = 10.0
     policy_rollouts: int = 5
     network: str = "gated_relu"
     dynamics: DynamicsConfig = DynamicsConfig()
@@ -194,7 +211,12 @@ class GPSConfig:
         if not self.step_mult_min <= 1.0 <= self.step_mult_max:
             raise ValueError(f"step_mult_min={self.step_mult_min!r}, step_mult_max={self.step_mult_max!r}: "
                              f"must bracket 1 (the first step is kl_step)")
-        check_ints(self, ("samples_per_iteration", "policy_rollouts", "fit_held"), lo=0)
+        check_ints(self, ("samples_per_iteration", "policy_rollouts", "fit_held", "sample_step_after"), lo=0)
+        check_numbers(self, ("sample_step_h",))
+        if self.sample_step_after > 0 and not (self.step_rule == "legacy" and self.sample_held):
+            raise ValueError(f"sample_step_after={self.sample_step_after!r}: needs step_rule='legacy' "
+                             f"and sample_held=True (got {self.step_rule!r}, {self.sample_held!r}): "
+                             f"the rollouts since the held policy was kept must be its own")
         if self.fit_held > self.max_rollouts:
             raise ValueError(f"fit_held={self.fit_held!r}: must be at most max_rollouts="
                              f"{self.max_rollouts} (the rollouts kept)")

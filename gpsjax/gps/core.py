@@ -80,6 +80,7 @@ def init_state(problem: Problem, config: GPSConfig, keys, X, U, lam=None, eta=No
                     # not measured until a policy is kept (NaN: never counted as within)
                     held_eval_errors=jnp.full((N, config.eval_draws), jnp.nan, jnp.float64),
                     held_since=count,  # the initial data counts as the initial policy's
+                    held_by_sample=jnp.zeros((), bool),
                     eval_key=eval_key, params=params, opt_state=opt_state, key=key,
                     iteration=jnp.zeros((), jnp.int32))
 

@@ -17,6 +17,7 @@ from gpsjax.control.ilqg import ilqg_step
 from gpsjax.dynamics import GMM, fit_dynamics_from_gmm, fit_prior_gmm, fit_shared_prior
 from gpsjax.gps.config import GPSConfig
 from gpsjax.gps.problem import Problem, rollout_cost
+from gpsjax.gps.sample_step import sample_step, uses_sample_step
 from gpsjax.gps.state import GPSState, fit_window, newest_rollouts, recent_mask
 from gpsjax.policy import PolicyFitConfig, fit_policy, fit_policy_to_controllers
 
@@ -246,8 +247,10 @@ def inner_loop(problem: Problem, config: GPSConfig, state: GPSState, dynamics, k
 class Improvement(NamedTuple):
     """improve's result: the dynamics fit (dynamics, prior, em_iterations: [N]), the last
     inner step's trajectory and controller, the fitted policy (params, opt_state), the
-    inner steps' stacked infos and fits, and predicted_improvement: [N] (of the task
-    cost, under the model)."""
+    inner steps' stacked infos and fits, predicted_improvement: [N] (of the task cost, under
+    the model, for the model-based candidate), and sample_step: [] whether the candidate is
+    the sample-based step instead (GPSConfig.sample_step_after; its fit is then the last
+    of fits)."""
 
     dynamics: Any
     prior: Any
@@ -259,6 +262,7 @@ class Improvement(NamedTuple):
     infos: dict
     fits: dict
     predicted_improvement: jax.Array
+    sample_step: Any = False  # [] whether params is the sample-based step's (model-based: False)
 
 
 def improve(problem: Problem, config: GPSConfig, state: GPSState, k_dyn, k_fit) -> Improvement:
@@ -268,5 +272,19 @@ def improve(problem: Problem, config: GPSConfig, state: GPSState, k_dyn, k_fit) 
     # kl: the model's forecast for pi_old against its forecast for the step; legacy:
     # the nominal rollout's cost against the forecast
     predicted = infos["model_cost_old"][0] - rollout_cost(problem, traj.X[:, None], traj.U[:, None])[:, 0]
-    return Improvement(dynamics, prior, em_iterations, traj, ctrl, params, opt_state, infos, fits,
-                       predicted)
+    imp = Improvement(dynamics, prior, em_iterations, traj, ctrl, params, opt_state, infos, fits,
+                      predicted)
+    return with_sample_step(problem, config, state, imp, jax.random.fold_in(k_fit, 1))
+
+
+def with_sample_step(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvement, key):
+    """imp with the sample-based candidate in place of the model-based one where
+    uses_sample_step (see GPSConfig.sample_step_after); imp itself when that is off."""
+    if config.sample_step_after == 0:
+        return imp
+    use = uses_sample_step(config, state)
+    params, opt_state, fit, _ = sample_step(problem, config, state, key)
+    pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(use, x, y), a, b)
+    fits = jax.tree.map(lambda a, b: a.at[-1].set(jnp.where(use, b, a[-1])), imp.fits, fit)
+    return imp._replace(params=pick(params, imp.params), opt_state=pick(opt_state, imp.opt_state),
+                        fits=fits, sample_step=use)

@@ -27,7 +27,8 @@ class GPSState:
     iteration) and held_eval_errors: [N, D] its errors there (NaN until an iteration keeps
     a policy: the initial one is not evaluated); held_since: [N] the count at which the held
     policy's first rollout was written (with sample_held, the rollouts written since are all
-    its own: GPSConfig.fit_held); eval_key: the key of the run's fixed eval
+    its own: GPSConfig.fit_held); held_by_sample: [] whether the held policy was kept as a
+    sample-based step (GPSConfig.sample_step_after); eval_key: the key of the run's fixed eval
     draws. params, opt_state: the policy and its optimizer.
     key; iteration.
     """
@@ -47,6 +48,7 @@ class GPSState:
     held_cost: jax.Array
     held_eval_errors: jax.Array
     held_since: jax.Array
+    held_by_sample: jax.Array
     eval_key: jax.Array
     params: Any  # the policy network's parameters (PolicyParams by default)
     opt_state: Any
@@ -59,6 +61,8 @@ class GPSState:
 ADDED_FIELDS = {
     # 2026-12-17, for fit_held: the older code's window never looked back (fit_recent)
     "held_since": lambda fields: fields["count"],
+    # 2026-12-18, for sample_step_after: no older policy was a sample step's
+    "held_by_sample": lambda fields: jnp.zeros_like(fields["iteration"], bool),
 }
 
 

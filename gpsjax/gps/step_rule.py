@@ -44,14 +44,15 @@ def rolls_out_held(config: GPSConfig) -> bool:
     return config.sample_held and config.reject_worse
 
 
-def accepts(config: GPSConfig, cmp_new, old_cost, predicted):
+def accepts(config: GPSConfig, cmp_new, old_cost, predicted, sample_step=False):
     """Whether the candidate is kept -> []: its summed cost cmp_new [N] at most the held
     policy's old_cost [N] (reject_worse; without it every step is kept), and, with
     reject_predicted_worse, the model's predicted improvement [N] summed over the conditions
-    positive (a NaN is not)."""
+    positive (a NaN is not) unless the candidate is the sample-based step (sample_step: [],
+    no model's step)."""
     keep = (jnp.sum(cmp_new) <= jnp.sum(old_cost)) | (not config.reject_worse)
     if config.reject_predicted_worse:
-        keep = keep & (jnp.sum(predicted) > 0.0)
+        keep = keep & ((jnp.sum(predicted) > 0.0) | sample_step)
     return keep
 
 
@@ -73,12 +74,17 @@ def decide(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvemen
     actual = held - eval_cost  # [N] measured improvement (0 until evaluated: not measured)
     if compares_on_one_draw(config):
         cmp_new, old_cost = new_cost, held_draw_cost
+        if config.sample_step_after > 0:  # a sample step, which no model vouches for, must
+            # beat the held policy over the D eval draws (one draw kept steps that were worse
+            # there; RESULTS.md); it is only tried once the held policy has an eval cost
+            cmp_new = jnp.where(imp.sample_step, eval_cost, cmp_new)
+            old_cost = jnp.where(imp.sample_step, held, old_cost)
     elif held_draw_cost is not None:  # on the eval draws; the initial policy on the common draw
         cmp_new = jnp.where(evaluated, eval_cost, new_cost)
         old_cost = jnp.where(evaluated, held, held_draw_cost)
     else:  # (the first candidate is kept: there is nothing to compare it with)
         cmp_new, old_cost = eval_cost, held
-    accept = accepts(config, cmp_new, old_cost, imp.predicted_improvement)
+    accept = accepts(config, cmp_new, old_cost, imp.predicted_improvement, imp.sample_step)
     if config.step_rule == "legacy":
         # a rejected step failed as a whole: every condition's next step is smaller
         better = (cmp_new < old_cost) & accept
@@ -122,13 +128,15 @@ def step_rule(problem: Problem, config: GPSConfig, state: GPSState, imp: Improve
     held_cost = jnp.where(accept, d["eval_cost"], state.held_cost)  # on the eval draws
     held_eval_errors = jnp.where(accept, r["eval_errors"], state.held_eval_errors)
     held_since = jnp.where(accept, state.count, state.held_since)  # its rollouts start here
+    held_by_sample = jnp.where(accept, imp.sample_step, state.held_by_sample)
     # newest last: the new policy's rollouts are what fit_recent sees first
     bX, bU, valid, count = insert_rollouts(state.X, state.U, state.valid, state.count, X_in, U_in)
     new = state.replace(X=bX, U=bU, valid=valid, count=count,
                         nominal=nominal, dynamics=imp.dynamics, prior=imp.prior,
                         trajectory=imp.trajectory, controller=imp.controller, eta=d["eta"],
                         step_mult=d["step_mult"], held_cost=held_cost,
-                        held_eval_errors=held_eval_errors, held_since=held_since, params=params,
+                        held_eval_errors=held_eval_errors, held_since=held_since,
+                        held_by_sample=held_by_sample, params=params,
                         opt_state=opt_state, key=key, iteration=state.iteration + 1)
     return new, iteration_metrics(config, state, imp, r, d, errors, held_eval_errors)
 
@@ -146,6 +154,7 @@ def iteration_metrics(config: GPSConfig, state: GPSState, imp: Improvement, r: d
         "cost_old": jnp.mean(old_cost),  # the old policy's: same rig keys, or on the eval draws
         "eval_cost": d["eval_cost"],  # [N] the new policy's mean cost over the eval draws
         "accepted": accept,  # [] whether the new policy replaced the old one
+        "sample_step": jnp.asarray(imp.sample_step),  # [] whether it was the sample-based step
         "predicted_improvement": imp.predicted_improvement,  # [N] of the task cost, under the model
         "actual_improvement": d["actual"],  # [N] on the eval draws (0 before one kept: not measured)
         "step_mult": d["step_mult"],  # [N] the KL rule's multipliers for the next iteration
