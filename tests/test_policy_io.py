@@ -529,3 +529,41 @@ def test_first_iteration_rows_by_hand():
     want = [[5.0 * (i + 1) for i in range(len(fi.COLUMNS))], [4.0 * (i + 1) for i in range(len(fi.COLUMNS))]]
     want[0][fi.COLUMNS.index("policy_loss")], want[1][fi.COLUMNS.index("policy_loss")] = 7.0, 1e16
     np.testing.assert_array_equal(rows, np.c_[np.array(want), [1.0, 0.0]])
+
+
+def test_fit_drift_is_zero_from_a_fresh_optimizer_and_not_with_momentum():
+    """experiments/fit_drift.py: refitted onto its own commands, a policy's gradient is zero, so
+    from a fresh Adam state it stays exactly where it is; with the momentum of an earlier fit
+    left in the state it moves (what the script measures on a run)."""
+    import dataclasses as dc
+
+    from gpsjax.gps import GPSConfig
+    from gpsjax.policy import PolicyFitConfig, init_opt_state, init_policy, regress_policy
+
+    d = experiment_script("fit_drift")
+    rng = np.random.default_rng(5)
+    N, M, T, dx = 2, 3, 4, 8
+    X = jnp.asarray(rng.normal(size=(N, M, T + 1, dx)))
+    valid = jnp.asarray([[True, True, False], [True, False, True]])
+    cfg = GPSConfig(inner_steps=2, policy_fit=PolicyFitConfig(num_steps=5, batch_size=None))
+    params = init_policy(jax.random.PRNGKey(0), X[:, :, :-1].reshape(-1, dx), jnp.zeros((N * M * T, 1)))
+    fresh = init_opt_state(params, cfg.policy_fit)
+    r = np.asarray(d.drift(params, fresh, X, valid, jax.random.PRNGKey(1), cfg))
+    assert r.shape == (2,) and np.all(r == 0.0)
+    # an earlier fit onto other labels leaves momentum in the state
+    x = X[:, :, :-1].reshape(-1, dx)
+    _, moved, _ = regress_policy(params, fresh, x, jnp.asarray(rng.normal(size=(x.shape[0], 1))),
+                                 jax.random.PRNGKey(2), dc.replace(cfg.policy_fit, num_steps=3))
+    r = np.asarray(d.drift(params, moved, X, valid, jax.random.PRNGKey(1), cfg))
+    assert np.all(r > 1e-4)
+
+
+def test_draw_spread_decompose_by_hand():
+    """experiments/draw_spread.py: a policy off by +2 g on one fill and -2 g on the other on
+    every draw is all bias; one off by +-3 g by the draw, all spread."""
+    d = experiment_script("draw_spread")
+    assert d.decompose([[2.0, 2.0, 2.0, 2.0], [-2.0, -2.0, -2.0, -2.0]]) == (2.0, 2.0, 0.0)
+    m, b, s = d.decompose([[3.0, -3.0, 3.0, -3.0], [-3.0, 3.0, -3.0, 3.0]])
+    assert (m, b, s) == (3.0, 0.0, 3.0)
+    m, b, s = d.decompose([[1.0, 3.0], [0.0, -4.0]])  # fills' means 2 and -2, sds 1 and 2
+    assert m == pytest.approx(2.0) and b == pytest.approx(2.0) and s == pytest.approx(1.5)
