@@ -332,9 +332,10 @@ def test_checkpoints_kept_with_their_config(full, tmp):
 
 
 def test_checkpoint_of_an_older_state_restores_upgraded(full, tmp, caplog):
-    """A checkpoint written before GPSState had held_since (as the older code wrote it: the
-    same fields, by name, without it) restores with held_since = count, the value that
-    reproduces the older code's fits, and every other field as saved; one lacking a field
+    """A checkpoint written before GPSState had held_since and held_by_sample (as the older
+    code wrote it: the same fields, by name, without them) restores with held_since = count,
+    the value that reproduces the older code's fits, held_by_sample False, and every other
+    field as saved; one lacking a field
     that no upgrade fills is refused by the field's name. Reading the metadata logs nothing."""
     import logging
     caplog.set_level(logging.WARNING)
@@ -343,17 +344,20 @@ def test_checkpoint_of_an_older_state_restores_upgraded(full, tmp, caplog):
     state, hist = ex._restore(mngr, 3, shape)
     mngr.close()
     fields = {f: getattr(state, f) for f in type(state).__dataclass_fields__}
-    for drop, ok in (("held_since", True), ("held_cost", False)):
-        out = tmp / f"older_{drop}"
+    for drop, ok in ((("held_since", "held_by_sample"), True), (("held_cost",), False)):
+        out = tmp / f"older_{drop[0]}"
         mngr = ex._manager(out, 3)
-        ex._save(mngr, 3, {f: v for f, v in fields.items() if f != drop}, hist)
+        ex._save(mngr, 3, {f: v for f, v in fields.items() if f not in drop}, hist)
         mngr.wait_until_finished()
         if ok:
             old, old_hist = ex._restore(mngr, 3, shape)
             np.testing.assert_array_equal(np.asarray(old.held_since), np.asarray(state.count))
+            # no older policy was a sample step's (gps.sample_step_after)
+            assert old.held_by_sample.shape == state.held_by_sample.shape
+            assert old.held_by_sample.dtype == bool and not np.any(np.asarray(old.held_by_sample))
             assert old_hist == hist
             for f in fields:
-                if f != drop:
+                if f not in drop:
                     for a, b in zip(jax.tree.leaves(getattr(old, f)), jax.tree.leaves(getattr(state, f))):
                         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         else:
