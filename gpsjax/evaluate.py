@@ -158,10 +158,20 @@ def compare_controllers(rig: Rig, ctrls: dict, fills, draws: int, seed: int = 0,
 FLOWING_G_PER_S = 0.5  # a step pours when its true flow exceeds this
 
 
+def bias_spread(error) -> dict:
+    """error: [D, N] final errors (g) over D delay draws of N fills -> {mean_abs_error_g;
+    bias_rms_g: rms over fills of the mean error over the draws; spread_rms_g: rms over fills
+    of the sd over the draws}: what an error is made of, the policy's bias or the delay's
+    spread."""
+    error = np.asarray(error, float)
+    return {"mean_abs_error_g": float(np.abs(error).mean()),
+            "bias_rms_g": float(np.sqrt((error.mean(0) ** 2).mean())),
+            "spread_rms_g": float(np.sqrt((error.std(0) ** 2).mean()))}
+
+
 def flow_stats(poured, error, dt: float, end_steps: int = 4) -> dict:
     """poured: [D, N, T+1] true grams poured at each control step; error: [D, N] final
-    errors (g) -> {mean_abs_error_g; bias_rms_g: rms over fills of the mean error over the
-    draws; spread_rms_g: rms over fills of the sd over the draws; peak_flow_g_per_s;
+    errors (g) -> {mean_abs_error_g, bias_rms_g, spread_rms_g (bias_spread); peak_flow_g_per_s;
     end_flow_g_per_s; stop_step, stop_step_sd_over_draws} (experiments/flow_rate.py). The
     stop step of a rollout is the last step whose flow exceeds FLOWING_G_PER_S (0 when it
     never pours); its end flow the mean over the `end_steps` steps up to it (clipped at
@@ -173,9 +183,7 @@ def flow_stats(poured, error, dt: float, end_steps: int = 4) -> dict:
     stop = np.where(flowing.any(-1), T - 1 - np.argmax(flowing[..., ::-1], -1), 0)  # [D, N]
     idx = np.clip(stop[..., None] - np.arange(end_steps), 0, T - 1)
     end = np.take_along_axis(rate, idx, -1).mean(-1)
-    return {"mean_abs_error_g": float(np.abs(error).mean()),
-            "bias_rms_g": float(np.sqrt((error.mean(0) ** 2).mean())),
-            "spread_rms_g": float(np.sqrt((error.std(0) ** 2).mean())),
+    return {**bias_spread(error),
             "peak_flow_g_per_s": float(rate.max(-1).mean()),
             "end_flow_g_per_s": float(end.mean()),
             "stop_step": float(stop.mean()), "stop_step_sd_over_draws": float(stop.std(0).mean())}

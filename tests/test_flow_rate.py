@@ -81,3 +81,38 @@ def test_baselines_take_rig_and_task_overrides_and_refuse_bad_ones():
         bl.configs(["task.pid_max_velocity=-1"])
     with pytest.raises(ValueError, match="fill_max_g"):
         bl.configs(["rig.cup_radius_cm=2"])  # 400 g does not fit
+
+
+def test_bias_spread_by_hand():
+    """gpsjax.evaluate.bias_spread (error: [D, N]): a policy off by +2 g on one fill and -2 g on
+    the other on every draw is all bias; one off by +-3 g by the draw, all spread."""
+    r = ev.bias_spread(np.array([[2.0, -2.0]] * 4))
+    assert (r["mean_abs_error_g"], r["bias_rms_g"], r["spread_rms_g"]) == (2.0, 2.0, 0.0)
+    r = ev.bias_spread(np.array([[3.0, -3.0], [-3.0, 3.0]] * 2))
+    assert (r["mean_abs_error_g"], r["bias_rms_g"], r["spread_rms_g"]) == (3.0, 0.0, 3.0)
+    r = ev.bias_spread(np.array([[1.0, 0.0], [3.0, -4.0]]))  # fills' means 2 and -2, sds 1 and 2
+    assert r["mean_abs_error_g"] == pytest.approx(2.0) and r["bias_rms_g"] == pytest.approx(2.0)
+    assert r["spread_rms_g"] == pytest.approx(np.sqrt(2.5))
+
+
+def test_draw_spread_reads_each_seed_of_a_run(tmp_path, capsys, monkeypatch):
+    """experiments/draw_spread.py: one table row per seed, each bias_spread of that seed's
+    eval_errors_g ([K, N, D], transposed to [D, N]) at the iteration asked."""
+    import json
+
+    rng = np.random.default_rng(0)
+    ev_errors = rng.normal(size=(2, 3, 4))  # K = 2 seeds, N = 3 fills, D = 4 draws
+    rows = [{"iteration": 1, "eval_errors_g": np.zeros((2, 3, 4)).tolist()},
+            {"iteration": 2, "eval_errors_g": ev_errors.tolist()}]
+    (tmp_path / "results.json").write_text(json.dumps({"iterations": rows}))
+    d = experiment_script("draw_spread")
+    monkeypatch.setattr("sys.argv", ["draw_spread.py", f"r={tmp_path}", "--at", "2"])
+    d.main()
+    lines = [l for l in capsys.readouterr().out.splitlines() if l.startswith("| r |")]
+    assert len(lines) == 2
+    for k, line in enumerate(lines):
+        want = ev.bias_spread(ev_errors[k].T)
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[1:3] == ["2", str(k)]
+        assert [float(c) for c in cells[3:]] == [round(want[f], 2) for f in
+                                                 ("mean_abs_error_g", "bias_rms_g", "spread_rms_g")]

@@ -557,13 +557,3 @@ def test_fit_drift_is_zero_from_a_fresh_optimizer_and_not_with_momentum():
     r = np.asarray(d.drift(params, moved, X, valid, jax.random.PRNGKey(1), cfg))
     assert np.all(r > 1e-4)
 
-
-def test_draw_spread_decompose_by_hand():
-    """experiments/draw_spread.py: a policy off by +2 g on one fill and -2 g on the other on
-    every draw is all bias; one off by +-3 g by the draw, all spread."""
-    d = experiment_script("draw_spread")
-    assert d.decompose([[2.0, 2.0, 2.0, 2.0], [-2.0, -2.0, -2.0, -2.0]]) == (2.0, 2.0, 0.0)
-    m, b, s = d.decompose([[3.0, -3.0, 3.0, -3.0], [-3.0, 3.0, -3.0, 3.0]])
-    assert (m, b, s) == (3.0, 0.0, 3.0)
-    m, b, s = d.decompose([[1.0, 3.0], [0.0, -4.0]])  # fills' means 2 and -2, sds 1 and 2
-    assert m == pytest.approx(2.0) and b == pytest.approx(2.0) and s == pytest.approx(1.5)

@@ -157,7 +157,10 @@ class GPSConfig:
         under the one-draw comparison it is compared with the held policy over the eval
         draws instead (hence only once a step was kept: the initial policy has no eval
         cost). Needs the legacy rule and sample_held (the
-        rollouts since held_since must be the held policy's). 0 (the default): off.
+        rollouts since held_since must be the held policy's). When on, every iteration
+        computes the sample step beside the model's (one more policy fit: under vmap over the
+        seeds a branch would compute both anyway) and keeps the one the rule picks.
+        0 (the default): off.
     sample_step_h: PI2's sensitivity h: the best rollout at t weighs e^h times the worst.
     exact_history: the dynamics fit models only the newest observation's transition,
         s_{t+1} | [x_t, u_t]; the older copies in x_{t+1} are x_t's shifted, exactly

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from gpsjax.control.cost import stage_costs
 from gpsjax.gps.config import GPSConfig
 from gpsjax.gps.problem import Problem
-from gpsjax.gps.state import GPSState, recent_mask
+from gpsjax.gps.state import GPSState, has_eval_cost, recent_mask
 from gpsjax.policy import regress_policy
 
 
@@ -70,8 +70,7 @@ def uses_sample_step(config: GPSConfig, state: GPSState):
     stuck = jnp.all(age >= config.sample_step_after * per_iteration)
     # only once a step was kept: the held policy has an eval cost to be beaten there (the
     # initial one has none, and its first model steps are the run's fastest progress)
-    evaluated = jnp.all(jnp.isfinite(state.held_eval_errors))
-    return evaluated & (stuck | (state.held_by_sample & jnp.all(age <= per_iteration)))
+    return has_eval_cost(state) & (stuck | (state.held_by_sample & jnp.all(age <= per_iteration)))
 
 
 def sample_step(problem: Problem, config: GPSConfig, state: GPSState, key):

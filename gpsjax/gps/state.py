@@ -76,6 +76,12 @@ def upgrade_fields(fields: dict) -> GPSState:
     return GPSState(**fields, **{f: ADDED_FIELDS[f](fields) for f in missing})
 
 
+def has_eval_cost(state: GPSState):
+    """[] bool: whether the held policy has been measured on the eval draws (an iteration kept
+    it; the initial policy has not been)."""
+    return jnp.all(jnp.isfinite(state.held_eval_errors))
+
+
 def insert_rollouts(state_X, state_U, valid, count, X_new, U_new):
     """Write rollouts X_new: [N, S, T+1, dx], U_new: [N, S, T, du] into the ring buffer."""
     M = state_X.shape[1]

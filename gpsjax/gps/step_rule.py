@@ -14,7 +14,7 @@ from gpsjax.control.controller import Trajectory
 from gpsjax.gps.config import GPSConfig
 from gpsjax.gps.improve import Improvement
 from gpsjax.gps.problem import Problem, rollout_cost
-from gpsjax.gps.state import GPSState, insert_rollouts
+from gpsjax.gps.state import GPSState, has_eval_cost, insert_rollouts
 
 
 def adjust_step(step_mult, predicted, actual, lo: float, hi: float):
@@ -69,7 +69,7 @@ def decide(problem: Problem, config: GPSConfig, state: GPSState, imp: Improvemen
     eval_cost = jnp.mean(r["eval_cost"], axis=1)  # [N] over the D fixed draws
     # the held policy has an eval cost once an iteration kept one (the initial one has none;
     # under the one-draw rule the first iterations may keep it)
-    evaluated = jnp.all(jnp.isfinite(state.held_eval_errors))
+    evaluated = has_eval_cost(state)
     held = jnp.where(evaluated, state.held_cost, eval_cost)  # [N] on the eval draws
     actual = held - eval_cost  # [N] measured improvement (0 until evaluated: not measured)
     if compares_on_one_draw(config):
