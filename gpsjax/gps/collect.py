@@ -23,10 +23,17 @@ def roll(problem: Problem, n: int, policy_of, lanes, carry0, conditions, keys):
     rig's step is most of the compiled program, so rollouts of several policies share one
     batch.
     """
-    one = lambda lane, f, k: problem.rollout(policy_of(lane), carry0, f, k)
-    r = jax.vmap(lambda f, ks: jax.vmap(lambda lane, k: one(lane, f, k))(lanes, ks))(conditions, keys)
-    X = jax.vmap(jax.vmap(lambda S: history.augment(S, n)))(r.S)
-    return X, r.U, r.error
+    N, L = keys.shape[:2]
+    # one vmap over the N * L (condition, lane) pairs, not a vmap of a vmap: under vmap every
+    # lax.scan of the rig batches its body once per vmap level (and its nested loops inside
+    # each), so each level of vmap is a whole re-trace of the rig's loops
+    flat = lambda a: a.reshape((N * L,) + a.shape[2:])
+    lanes = jax.tree.map(lambda a: flat(jnp.broadcast_to(a, (N,) + a.shape)), lanes)
+    fills = flat(jnp.broadcast_to(jnp.asarray(conditions)[:, None], (N, L)))
+    r = jax.vmap(lambda lane, f, k: problem.rollout(policy_of(lane), carry0, f, k))(lanes, fills, flat(keys))
+    unflat = lambda a: a.reshape((N, L) + a.shape[1:])
+    X = unflat(jax.vmap(lambda S: history.augment(S, n))(r.S))
+    return X, unflat(r.U), unflat(r.error)
 
 
 def eval_keys(problem: Problem, config: GPSConfig, eval_key):

@@ -149,18 +149,19 @@ Policy = Callable[[Any, jax.Array, jax.Array, jax.Array], tuple[Any, jax.Array]]
 
 
 def _per_lane(state: RigState, fill) -> RigState:
-    """state with every leaf made to depend on fill (+ 0: the same values).
+    """state with every leaf made to depend on fill (+ 0 * fill: the same values).
 
     Why: under vmap, a lax.scan finds which of its carries are batched by a fixed point,
     batching its body again each round, and its nested loops (the scale samples, the
     physics substeps, MJX's solver) do the same inside each round. The fields reset leaves
     equal on every lane (mjx.make_data's zeros) become per-lane after one step, so every
-    level took extra rounds. Batched from the start, each level batches its body once:
-    tracing a 10-lane rollout took 2.7 s instead of 3.8-4.7 s, and a 1-seed GPS iteration
-    compiled in 31 s instead of 37 s (BENCHMARKS.md, "Tracing the rig"). Without vmap it
-    adds a few no-op additions.
+    level took extra rounds. Batched from the start, each level batches its body once.
+    The zero must be computed from fill: zeros_like(fill), the first form (2026-12-17), is a
+    constant under vmap and batched nothing (tests/test_rig.py pins this). Tracing a 4-lane
+    rollout under one vmap takes 1.4 s instead of 2.9 s, under two 1.8 s instead of 4.9 s
+    (BENCHMARKS.md, "Tracing the rig"). Without vmap it adds a few no-op additions.
     """
-    zero = jnp.zeros_like(jnp.asarray(fill, jnp.float64))
+    zero = 0.0 * jnp.asarray(fill, jnp.float64)  # (zeros_like would be one constant, unbatched)
     lane = lambda x: x if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x + zero.astype(x.dtype)
     return jax.tree.map(lane, state)
 
