@@ -20,7 +20,7 @@ baselines: $(STAMP)
 	$(PY) experiments/baselines.py
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadfile tests
+	$(PY) -m pytest -q -n 2 --dist loadgroup tests
 
 benchmark: $(STAMP)
 	$(PY) experiments/benchmark.py

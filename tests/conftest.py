@@ -60,9 +60,21 @@ def experiment_script(name: str):
     return mod
 
 
-# The order of the files: pytest-xdist's loadfile hands them out sorted by their number of
-# tests (its --loadscope-reorder), and that order stays. Forcing the longest first
-# (test_experiment, then test_sharding) made a clean clone's suite no faster (1891 s against
-# 1767 s). The sharding child took 726 s forced and 644 s in xdist's order. It compiles
-# everything cold (its device count is part of the cache key): alone, on a cold cache, it
-# took 376 s at -O3 and 208 s at -O0, and about twice that beside the other worker.
+# How the files are shared between the two workers (`make test`: pytest-xdist's --dist
+# loadgroup): each file is one group, as --dist loadfile would make it, except the files
+# that run the tiny MJX configuration's programs (tests/test_experiment.py's): one process
+# traces them once (build_programs caches them per process; the compilation cache shares
+# only the compiled programs, and each process traces them again, about 15 s for init,
+# iteration and evaluation on this 2-core machine). xdist hands the groups out sorted by
+# their number of tests (its --loadscope-reorder), so this one, the largest, starts first.
+# (Forcing other orders made a clean clone's suite no faster, 2026-12-16.)
+SHARED_PROCESS = {"test_experiment.py": "tiny_mjx_run", "test_policy_io.py": "tiny_mjx_run",
+                  "test_sharding.py": "tiny_mjx_run"}
+
+
+def pytest_collection_modifyitems(config, items):
+    import pytest
+
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group(SHARED_PROCESS.get(name, name)))

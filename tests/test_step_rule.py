@@ -1,5 +1,5 @@
 """The KL step rule (gps.step_rule="kl"): the step adjustment by hand, the bound on the
-tiny configuration; sample_held's data (apart from test_experiment.py so that pytest-xdist's loadfile can run
+tiny configuration; sample_held's data (apart from test_experiment.py so that pytest-xdist can run
 the two files on different workers)."""
 
 import dataclasses

@@ -1,0 +1,139 @@
+"""Tracing time, old code against new: what a process spends before XLA sees a program.
+
+    python experiments/bench_trace.py --baseline-commit 269a9e7 [--repeats 3]
+
+The persistent compilation cache stores compiled programs, not traces: every process (a
+second `make pour`, each test worker, the CLI children of the tests, a notebook kernel)
+traces and lowers its programs again. Measured in a fresh subprocess per tree (PYTHONPATH
+set to that tree, as bench_speed.py does), each number the median of --repeats:
+
+- a rollout of the default rig (10 lanes, a linear policy) under 1, 2 and 3 levels of
+  jax.vmap (`jax.make_jaxpr`): the rig is most of every program's trace;
+- the default configuration's GPS init (1 seed, vmapped) and iteration: `jax.jit(...).trace`
+  and `.lower()`, as gpsjax.experiment.programs does before compiling.
+
+Writes benchmarks/trace.{json,md}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from bench_common import write  # noqa: E402
+from bench_speed import _env  # noqa: E402
+
+
+def _worker(repeats: int) -> dict:
+    """In the subprocess: the trace times of the gpsjax on PYTHONPATH."""
+    import jax
+    import jax.numpy as jnp
+
+    import gpsjax  # noqa: F401  (float64)
+    from gpsjax.config import RigConfig, TaskConfig
+    from gpsjax.gps import GPSConfig
+    from gpsjax.rig.rig import make_rig, rollout
+
+    rig = make_rig()
+    policy = lambda c, s, t, k: (c, -0.1 * s[:1])
+    one = lambda f, k: rollout(rig, policy, jnp.zeros(()), f, k).error
+    fills, keys = jnp.full((10,), 300.0), jax.random.split(jax.random.PRNGKey(0), 10)
+    jax.make_jaxpr(one)(300.0, keys[0])  # JAX's own first-use costs, not the rig's
+    out = {}
+    for levels in (1, 2, 3):
+        fn, f, k = one, fills, keys
+        for _ in range(levels):
+            fn = jax.vmap(fn)
+        for _ in range(levels - 1):
+            f, k = f[None], k[None]
+        times = []
+        for _ in range(repeats):
+            g = lambda *a, fn=fn: fn(*a)  # a new function each time: no trace cache
+            t0 = time.perf_counter()
+            jax.make_jaxpr(g)(f, k)
+            times.append(time.perf_counter() - t0)
+        out[f"rollout_vmap{levels}_s"] = statistics.median(times)
+
+    from gpsjax.experiment import programs
+
+    rows = {"init_trace_s": [], "iteration_trace_s": [], "iteration_lower_s": []}
+    for _ in range(repeats):
+        programs._gps_functions.cache_clear()
+        t0 = time.perf_counter()
+        _, _, viter, _, _, state = programs._gps_functions(RigConfig(), TaskConfig(), GPSConfig(), 1, 1)
+        t1 = time.perf_counter()
+        traced = viter.trace(state)
+        t2 = time.perf_counter()
+        traced.lower()
+        t3 = time.perf_counter()
+        for name, v in zip(rows, (t1 - t0, t2 - t1, t3 - t2)):
+            rows[name].append(v)
+    out.update({k: statistics.median(v) for k, v in rows.items()})
+    return out
+
+
+LABELS = {"rollout_vmap1_s": "rig rollout, 10 lanes, 1 vmap (make_jaxpr)",
+          "rollout_vmap2_s": "the same under 2 vmaps",
+          "rollout_vmap3_s": "the same under 3 vmaps",
+          "init_trace_s": "GPS init, defaults, 1 seed: trace",
+          "iteration_trace_s": "GPS iteration, defaults, 1 seed: trace",
+          "iteration_lower_s": "GPS iteration: lower to StableHLO"}
+
+
+def main():
+    if len(sys.argv) > 1 and sys.argv[1] == "--worker":
+        print(json.dumps(_worker(int(sys.argv[2]))), flush=True)
+        return
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--baseline", type=Path, help="the old code's tree (none: new only)")
+    p.add_argument("--baseline-commit", help="or a commit of this repository (a temporary worktree)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--note", default="")
+    a = p.parse_args()
+    if a.repeats < 1:
+        p.error(f"--repeats {a.repeats}: must be >= 1")
+    trees = {"new": HERE.parent}
+    tmp = None
+    if a.baseline_commit:
+        tmp = tempfile.mkdtemp()
+        subprocess.run(["git", "-C", str(HERE.parent), "worktree", "add", "--detach", tmp, a.baseline_commit],
+                       check=True, capture_output=True)
+        trees["old"] = Path(tmp)
+    elif a.baseline:
+        trees["old"] = a.baseline
+    try:
+        got = {}
+        for name, tree in trees.items():
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(a.repeats)]
+            r = subprocess.run(cmd, env=_env(tree), capture_output=True, text=True, timeout=1800)
+            lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+            if r.returncode or not lines:
+                raise SystemExit(f"the worker on {tree} failed:\n{r.stderr[-4000:]}")
+            got[name] = json.loads(lines[-1])
+    finally:
+        if tmp:
+            subprocess.run(["git", "-C", str(HERE.parent), "worktree", "remove", "--force", tmp],
+                           capture_output=True)
+    rows = []
+    for key, label in LABELS.items():
+        row = {"measurement": label, "new_s": round(got["new"][key], 3)}
+        if "old" in got:
+            row.update(old_s=round(got["old"][key], 3), ratio=f"{got['old'][key] / got['new'][key]:.2f}x")
+        rows.append(row)
+    cols = ["measurement"] + (["old_s"] if "old" in got else []) + ["new_s"] + (["ratio"] if "old" in got else [])
+    old = a.baseline_commit or (str(a.baseline) if a.baseline else None)
+    note = (f"old = {old}, new = this tree; the median of {a.repeats}, each tree in a fresh "
+            f"subprocess. {a.note}").strip()
+    print(write("trace", rows, cols, "Tracing time: old code against new", note=note))
+
+
+if __name__ == "__main__":
+    main()
