@@ -22,8 +22,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-ORDER = ["speed", "rig", "dynamics", "ilqg", "policy", "gps", "sharding", "notebooks"]
-TITLES = {"speed": "Old code against new", "rig": "Rig", "dynamics": "Dynamics fit", "ilqg": "iLQG", "policy": "Policy fit",
+ORDER = ["speed", "trace", "rig", "dynamics", "ilqg", "policy", "gps", "sharding", "notebooks"]
+TITLES = {"speed": "Old code against new", "trace": "Tracing","rig": "Rig", "dynamics": "Dynamics fit", "ilqg": "iLQG", "policy": "Policy fit",
           "gps": "GPS iteration", "sharding": "Sharding over devices", "notebooks": "Notebooks"}
 
 
@@ -81,7 +81,9 @@ def main():
             if script.exists():
                 print(f"== {script.name}", flush=True)
                 # the speed table compares with the commit before the speed work (issue 13)
-                extra = ["--baseline-commit", "1905018", "--pour"] if name == "speed" else []
+                extra = {"speed": ["--baseline-commit", "1905018", "--pour"],
+                         # the trace table compares with the commit before the trace work
+                         "trace": ["--baseline-commit", "269a9e7"]}.get(name, [])
                 subprocess.run([sys.executable, str(script), *extra], cwd=ROOT / "experiments", check=True)
     assemble()
     print("wrote BENCHMARKS.md")
