@@ -1,9 +1,10 @@
 """Wall time of one GPS iteration (10 conditions), split into dynamics fit, inner loop, rollouts.
 
-    python experiments/bench_gps.py [--seeds 1,256] [--parts]
+    python experiments/bench_gps.py [--seeds 1,256] [--parts-seeds 1,1024] [--no-parts]
 
 For each seed count K the whole iteration is timed as one program (jit of vmap over
-seeds); with --parts (K = 1 only) its three parts are jitted and timed apart. Writes
+seeds); for each count in --parts-seeds (default 1) its three parts are jitted (vmapped
+over that many seeds) and timed apart, to show which part grows with the batch. Writes
 benchmarks/gps[_<platform>].json and .md.
 """
 
@@ -22,7 +23,7 @@ from gpsjax.tasks.pouring import make_pouring
 COLUMNS = ["part", "seeds", "compile_s", "run_s", "seed_iterations_per_s"]
 
 
-def run(seeds=(1,), parts=True) -> list[dict]:
+def run(seeds=(1,), parts=True, parts_seeds=(1,)) -> list[dict]:
     cfg = GPSConfig()
     g = make_gps(make_pouring(RigConfig(), TaskConfig(), cfg).problem, cfg)
     rows = []
@@ -34,21 +35,22 @@ def run(seeds=(1,), parts=True) -> list[dict]:
         rows.append({"part": "whole iteration", "seeds": K, "compile_s": c, "run_s": r,
                      "seed_iterations_per_s": K / r})
         print(rows[-1], flush=True)
-    if parts:
-        state = jax.jit(g.init)(jax.random.PRNGKey(0))
-        key = jax.random.PRNGKey(1)
-        fit = jax.jit(g.fit_dynamics)
+    for K in parts_seeds if parts else ():
+        keys = jax.random.split(jax.random.PRNGKey(0), K)
+        state = jax.jit(jax.vmap(g.init))(keys)
+        key = jax.random.split(jax.random.PRNGKey(1), K)
+        fit = jax.jit(jax.vmap(g.fit_dynamics))
         c, r = time_call(fit, state, key, repeats=3)
-        rows.append({"part": "dynamics fit", "seeds": 1, "compile_s": c, "run_s": r})
+        rows.append({"part": "dynamics fit", "seeds": K, "compile_s": c, "run_s": r})
         dyn = fit(state, key)[0]
-        c, r = time_call(jax.jit(g.inner_loop), state, dyn, key, repeats=3)
-        rows.append({"part": "inner loop (10 x iLQG + policy fit)", "seeds": 1, "compile_s": c, "run_s": r})
+        c, r = time_call(jax.jit(jax.vmap(g.inner_loop)), state, dyn, key, repeats=3)
+        rows.append({"part": "inner loop (10 x iLQG + policy fit)", "seeds": K, "compile_s": c, "run_s": r})
         # as the iteration collects: new and held policy, and the new one on the eval draws
-        both = jax.jit(lambda p, k: g.collect(p, k, p, state.eval_key))
-        c, r = time_call(both, state.params, key, repeats=3)
+        both = jax.jit(jax.vmap(lambda s, k: g.collect(s.params, k, s.params, s.eval_key)))
+        c, r = time_call(both, state, key, repeats=3)
         S, D = cfg.samples_per_iteration, cfg.eval_draws
         rows.append({"part": f"rollouts (new and held policy 1 + {S} each, new on {D} eval draws, "
-                             f"per condition)", "seeds": 1, "compile_s": c, "run_s": r})
+                             f"per condition)", "seeds": K, "compile_s": c, "run_s": r})
         for row in rows[-3:]:
             print(row, flush=True)
     return rows
@@ -57,9 +59,11 @@ def run(seeds=(1,), parts=True) -> list[dict]:
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", default="1", help="comma-separated seed counts")
+    p.add_argument("--parts-seeds", default="1", help="seed counts at which the parts are timed apart")
     p.add_argument("--no-parts", action="store_true", help="skip timing the parts apart")
     a = p.parse_args()
-    rows = run(tuple(int(s) for s in a.seeds.split(",")), parts=not a.no_parts)
+    rows = run(tuple(int(s) for s in a.seeds.split(",") if s), parts=not a.no_parts,
+               parts_seeds=tuple(int(s) for s in a.parts_seeds.split(",") if s))
     plat = jax.devices()[0].platform
     print(write("gps", rows, COLUMNS, f"One GPS iteration, 10 conditions, T = 50, n = 4 ({plat})",
                 suffix="" if plat == "cpu" else f"_{plat}",
