@@ -6,7 +6,7 @@ body: it loads the joint as a generalized force (qfrc_applied) equal to the
 gravity torque of its mass about the hinge, so the commanded velocity is
 tracked through the actuator's finite gain and torque limit, not obeyed.
 
-Solver: one Newton iteration (see SOLVER_ITERATIONS).
+Solver: one Newton iteration (see SOLVER_ITERATIONS); the mass matrix sparse (JACOBIAN).
 
 Integrator: semi-implicit Euler. With the default inertia (armature 0.25 kg m^2)
 and gain (kv = 5) the actuator's time constant is 50 ms, five physics steps, so
@@ -33,6 +33,13 @@ _G_SI = 9.81
 # the defaults made the solver 90% of a physics step.
 SOLVER_ITERATIONS = 1
 SOLVER_LS_ITERATIONS = 1
+# The mass matrix as MJX's sparse (pure-JAX) LDL: for one dof it is a division, where the
+# dense path calls LAPACK (potrf, trsm) on a 1 x 1 matrix per lane, several times a step;
+# on the CPU a physics step of 180 lanes takes 30 % less time. The states agree with the
+# dense path's to rounding, 3e-10 rad at most where a joint limit binds (tests/test_rig.py);
+# the grams poured per step, to 1e-11 g.
+# The Newton solver's own 1 x 1 Cholesky stays (MJX has no sparse form of it).
+JACOBIAN = "sparse"
 
 
 def mjcf(cfg: RigConfig) -> str:
@@ -43,7 +50,8 @@ def mjcf(cfg: RigConfig) -> str:
 <mujoco model="pouring_wrist">
   <compiler angle="radian"/>
   <option timestep="{cfg.physics_dt}" integrator="Euler" gravity="0 0 -9.81"
-          iterations="{SOLVER_ITERATIONS}" ls_iterations="{SOLVER_LS_ITERATIONS}"/>
+          iterations="{SOLVER_ITERATIONS}" ls_iterations="{SOLVER_LS_ITERATIONS}"
+          jacobian="{JACOBIAN}"/>
   <worldbody>
     <body name="cup" pos="0 0 0.4">
       <joint name="wrist" type="hinge" axis="0 1 0" limited="true"
