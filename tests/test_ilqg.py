@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import scipy.optimize
 
+from gpsjax.control import linalg
 from gpsjax.control.controller import (
     Trajectory,
     controller_action,
@@ -114,9 +115,9 @@ def close(a, b, tol=1e-8):
     np.testing.assert_allclose(a, b, rtol=tol, atol=tol * max(1.0, np.max(np.abs(b))))
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_backward_pass_equals_numpy_riccati(seed):
-    P = random_lq(seed)
+@pytest.mark.parametrize("seed, du", [(0, 2), (1, 2), (6, 1)])  # du = 1: the closed-form factor
+def test_backward_pass_equals_numpy_riccati(seed, du):
+    P = random_lq(seed, du=du)
     dx = P["X"].shape[1]
     l = lq_cost(P["C"], P["c"], dx)
     ref = numpy_riccati(P["F"], P["f"], P["C"], P["c"], P["x0"])
@@ -184,8 +185,9 @@ def test_forward_pass_matches_numpy():
 # ---------------------------------------------------------------- regularization
 
 
-def test_indefinite_quu_is_regularized_without_nan():
-    P = random_lq(5, uu_shift=-6.0)
+@pytest.mark.parametrize("du", [2, 1])
+def test_indefinite_quu_is_regularized_without_nan(du):
+    P = random_lq(5, du=du, uu_shift=-6.0)
     dx = P["X"].shape[1]
     l = lq_cost(P["C"], P["c"], dx)
     qc = quadratize(l, P["traj"].X, P["traj"].U)
@@ -211,6 +213,26 @@ def test_indefinite_quu_is_regularized_without_nan():
     assert bool(info["ok"]) and int(info["status"]) == STATUS_REGULARIZED
     for leaf in jax.tree.leaves((new, ctrl, info)):
         assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_small_spd_linalg_equals_numpy(n):
+    """gpsjax.control.linalg (closed form at n = 1) against NumPy on fresh SPD matrices, and
+    LAPACK's failure kept: a matrix that is not positive definite gets a NaN factor."""
+    rng = np.random.default_rng(40 + n)
+    G = rng.standard_normal((7, n, n))
+    A = G @ np.swapaxes(G, -1, -2) + 0.1 * np.eye(n)
+    B = rng.standard_normal((n, 4))
+    L = np.asarray(jax.jit(linalg.cholesky)(jnp.asarray(A)))
+    np.testing.assert_allclose(L, np.linalg.cholesky(A), rtol=1e-13, atol=1e-13)
+    X = np.asarray(jax.jit(linalg.cho_solve)(jnp.asarray(L[0]), jnp.asarray(B)))
+    np.testing.assert_allclose(X, np.linalg.solve(A[0], B), rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(linalg.inverse_spd(jnp.asarray(L))), np.linalg.inv(A),
+                               rtol=1e-11, atol=1e-12)
+    for bad in (-A[0], 0.0 * A[0], np.full((n, n), np.nan)):
+        got = np.asarray(linalg.cholesky(jnp.asarray(bad)))
+        assert np.all(np.isnan(got)) == np.all(np.isnan(np.asarray(jnp.linalg.cholesky(jnp.asarray(bad)))))
+        assert np.any(np.isnan(got))
 
 
 def test_failed_regularization_returns_zero_gains_and_flag():

@@ -12,6 +12,8 @@ from flax import struct
 import jax
 import jax.numpy as jnp
 
+from gpsjax.control import linalg
+
 
 @struct.dataclass
 class Trajectory:
@@ -61,10 +63,8 @@ def make_controller(K: jax.Array, k: jax.Array, cov: jax.Array) -> LinearGaussia
             f"got K {K.shape}, k {k.shape}, cov {cov.shape}"
         )
     cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
-    chol = jnp.linalg.cholesky(cov)
-    eye = jnp.broadcast_to(jnp.eye(K.shape[1], dtype=cov.dtype), cov.shape)
-    inv = jax.vmap(lambda L, I: jax.scipy.linalg.cho_solve((L, True), I))(chol, eye)
-    return LinearGaussianController(K=K, k=k, cov=cov, chol_cov=chol, inv_cov=0.5 * (inv + jnp.swapaxes(inv, -1, -2)))
+    chol = linalg.cholesky(cov)
+    return LinearGaussianController(K=K, k=k, cov=cov, chol_cov=chol, inv_cov=linalg.inverse_spd(chol))
 
 
 def controller_from_precision(
@@ -84,12 +84,9 @@ def controller_from_precision(
             f"got K {K.shape}, precision {precision.shape}"
         )
     P = 0.5 * (precision + jnp.swapaxes(precision, -1, -2))
-    chol_P = jnp.linalg.cholesky(P)
-    eye = jnp.broadcast_to(jnp.eye(du, dtype=P.dtype), P.shape)
-    cov = jax.vmap(lambda L, I: jax.scipy.linalg.cho_solve((L, True), I))(chol_P, eye)
-    cov = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
+    cov = linalg.inverse_spd(linalg.cholesky(P))
     k = trajectory.U - jnp.einsum("tux,tx->tu", K, trajectory.X[:-1])
-    return LinearGaussianController(K=K, k=k, cov=cov, chol_cov=jnp.linalg.cholesky(cov), inv_cov=P)
+    return LinearGaussianController(K=K, k=k, cov=cov, chol_cov=linalg.cholesky(cov), inv_cov=P)
 
 
 def controller_from_trajectory(

@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 
 from gpsjax.config import check_ints, check_numbers
+from gpsjax.control import linalg
 from gpsjax.control.controller import LinearGaussianController, Trajectory, controller_from_precision
 from gpsjax.control.cost import Cost, QuadraticCost, policy_deviation_cost, quadratize, total_cost
 from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
@@ -157,8 +158,8 @@ def _backward_once(dynamics: LinearGaussianDynamics, qc: QuadraticCost, reg) -> 
         Qux = lux + Fu.T @ Vxx @ Fx
         q = l_t + v + Vx @ d_t + 0.5 * d_t @ Vxx @ d_t
         Quu_reg = Quu + reg * I_u
-        L = jnp.linalg.cholesky(Quu_reg)
-        kK = -jax.scipy.linalg.cho_solve((L, True), jnp.concatenate([Qu[:, None], Qux], axis=1))
+        L = linalg.cholesky(Quu_reg)
+        kK = -linalg.cho_solve(L, jnp.concatenate([Qu[:, None], Qux], axis=1))
         k, K = kK[:, 0], kK[:, 1:]
         Vx_new = Qx + K.T @ Quu @ k + K.T @ Qu + Qux.T @ k
         Vxx_new = _sym(Qxx + K.T @ Quu @ K + K.T @ Qux + Qux.T @ K)
