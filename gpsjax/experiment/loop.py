@@ -28,7 +28,7 @@ from gpsjax.experiment.configs import (EVAL_KEY_SEED, eval_fill_values, experime
 from gpsjax.experiment.files import (CONFIG_FILE, RunLock, _check_resumable, _manager, _move_damaged,
                                      _restore_intact, _save, _stale_temporaries, check_out,
                                      checkpoint_steps, write_json, write_outputs)
-from gpsjax.experiment.programs import _build_programs, build_programs, seed_devices, state_shape
+from gpsjax.experiment.programs import _Background, _build_programs, build_programs, seed_devices, state_shape
 from gpsjax.experiment.results import (device, finite_or_none, iteration_row, summarize,
                                        use_compilation_cache, versions)
 from gpsjax.gps import GPSConfig
@@ -188,14 +188,13 @@ class _Run:
 
 
 def _compile(cfgs, seeds: int, devices: int, eval_fills: int):
-    """-> (programs, compiled evaluation or None, compile seconds: 0 when cached in the process)."""
+    """-> (programs, the evaluation's compile or None, compile seconds: 0 when cached in the
+    process). The evaluation compiles on a thread beside the iterations (it is needed only
+    at the end): its .result() is (compiled evaluation, its compile seconds)."""
     misses = _build_programs.cache_info().misses
     progs = build_programs(*cfgs, seeds, devices)
     compile_s = progs.compile_s if _build_programs.cache_info().misses > misses else 0.0
-    evaluate = None
-    if eval_fills:
-        evaluate, t_eval = progs.evaluate(eval_fills)
-        compile_s += t_eval
+    evaluate = _Background(progs.evaluate, eval_fills) if eval_fills else None
     return progs, evaluate, compile_s
 
 
@@ -249,7 +248,9 @@ class _Recorder:
 def _generalization(progs, evaluate, params, task_cfg: TaskConfig, eval_fills: int, seed: int,
                     seeds: int, timing: dict, log) -> dict:
     """The final policy on eval_fills fills (eval_fill_values), one key per seed -> the
-    "generalization" entry of results.json."""
+    "generalization" entry of results.json. evaluate: _compile's background compile."""
+    evaluate, t_eval = evaluate.result()
+    timing["compile_s"] += t_eval  # (compiled beside the iterations: their wall time holds it)
     fills = eval_fill_values(task_cfg, eval_fills)
     ekeys = jnp.stack([jax.random.fold_in(jax.random.PRNGKey(EVAL_KEY_SEED), seed + k)
                        for k in range(seeds)])

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
 import time
 from typing import Any, Optional
 
@@ -27,7 +28,7 @@ class Programs:
     metrics [K, ...]); evaluate(E) -> the compiled (params [K, ...], fills: [E],
     keys: [K, 2]) -> errors [K, E], compiled on first use per E. state_shape: the
     GPSState's ShapeDtypeStructs, with their shardings (to restore checkpoints);
-    compile_s: init + iteration. mesh: the seeds' `gpsjax.sharding` mesh, or None on
+    compile_s: init + iteration (wall seconds; they compile side by side). mesh: the seeds' `gpsjax.sharding` mesh, or None on
     one device; call :meth:`place` on inputs made outside these programs (keys).
     """
 
@@ -132,13 +133,42 @@ def state_shape(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, se
     return _gps_functions(rig_cfg, task_cfg, gps_cfg, int(seeds), seed_devices(seeds, devices))[-1]
 
 
+class _Background:
+    """fn(*args) on a daemon thread; .result() waits and returns it (or raises its error).
+
+    Why: XLA compiles without holding the GIL, and the CPU's second core is mostly idle while
+    a GPS program compiles or iterates (its ops are small), so a compile on a thread overlaps
+    with tracing, another compile or the iterations. Daemon: an interrupted run exits without
+    waiting for a compile it no longer needs."""
+
+    def __init__(self, fn, *args):
+        self._out, self._err = None, None
+        self._thread = threading.Thread(target=self._run, args=(fn, args), daemon=True)
+        self._thread.start()
+
+    def _run(self, fn, args):
+        try:
+            self._out = fn(*args)
+        except BaseException as e:  # re-raised in the caller's thread
+            self._err = e
+
+    def result(self):
+        self._thread.join()
+        if self._err is not None:
+            raise self._err
+        return self._out
+
+
 @functools.lru_cache(maxsize=8)
 def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int) -> Programs:
     mesh, vinit, viter, evaluate, keys, state_shape = _gps_functions(rig_cfg, task_cfg, gps_cfg,
                                                                      seeds, devices)
+    # the iteration is traced, lowered and compiled on a thread while init compiles here:
+    # the run's first compile takes about the longer of the two instead of their sum
+    iteration = _Background(_compiled, viter, state_shape)
     t0 = time.perf_counter()
     init_c = vinit.lower().compile()
     t_init = time.perf_counter() - t0
-    iter_c, t_iter = _compiled(viter, state_shape)
+    iter_c, _ = iteration.result()
     return Programs(init=init_c, iteration=iter_c, evaluate_fn=evaluate, state_shape=state_shape,
-                    compile_s=t_init + t_iter, mesh=mesh)
+                    compile_s=time.perf_counter() - t0, mesh=mesh)
