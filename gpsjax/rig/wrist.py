@@ -6,7 +6,7 @@ body: it loads the joint as a generalized force (qfrc_applied) equal to the
 gravity torque of its mass about the hinge, so the commanded velocity is
 tracked through the actuator's finite gain and torque limit, not obeyed.
 
-Solver: one Newton iteration (see SOLVER_ITERATIONS); the mass matrix sparse (JACOBIAN).
+Solver: one CG iteration (see SOLVER_ITERATIONS, SOLVER); the mass matrix sparse (JACOBIAN).
 
 Integrator: semi-implicit Euler. With the default inertia (armature 0.25 kg m^2)
 and gain (kv = 5) the actuator's time constant is 50 ms, five physics steps, so
@@ -27,18 +27,21 @@ from gpsjax.config import RigConfig
 
 _G_SI = 9.81
 # The constraint solver sees one hinge and its two limit rows: the problem is a 1-D convex
-# piecewise quadratic, which one Newton step with one line-search step solves (to 1e-9 rad
-# of MuJoCo's default 100 / 50 iterations over 2,500 random steps with both limits hit;
-# tests/test_rig.py pins it). MJX runs the solver's loops to their bounds on a batch, and
-# the defaults made the solver 90% of a physics step.
+# piecewise quadratic, which one solver iteration with one line-search step solves (to 1e-9
+# rad of MuJoCo's default 100 / 50 Newton iterations over 2,500 random steps with both limits
+# hit; tests/test_rig.py pins it). MJX runs the solver's loops to their bounds on a batch,
+# and the defaults made the solver 90% of a physics step.
 SOLVER_ITERATIONS = 1
 SOLVER_LS_ITERATIONS = 1
+# CG, not Newton: in one dimension both search directions point the same way and the line
+# search finds the same step (1.6e-10 rad of the defaults, as one Newton iteration), but
+# Newton factors its 1 x 1 Hessian with LAPACK (potrf, trsm) per lane, three calls a step.
+SOLVER = "CG"
 # The mass matrix as MJX's sparse (pure-JAX) LDL: for one dof it is a division, where the
-# dense path calls LAPACK (potrf, trsm) on a 1 x 1 matrix per lane, several times a step;
-# on the CPU a physics step of 180 lanes takes 30 % less time. The states agree with the
-# dense path's to rounding, 3e-10 rad at most where a joint limit binds (tests/test_rig.py);
-# the grams poured per step, to 1e-11 g.
-# The Newton solver's own 1 x 1 Cholesky stays (MJX has no sparse form of it).
+# dense path calls LAPACK on a 1 x 1 matrix per lane, several times a step. With both, a
+# physics step calls no LAPACK; on the CPU one of 180 lanes takes 40 % less time than with
+# Newton and the dense matrix. The states agree with those to rounding, 3e-10 rad at most
+# where a joint limit binds (tests/test_rig.py); the grams poured per step, to 1e-11 g.
 JACOBIAN = "sparse"
 
 
@@ -51,7 +54,7 @@ def mjcf(cfg: RigConfig) -> str:
   <compiler angle="radian"/>
   <option timestep="{cfg.physics_dt}" integrator="Euler" gravity="0 0 -9.81"
           iterations="{SOLVER_ITERATIONS}" ls_iterations="{SOLVER_LS_ITERATIONS}"
-          jacobian="{JACOBIAN}"/>
+          solver="{SOLVER}" jacobian="{JACOBIAN}"/>
   <worldbody>
     <body name="cup" pos="0 0 0.4">
       <joint name="wrist" type="hinge" axis="0 1 0" limited="true"
