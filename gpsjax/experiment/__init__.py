@@ -58,8 +58,10 @@ Outputs in ``out``:
   ``generalization`` the final policy on ``eval_fills`` fills drawn uniformly
   from [fill_min, fill_max] with a fixed seed (:data:`EVAL_FILL_SEED`), none
   a training condition. ``timing``: compile_s is the compile time of init,
-  iteration and evaluation; run_s their run time (the compiled calls only,
-  not the checkpoints and files); both summed over resumed sessions.
+  iteration and evaluation (the evaluation compiles on a thread beside the
+  iterations, so compile_s + run_s can exceed the wall time); run_s their run
+  time (the compiled calls only, not the checkpoints and files); both summed
+  over resumed sessions.
 - ``errors.csv``: one line per iteration and seed: ``iteration, seed, e_0 .. e_{N-1}``
   (seed is the seed's value, s + k).
 - ``fig3a_errors.png``, ``fig3b_mean_std.png`` (``gpsjax.plots``), at the end.
