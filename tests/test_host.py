@@ -31,9 +31,7 @@ def test_host_rollouts_equal_the_mjx_rigs_on_the_same_draws():
     for i, fill in enumerate(fills):
         S, U, err = host_rollout(host, step, None, pid.init(), fill, keys[i], task.horizon, 1.0)
         assert np.max(np.abs(S[:, 1:] - np.asarray(mjx_roll.S[i, :, 1:]))) <= GRAMS  # grams
-        # rad: MuJoCo's CG and MJX's (the wrist's solver since 2026-12-19) round apart by up
-        # to 4e-9 rad over 50 control steps (1e-9 with Newton); the grams agree as before
-        assert np.max(np.abs(S[:, 0] - np.asarray(mjx_roll.S[i, :, 0]))) <= 1e-8
+        assert np.max(np.abs(S[:, 0] - np.asarray(mjx_roll.S[i, :, 0]))) <= 1e-9  # rad
         np.testing.assert_allclose(U, np.asarray(mjx_roll.U[i]), atol=1e-12)
         assert abs(err - float(mjx_roll.error[i])) <= GRAMS
         assert abs(host.poured() - float(mjx_roll.poured[i, -1])) <= GRAMS

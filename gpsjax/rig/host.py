@@ -68,9 +68,11 @@ class HostRig:
         check_compatible(rig_cfg, task_cfg)
         self.rig_cfg, self.task_cfg = rig_cfg, task_cfg
         self.model = wrist.mj_model(rig_cfg)
-        # MJX's one Newton iteration solves the hinge's limit exactly (wrist.SOLVER_ITERATIONS);
-        # C MuJoCo's solver stops short of that in one, so it runs to MuJoCo's defaults here
+        # MJX's one CG iteration solves the hinge's limit exactly (wrist.SOLVER_ITERATIONS);
+        # C MuJoCo's solver stops short of that in one, so it runs MuJoCo's defaults here
+        # (Newton, 100 / 50 iterations)
         self.model.opt.iterations, self.model.opt.ls_iterations = 100, 50
+        self.model.opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
         self.data = mujoco.MjData(self.model)
         self._samples = samples_per_control(rig_cfg, task_cfg)
         self._after, self._fir_push, self._read, self._reset, self._poured = _jitted(rig_cfg)
