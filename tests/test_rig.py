@@ -287,7 +287,7 @@ def _aggressive_controls(B, seed):
     return jnp.asarray(U), rng.uniform(50.0, 600.0, B)
 
 
-def test_one_newton_iteration_solves_the_wrist_constraints():
+def test_one_solver_iteration_solves_the_wrist_constraints():
     """The wrist's solver settings (1 CG iteration, 1 line-search step, the sparse mass
     matrix) against MuJoCo's defaults (Newton, 100 / 50, dense for one dof) on 2,500 random
     steps per lane, both joint limits hit; and against one Newton iteration with the dense

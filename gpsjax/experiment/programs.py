@@ -28,8 +28,9 @@ class Programs:
     metrics [K, ...]); evaluate(E) -> the compiled (params [K, ...], fills: [E],
     keys: [K, 2]) -> errors [K, E], compiled on first use per E. state_shape: the
     GPSState's ShapeDtypeStructs, with their shardings (to restore checkpoints);
-    compile_s: init + iteration (wall seconds; they compile side by side). mesh: the seeds' `gpsjax.sharding` mesh, or None on
-    one device; call :meth:`place` on inputs made outside these programs (keys).
+    compile_s: init + iteration (wall seconds; they compile side by side). mesh: the
+    seeds' `gpsjax.sharding` mesh, or None on one device; call :meth:`place` on inputs
+    made outside these programs (keys).
     """
 
     init: Any
@@ -168,7 +169,6 @@ def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int) -> Pro
     iteration = _Background(_compiled, viter, state_shape)
     t0 = time.perf_counter()
     init_c = vinit.lower().compile()
-    t_init = time.perf_counter() - t0
     iter_c, _ = iteration.result()
     return Programs(init=init_c, iteration=iter_c, evaluate_fn=evaluate, state_shape=state_shape,
                     compile_s=time.perf_counter() - t0, mesh=mesh)
