@@ -480,3 +480,42 @@ def test_minibatch_walk_visits_every_point_once_per_pass(P, B):
     if P > 1000:  # a minibatch spreads over the points: every tenth of them is hit
         first = np.asarray(minibatch_indices(0, 0, B, P))
         assert np.all(np.bincount(first * 10 // P, minlength=10) > 0.8 * B / 10)
+
+
+@pytest.mark.parametrize("P,B,weighted", [(97, 10, True), (50, 50, False), (300, 64, False)])
+def test_minibatch_windows_are_the_walk_gathered_each_step(P, B, weighted):
+    """regress_policy takes minibatch i as a window of the walk laid out once per fit; the
+    reference gathers minibatch_indices(offset, i, B, P) every step, as the walk defines
+    it. Same rows in the same order: the fits agree to rounding (the two programs fuse
+    apart; a row out of place moves them by far more)."""
+    import optax
+
+    from gpsjax.policy.fit import _loss, make_optimizer, minibatch_indices
+
+    rng = np.random.default_rng(P)
+    x = jnp.asarray(rng.normal(size=(P, 3)))
+    u = jnp.asarray(rng.normal(size=(P, 1)))
+    W = jnp.asarray(rng.uniform(0.5, 2.0, size=(P, 1, 1))) if weighted else None
+    params = init_policy(jax.random.key(1), x, u)
+    config = PolicyFitConfig(num_steps=2 * P // B + 3, batch_size=B)  # over two passes and a bit
+    key = jax.random.key(P + 1)
+    opt_state = init_opt_state(params, config)
+
+    @jax.jit
+    def reference(net, state):
+        offset, opt = jax.random.randint(key, (), 0, P), make_optimizer(config)
+
+        def step(carry, i):
+            net, state = carry
+            idx = minibatch_indices(offset, i, B, P)
+            loss, g = jax.value_and_grad(_loss)(net, params, x[idx], u[idx], None if W is None else W[idx])
+            updates, state = opt.update(g, state, net)
+            return (optax.apply_updates(net, updates), state), loss
+
+        return jax.lax.scan(step, (net, state), jnp.arange(config.num_steps))
+
+    (net, _), losses = reference(params.net, opt_state)
+    got, _, m = regress_jit(params, opt_state, x, u, key, config, W)
+    np.testing.assert_allclose(np.asarray(m["loss"]), np.asarray(losses), rtol=1e-12, atol=0)
+    for a, b in zip(jax.tree.leaves(got.net), jax.tree.leaves(net)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-15)

@@ -234,15 +234,22 @@ def regress_policy(
     opt = make_optimizer(config)
     grad_fn = jax.value_and_grad(_loss)
 
-    offset = jax.random.randint(key, (), 0, P) if B is not None else None
+    if B is not None:
+        # the walk's rows in its order, once per fit, plus its first B again: minibatch i of
+        # minibatch_indices is then the window at (i B) mod P, a slice (the same rows in the
+        # same order). Why: on the CPU a step's gather of B rows cost as much as the rest
+        # of the step, and the walk's steps pass over the P points several times.
+        walk = minibatch_indices(jax.random.randint(key, (), 0, P), 0, P, P)
+        walk = jnp.concatenate([walk, walk[:B]])
+        xw, uw, Ww = x[walk], u[walk], None if W is None else W[walk]
 
     def step(carry, i):
         net, state = carry
         if B is None:
             xb, ub, Wb = x, u, W
         else:
-            idx = minibatch_indices(offset, i, B, P)
-            xb, ub, Wb = x[idx], u[idx], None if W is None else W[idx]
+            window = lambda a: jax.lax.dynamic_slice_in_dim(a, (i * B) % P, B)
+            xb, ub, Wb = window(xw), window(uw), None if W is None else window(Ww)
         loss, g = grad_fn(net, params, xb, ub, Wb)
         updates, state = opt.update(g, state, net)
         return (optax.apply_updates(net, updates), state), loss
