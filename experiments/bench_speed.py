@@ -9,8 +9,9 @@ DIR holds the code to compare with (a checkout of the commit before the change, 
 `git worktree add /tmp/base <commit>`; only its gpsjax/ and experiments/pour.py are
 used). Each measurement runs in a fresh subprocess with PYTHONPATH set to one tree, so
 both trees use the same benchmark code (bench_rig.mjx_row, bench_gps.run) and the same
-interpreter. Writes benchmarks/speed[_<platform>].json and .md, and with several seed
-counts docs/figures/gpu_seed_scaling.png (seed-iterations per second against seeds).
+interpreter. Writes benchmarks/<name>[_<platform>].json and .md (name: --name, default
+speed), and with several seed counts docs/figures/<name>_seed_scaling_<platform>.png and
+benchmarks/<name>_seed_scaling_<platform>.json (seed-iterations per second against seeds).
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -67,10 +70,10 @@ def measure(tree: Path, kind: str, arg: int, repeats: int, timeout: float) -> di
     return json.loads(lines[-1])
 
 
-def pour_time(tree: Path, cache: Path | None, timeout: float) -> float:
-    """Wall seconds of `python experiments/pour.py` with the defaults (as `make pour` runs
-    it after the install), into a fresh folder; the new tree with the compilation cache
-    in `cache`."""
+def pour_time(tree: Path, cache: Path | None, timeout: float) -> tuple[float, float]:
+    """(wall seconds, the mean of its iterations' wall_s in results.json) of `python
+    experiments/pour.py` with the defaults (as `make pour` runs it after the install), into a
+    fresh folder; with the compilation cache in `cache` (None: the code's default)."""
     env = _env(tree)
     with tempfile.TemporaryDirectory() as out:
         cmd = [sys.executable, str(tree / "experiments" / "pour.py"), "--out", out, "--no-progress"]
@@ -79,9 +82,11 @@ def pour_time(tree: Path, cache: Path | None, timeout: float) -> float:
         t0 = time.perf_counter()
         p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
         wall = time.perf_counter() - t0
-    if p.returncode:
-        raise RuntimeError(f"pour.py on {tree} failed:\n{p.stderr[-4000:]}")
-    return wall
+        if p.returncode:
+            raise RuntimeError(f"pour.py on {tree} failed:\n{p.stderr[-4000:]}")
+        rows = json.loads((Path(out) / "results.json").read_text())["iterations"]
+    walls = [r["wall_s"] for r in rows if r.get("wall_s") is not None]  # (older code: none)
+    return wall, float(np.mean(walls)) if walls else float("nan")
 
 
 def row(name: str, old: dict | None, new: dict) -> dict:
@@ -131,6 +136,8 @@ def main():
     p.add_argument("--old-cache", action="store_true",
                    help="with --pour: the old code has --cache-dir too (after 2026-12-15): time it "
                         "cold and warm in its own empty cache folder")
+    p.add_argument("--pour-rounds", type=int, default=1,
+                   help="with --pour: warm runs of each tree, alternating old and new (the median)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--timeout", type=float, default=1800.0, help="seconds per measurement")
     p.add_argument("--note", default="")
@@ -183,22 +190,36 @@ def compare(a, trees: dict) -> None:
             rows[-1]["measurement"] += f" (x 40 iterations: {40 * new['run_s']:.0f} s)"
     if a.pour:
         cache = Path(tempfile.mkdtemp(prefix="gpsjax_cache_"))
-        cold, warm = pour_time(ROOT, cache, a.timeout), pour_time(ROOT, cache, a.timeout)
-        print("pour new", cold, warm, flush=True)
         # the old code gets its own empty cache folder too: code that has a persistent cache would
         # otherwise read the user's (~/.cache/gpsjax/jax), warm from earlier runs; code that has
         # none has no --cache-dir option, so it is passed only with --old-cache
         old_cache = Path(tempfile.mkdtemp(prefix="gpsjax_cache_old_")) if a.old_cache else None
-        old = old_warm = None
-        if "old" in trees:
-            old = pour_time(trees["old"], old_cache, a.timeout)
-            old_warm = pour_time(trees["old"], old_cache, a.timeout) if old_cache else old
-        print("pour old", old, old_warm, flush=True)
-        rows.append({"measurement": "python experiments/pour.py (make pour after the install), "
-                                    "cold compilation cache", "new_run_s": cold, "old_run_s": old,
-                     "speedup": f"{old / cold:.2f}x" if old else ""})
-        rows.append({"measurement": "the same, warm compilation cache (second run)", "new_run_s": warm,
-                     "old_run_s": old_warm, "speedup": f"{old_warm / warm:.2f}x" if old_warm else ""})
+        has_old = "old" in trees
+        cold = pour_time(ROOT, cache, a.timeout)
+        old_cold = pour_time(trees["old"], old_cache, a.timeout) if has_old else None
+        print("pour cold: new", cold, "old", old_cold, flush=True)
+        # warm runs alternate old and new, so that the machine's drift (25 % within an hour
+        # here) falls on both alike; each side's median
+        warm, old_warm = [], []
+        for _ in range(a.pour_rounds):
+            if has_old:
+                old_warm.append(pour_time(trees["old"], old_cache, a.timeout) if old_cache else old_cold)
+            warm.append(pour_time(ROOT, cache, a.timeout))
+            print("pour warm: new", warm[-1], "old", old_warm[-1] if old_warm else None, flush=True)
+        med = lambda runs, k: float(np.median([r[k] for r in runs])) if runs else None
+        spread = lambda runs, k: f"{min(r[k] for r in runs):.2f}-{max(r[k] for r in runs):.2f} s"
+        n = a.pour_rounds
+        alt = "alternating old and new, " if has_old else ""
+        for k, what in ((0, "python experiments/pour.py (make pour after the install)"),
+                        (1, "one GPS iteration inside it (the mean of its 40 iterations' wall_s)")):
+            new_c, old_c = cold[k], old_cold[k] if old_cold else None
+            rows.append({"measurement": f"{what}, cold compilation cache", "new_run_s": new_c,
+                         "old_run_s": old_c, "speedup": f"{old_c / new_c:.2f}x" if old_c else ""})
+            w, ow = med(warm, k), med(old_warm, k)
+            runs = (f"the median of {n} runs, {alt}new {spread(warm, k)}"
+                    + (f", old {spread(old_warm, k)}" if old_warm else "") if n > 1 else "second run")
+            rows.append({"measurement": f"the same, warm compilation cache ({runs})", "new_run_s": w,
+                         "old_run_s": ow, "speedup": f"{ow / w:.2f}x" if ow else ""})
 
     sys.path.insert(0, str(HERE))
     import jax
