@@ -4,7 +4,8 @@
 
 For each seed count K the whole iteration is timed as one program (jit of vmap over
 seeds); for each count in --parts-seeds (default 1) its three parts are jitted (vmapped
-over that many seeds) and timed apart, to show which part grows with the batch. Writes
+over that many seeds) and timed apart, to show which part grows with the batch. All on the
+init state: a run's later iterations take longer (bench_states.py). Writes
 benchmarks/gps[_<platform>].json and .md.
 """
 
