@@ -203,6 +203,25 @@ def minibatch_indices(offset, i, B: int, P: int) -> jax.Array:
     return (golden_stride(P) * (j % P) + offset) % P
 
 
+def _minibatches(x, u, W, key, B: int | None):
+    """x: [P, dx], u: [P, du], W: [P, du, du] or None -> batch(i: [] int) = (x, u, W) of
+    minibatch i, [B, ...] each (all P rows when B is None).
+
+    Minibatch i holds the rows minibatch_indices(offset, i, B, P) with offset drawn from key.
+    The walk is laid out once, with its first B rows again at its end, so that minibatch i
+    is the window at (i B) mod P: a slice, the same rows in the same order. Why: on the CPU
+    gathering B rows every step cost as much as the rest of the step, and the steps of a
+    fit pass over the P points several times."""
+    if B is None:
+        return lambda i: (x, u, W)
+    P = x.shape[0]
+    walk = minibatch_indices(jax.random.randint(key, (), 0, P), 0, P, P)
+    walk = jnp.concatenate([walk, walk[:B]])
+    laid = [None if a is None else a[walk] for a in (x, u, W)]
+    window = lambda a, i: None if a is None else jax.lax.dynamic_slice_in_dim(a, (i * B) % P, B)
+    return lambda i: tuple(window(a, i) for a in laid)
+
+
 def regress_policy(
     params: PolicyParams,
     opt_state: optax.OptState,
@@ -233,24 +252,11 @@ def regress_policy(
     B = None if config.batch_size is None else min(config.batch_size, P)
     opt = make_optimizer(config)
     grad_fn = jax.value_and_grad(_loss)
-
-    if B is not None:
-        # the walk's rows in its order, once per fit, plus its first B again: minibatch i of
-        # minibatch_indices is then the window at (i B) mod P, a slice (the same rows in the
-        # same order). Why: on the CPU a step's gather of B rows cost as much as the rest
-        # of the step, and the walk's steps pass over the P points several times.
-        walk = minibatch_indices(jax.random.randint(key, (), 0, P), 0, P, P)
-        walk = jnp.concatenate([walk, walk[:B]])
-        xw, uw, Ww = x[walk], u[walk], None if W is None else W[walk]
+    batch = _minibatches(x, u, W, key, B)
 
     def step(carry, i):
         net, state = carry
-        if B is None:
-            xb, ub, Wb = x, u, W
-        else:
-            window = lambda a: jax.lax.dynamic_slice_in_dim(a, (i * B) % P, B)
-            xb, ub, Wb = window(xw), window(uw), None if W is None else window(Ww)
-        loss, g = grad_fn(net, params, xb, ub, Wb)
+        loss, g = grad_fn(net, params, *batch(i))
         updates, state = opt.update(g, state, net)
         return (optax.apply_updates(net, updates), state), loss
 
