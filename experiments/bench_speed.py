@@ -209,17 +209,19 @@ def compare(a, trees: dict) -> None:
         med = lambda runs, k: float(np.median([r[k] for r in runs])) if runs else None
         spread = lambda runs, k: f"{min(r[k] for r in runs):.2f}-{max(r[k] for r in runs):.2f} s"
         n = a.pour_rounds
-        alt = "alternating old and new, " if has_old else ""
+        # (old code without a cache option: its cold run stands for its warm ones)
+        alt = "alternating old and new, " if has_old and old_cache else ""
+        ratio = lambda o, n: f"{o / n:.2f}x" if o is not None and np.isfinite(o) else ""
         for k, what in ((0, "python experiments/pour.py (make pour after the install)"),
                         (1, "one GPS iteration inside it (the mean of its 40 iterations' wall_s)")):
             new_c, old_c = cold[k], old_cold[k] if old_cold else None
             rows.append({"measurement": f"{what}, cold compilation cache", "new_run_s": new_c,
-                         "old_run_s": old_c, "speedup": f"{old_c / new_c:.2f}x" if old_c else ""})
+                         "old_run_s": old_c, "speedup": ratio(old_c, new_c)})
             w, ow = med(warm, k), med(old_warm, k)
             runs = (f"the median of {n} runs, {alt}new {spread(warm, k)}"
                     + (f", old {spread(old_warm, k)}" if old_warm else "") if n > 1 else "second run")
             rows.append({"measurement": f"the same, warm compilation cache ({runs})", "new_run_s": w,
-                         "old_run_s": ow, "speedup": f"{ow / w:.2f}x" if ow else ""})
+                         "old_run_s": ow, "speedup": ratio(ow, w)})
 
     sys.path.insert(0, str(HERE))
     import jax
