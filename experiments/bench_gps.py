@@ -18,15 +18,34 @@ import jax
 
 from bench_common import machine, time_call, write
 from gpsjax.config import RigConfig, TaskConfig
-from gpsjax.gps import GPSConfig, make_gps
-from gpsjax.tasks.pouring import make_pouring
+from gpsjax.gps import GPSConfig
+
 
 COLUMNS = ["part", "seeds", "compile_s", "run_s", "seed_iterations_per_s"]
 
 
+def _gps(cfg: GPSConfig):
+    """The default GPS functions of whichever tree is on the path.
+
+    bench_speed runs this file against older trees too; the ones before the task split
+    (e.g. 1905018, the commit before the speed work) have no gpsjax.tasks and build GPS
+    from the rig directly. Only their whole iteration is timed (parts=False)."""
+    try:
+        from gpsjax.tasks.pouring import make_pouring
+    except ImportError:
+        from gpsjax.gps import make_gps_parts
+        from gpsjax.rig.rig import make_rig, rollout
+        rig = make_rig(RigConfig(), TaskConfig())
+        tc = rig.task_cfg
+        return make_gps_parts(cfg, lambda p, c, f, k: rollout(rig, p, c, f, k), tc.fills,
+                              T=tc.horizon, dt=tc.dt)
+    from gpsjax.gps import make_gps
+    return make_gps(make_pouring(RigConfig(), TaskConfig(), cfg).problem, cfg)
+
+
 def run(seeds=(1,), parts=True, parts_seeds=(1,)) -> list[dict]:
     cfg = GPSConfig()
-    g = make_gps(make_pouring(RigConfig(), TaskConfig(), cfg).problem, cfg)
+    g = _gps(cfg)
     rows = []
     for K in seeds:
         keys = jax.random.split(jax.random.PRNGKey(0), K)
