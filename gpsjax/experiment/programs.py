@@ -7,6 +7,7 @@ import dataclasses
 import functools
 import threading
 import time
+from pathlib import Path
 from typing import Any, Optional
 
 import jax
@@ -15,6 +16,7 @@ import numpy as np
 
 from gpsjax import sharding as sh
 from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.experiment import stored
 from gpsjax.experiment.configs import validate
 from gpsjax.gps import GPSConfig, make_gps
 from gpsjax.tasks.pouring import make_pouring
@@ -30,7 +32,9 @@ class Programs:
     GPSState's ShapeDtypeStructs, with their shardings (to restore checkpoints);
     compile_s: init + iteration (wall seconds; they compile side by side). mesh: the
     seeds' `gpsjax.sharding` mesh, or None on one device; call :meth:`place` on inputs
-    made outside these programs (keys).
+    made outside these programs (keys). On one device the programs are `stored.Flat`
+    programs, kept in `store` (`stored.default_store()`; None: not kept) under their `key`
+    (the configs, seed and device counts), so a rerun neither traces nor lowers them.
     """
 
     init: Any
@@ -39,6 +43,8 @@ class Programs:
     state_shape: Any
     compile_s: float
     mesh: Any = None
+    key: Any = None
+    store: Optional[Path] = None
     _evaluate: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     def place(self, tree):
@@ -52,14 +58,17 @@ class Programs:
         K = jax.tree.leaves(self.state_shape)[0].shape[0]
         key = self.state_shape.key
         fn = jax.vmap(self.evaluate_fn, in_axes=(0, None, 0))
+        args = (self.state_shape.params, jax.ShapeDtypeStruct((E,), jnp.float64),
+                _sds((K,) + key.shape[1:], key.dtype, self.mesh))
         if self.mesh is None:
-            jitted = jax.jit(fn)
+            t0 = time.perf_counter()
+            entry = stored.stored(self.store, stored.program_key(self.key, "evaluate", E),
+                                  lambda: stored.export_flat(fn, *args))
+            c, t = stored.Flat(entry), time.perf_counter() - t0
         else:  # the fills whole on every device, params, keys and errors split by seed
             split, whole = sh.seeds_sharding(self.mesh), sh.NamedSharding(self.mesh, sh.P())
             jitted = jax.jit(fn, in_shardings=(split, whole, split), out_shardings=split)
-        c, t = _compiled(jitted, self.state_shape.params,
-                         jax.ShapeDtypeStruct((E,), jnp.float64),
-                         _sds((K,) + key.shape[1:], key.dtype, self.mesh))
+            c, t = _compiled(jitted, *args)
         self._evaluate[E] = c
         return c, t
 
@@ -101,7 +110,29 @@ def build_programs(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
     when more than 1); cached by the (frozen, hashable) configs, the seed count and the
     device count, so every run of a process with them reuses the programs."""
     validate(rig_cfg, task_cfg, gps_cfg, seeds=seeds)
-    return _build_programs(rig_cfg, task_cfg, gps_cfg, int(seeds), seed_devices(seeds, devices))
+    return _build_programs(rig_cfg, task_cfg, gps_cfg, int(seeds), seed_devices(seeds, devices),
+                           stored.default_store())
+
+
+@functools.lru_cache(maxsize=8)
+def _gps(rig_cfg, task_cfg, gps_cfg):
+    """make_gps of the pouring task (nothing traced)."""
+    return make_gps(make_pouring(rig_cfg, task_cfg, gps_cfg).problem, gps_cfg)
+
+
+def _keys_shape(seeds: int, mesh=None):
+    k = jax.eval_shape(lambda: jax.random.PRNGKey(0))
+    return _sds((seeds,) + k.shape, k.dtype, mesh)
+
+
+@functools.lru_cache(maxsize=8)
+def _init_entry(rig_cfg, task_cfg, gps_cfg, seeds: int, store) -> stored.Entry:
+    """The one-device init program, vmapped over seeds, from the store or traced anew: its
+    result's shape is the state's (what a checkpoint restores to, known before compiling)."""
+    gps = _gps(rig_cfg, task_cfg, gps_cfg)
+    return stored.stored(store, stored.program_key(rig_cfg, task_cfg, gps_cfg, seeds, "init"),
+                         lambda: stored.export_flat(jax.vmap(lambda key: gps.init(key)),
+                                                    _keys_shape(seeds)))
 
 
 @functools.lru_cache(maxsize=8)
@@ -109,10 +140,9 @@ def _gps_functions(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int):
     """(mesh, traced vmapped init, jitted vmapped iteration, evaluate, keys' and state's
     ShapeDtypeStructs): nothing compiled."""
     mesh = sh.seed_mesh(jax.devices()[:devices]) if devices > 1 else None
-    gps = make_gps(make_pouring(rig_cfg, task_cfg, gps_cfg).problem, gps_cfg)
+    gps = _gps(rig_cfg, task_cfg, gps_cfg)
     iteration, evaluate = gps.iteration, gps.evaluate
-    k = jax.eval_shape(lambda: jax.random.PRNGKey(0))
-    keys = _sds((seeds,) + k.shape, k.dtype, mesh)
+    keys = _keys_shape(seeds, mesh)
 
     def gps_init(key):  # the key only: lam and eta start at their config values
         return gps.init(key)
@@ -131,7 +161,10 @@ def state_shape(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, se
                 devices: Optional[int] = None):
     """The GPSState's ShapeDtypeStructs (with their shardings) of a run, without compiling:
     what a checkpoint must restore to."""
-    return _gps_functions(rig_cfg, task_cfg, gps_cfg, int(seeds), seed_devices(seeds, devices))[-1]
+    devices = seed_devices(seeds, devices)
+    if devices == 1:
+        return stored.out_shape(_init_entry(rig_cfg, task_cfg, gps_cfg, int(seeds), stored.default_store()))
+    return _gps_functions(rig_cfg, task_cfg, gps_cfg, int(seeds), devices)[-1]
 
 
 class _Background:
@@ -161,7 +194,25 @@ class _Background:
 
 
 @functools.lru_cache(maxsize=8)
-def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int) -> Programs:
+def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, store) -> Programs:
+    if devices > 1:
+        return _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds, devices)
+    t0 = time.perf_counter()
+    gps = _gps(rig_cfg, task_cfg, gps_cfg)
+    init = _init_entry(rig_cfg, task_cfg, gps_cfg, seeds, store)
+    state_shape = stored.out_shape(init)
+    it_key = stored.program_key(rig_cfg, task_cfg, gps_cfg, seeds, "iteration")
+    # the iteration is traced (or loaded) and compiled on a thread while init compiles here
+    iteration = _Background(lambda: stored.Flat(stored.stored(
+        store, it_key, lambda: stored.export_flat(jax.vmap(gps.iteration), state_shape))))
+    init_c = stored.Flat(init)
+    return Programs(init=init_c, iteration=iteration.result(), evaluate_fn=gps.evaluate,
+                    state_shape=state_shape, compile_s=time.perf_counter() - t0,
+                    key=(rig_cfg, task_cfg, gps_cfg, seeds), store=store)
+
+
+def _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int) -> Programs:
+    """Over a mesh of devices: traced and lowered every run (not stored)."""
     mesh, vinit, viter, evaluate, keys, state_shape = _gps_functions(rig_cfg, task_cfg, gps_cfg,
                                                                      seeds, devices)
     # the iteration is traced, lowered and compiled on a thread while init compiles here:
