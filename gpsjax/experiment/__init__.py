@@ -5,6 +5,8 @@ The thin Python loop around the one jitted GPS iteration (``gpsjax.gps``), in pa
 - ``configs.py``: the ``--set`` overrides, the validation of a run, its config record;
 - ``programs.py``: init, iteration and evaluation compiled ahead of time (timed apart
   from the run), vmapped over seeds and split over devices;
+- ``stored.py``: those programs kept on disk with ``jax.export`` beside the compilation
+  cache, so a rerun loads them instead of tracing and lowering them;
 - ``loop.py``: ``run_loop(iteration, state, steps, progress_fn)`` and
   :func:`run_experiment` on it, whose results rows, checkpoints, results files and
   progress bar are callbacks of the loop;

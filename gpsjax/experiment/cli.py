@@ -79,8 +79,9 @@ _HELP = {
     "inner_steps": "iLQG + policy-fit pairs per iteration (default: GPSConfig's).",
     "devices": "Devices to split the seeds over (each runs seeds / devices of them); must divide --seeds. "
                "Default: the most of JAX's devices that divide --seeds.",
-    "compilation_cache": "Keep compiled programs in JAX's persistent cache (--cache-dir), so a rerun of a "
-                         "configuration starts at once.",
+    "compilation_cache": "Keep compiled programs in JAX's persistent cache (--cache-dir), and the traced "
+                         "ones (jax.export) in its gpsjax_programs/, so a rerun of a configuration "
+                         "starts at once.",
     "cache_dir": "The compilation cache's folder (default $XDG_CACHE_HOME/gpsjax/jax, i.e. ~/.cache/gpsjax/jax).",
     "overrides": "Advanced: override any config field, SECTION.FIELD=VALUE with SECTION rig, task or gps "
                  "(nested: gps.policy_fit.num_steps=50), VALUE as JSON. Repeatable; applied after the "
