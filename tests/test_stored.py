@@ -99,6 +99,16 @@ def test_the_key_follows_the_configs_and_the_code(monkeypatch):
     assert k != stored.program_key(RIG, TASK, GPS, 2, "iteration")
     assert k != stored.program_key(RIG, TASK, dataclasses.replace(GPS, eta=GPS.eta * 2), 1, "iteration")
     assert k != stored.program_key(RIG, TASK, GPS, 1, "init")
+    big = np.arange(5000.0)  # numpy's repr elides its middle: the key must not
+    assert stored.program_key(big) != stored.program_key(np.where(big == 2500.0, 2500.5, big))
+    assert stored.program_key(big) == stored.program_key(big.copy())
+    before = jax.config.jax_threefry_partitionable  # a flag that changes the traced PRNG
+    try:
+        jax.config.update("jax_threefry_partitionable", not before)
+        assert k != stored.program_key(RIG, TASK, GPS, 1, "iteration")
+    finally:
+        jax.config.update("jax_threefry_partitionable", before)
+    assert k == stored.program_key(RIG, TASK, GPS, 1, "iteration")
     monkeypatch.setattr(stored, "_source_digest", lambda: "another version of gpsjax")
     assert k != stored.program_key(RIG, TASK, GPS, 1, "iteration")
 

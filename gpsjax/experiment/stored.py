@@ -10,8 +10,9 @@ path (trace, export, compile the exported program), so the cached compile is the
 run asks for, and its results are those of the traced program bit for bit (tested).
 
 The key (:func:`program_key`) holds everything a trace depends on: the configs, the seed
-count, the platform and device kind, the versions of the traced libraries, JAX's x64 flag and
-a digest of every file in the gpsjax package. A program whose code or configuration changed
+count, the platform and device kind, the versions of the traced libraries, JAX's flags that
+change a trace (x64, the PRNG, promotion, matmul precision) and a digest of every file in the
+gpsjax package. A program whose code or configuration changed
 therefore gets a new entry; an entry that cannot be read is traced again and rewritten.
 Entries are pickles (the pytree structures of the arguments and results, with the exported
 bytes); load them only from a folder you trust, as you would the code.
@@ -19,6 +20,7 @@ bytes); load them only from a folder you trust, as you would the code.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import os
@@ -29,10 +31,13 @@ from pathlib import Path
 from typing import Any, Callable, NamedTuple, Optional
 
 import jax
+import numpy as np
 from jax import export
 
 FORMAT = 1  # of the entries' files; bump when what they hold changes
 _TRACED = ("jax", "jaxlib", "flax", "optax", "mujoco", "mujoco-mjx", "numpy")
+_FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_dtype_promotion",
+          "jax_numpy_rank_promotion", "jax_threefry_partitionable", "jax_default_prng_impl")
 
 
 class Entry(NamedTuple):
@@ -96,12 +101,30 @@ def _version(dist: str) -> Optional[str]:
         return None
 
 
+def _canonical(x):
+    """x as nested tuples whose repr is exact: dataclasses field by field, arrays by their
+    bytes (numpy's repr elides the middle of large arrays), the rest by repr."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return (type(x).__qualname__,) + tuple((f.name, _canonical(getattr(x, f.name)))
+                                               for f in dataclasses.fields(x))
+    if isinstance(x, (tuple, list)):
+        return tuple(_canonical(v) for v in x)
+    if isinstance(x, dict):
+        return tuple(sorted((repr(k), _canonical(v)) for k, v in x.items()))
+    if hasattr(x, "shape") and hasattr(x, "dtype"):
+        a = np.asarray(x)
+        return ("array", str(a.dtype), a.shape, hashlib.sha256(a.tobytes()).hexdigest())
+    return repr(x)
+
+
 def program_key(*parts) -> str:
-    """A hex key for a program: parts (configs, seed counts, a name; their reprs must be
-    deterministic, as frozen dataclasses' are) plus what every trace depends on."""
+    """A hex key for a program: parts (configs, seed counts, a name) plus what every trace
+    depends on: the platform, the traced libraries' versions, JAX's flags that change what a
+    trace produces, and the gpsjax package's files."""
     d = jax.devices()[0]
-    what = (FORMAT, parts, d.platform, d.device_kind, tuple(_version(n) for n in _TRACED),
-            bool(jax.config.jax_enable_x64), _source_digest())
+    flags = tuple((f, str(getattr(jax.config, f))) for f in _FLAGS)
+    what = (FORMAT, _canonical(parts), d.platform, d.device_kind, tuple(_version(n) for n in _TRACED),
+            flags, _source_digest())
     return hashlib.sha256(repr(what).encode()).hexdigest()[:32]
 
 
