@@ -126,6 +126,30 @@ def test_surface_area_is_dV_dh():
     np.testing.assert_allclose(area, fd, rtol=1e-5, atol=1e-4)
 
 
+def test_a_lane_just_below_onset_takes_no_newton_step():
+    """A cup tilted back below onset with last step's (positive) head as its guess: head 0
+    with no Newton step (it bisected towards 0 for 12-21 steps, and a vmapped loop waits for
+    its slowest lane). Lanes above onset, warm-started, converge in at most 3 steps; each
+    lane's head is what it is with the other lanes' guesses changed (only the trip count
+    depends on them)."""
+    rng = np.random.default_rng(7)
+    n = 400
+    th = rng.uniform(0.6, 1.3, n)
+    cap = np.asarray(jax.vmap(lambda t: water.v_cap(t, R, H))(th))
+    below = rng.uniform(size=n) < 0.5
+    V = np.where(below, cap * (1 - rng.uniform(1e-6, 0.01, n)), cap + rng.uniform(1.0, 20.0, n))
+    prev = np.asarray(jax.vmap(lambda t, v: water.head(t, v, R, H))(th + 0.003, V))  # 10 ms before
+    guess = np.where(below, rng.uniform(0.01, 0.3, n), prev)
+    batch = jax.jit(jax.vmap(lambda t, v, g: water.head_steps(t, v, R, H, g)))
+    h, steps = map(np.asarray, batch(th, V, guess))
+    assert np.all(h[below] == 0.0) and np.all(steps[below] == 0)
+    assert np.all(h[~below] > 0) and steps[~below].max() <= 3
+    h0, _ = map(np.asarray, batch(th, V, np.where(below, 0.0, guess)))  # the same program
+    np.testing.assert_array_equal(h0, h)
+    ref = np.asarray(jax.vmap(lambda t, v: water.head_bisection(t, v, R, H))(th, V))
+    np.testing.assert_allclose(h, ref, rtol=0, atol=5e-9)
+
+
 @pytest.mark.parametrize("regime,theta,volume", [
     ("upright", (0.0, 0.3), (1.0, 603.0)),
     ("tilted", (0.3, 1.5), (1.0, 603.0)),

@@ -111,6 +111,13 @@ def head_bisection(theta, V, R, H):
 
 def head(theta, V, R, H, guess=None):
     """Height (cm) of the water surface above the lowest lip point; 0 while V <= V_cap.
+    The head of :func:`head_steps`.
+    """
+    return head_steps(theta, V, R, H, guess)[0]
+
+
+def head_steps(theta, V, R, H, guess=None):
+    """(head, the Newton loop's steps): the head as :func:`head` computes it.
 
     The root of V(theta, h) = V by safeguarded Newton steps on
     dV/dh = the surface's area (a step leaving the bracket [0, h_max] that the signs so
@@ -149,8 +156,14 @@ def head(theta, V, R, H, guess=None):
     # below it; after a bisection step the bracket bounds it), at most _MAX_STEPS. vmapped,
     # the loop runs until its slowest lane has converged: two or three steps in a pour.
     go = lambda c: (c[3] > tol) & (c[4] < _MAX_STEPS)
-    h = lax.while_loop(go, newton, (h0, jnp.zeros_like(hi0), hi0, hi0, 0))[0]
-    return jnp.where(V > cap, h, 0.0)
+    # Below onset the head is 0 whatever the loop would find, so such a lane starts converged
+    # (its last move 0). Started from its guess, a lane that has just tilted back below
+    # onset bisected down towards 0 for 12-21 steps, and vmapped, every lane waited for it:
+    # half of the head's steps in a run's later rollouts (benchmarks/notes/speed_onset.after.md).
+    above = V > cap
+    c0 = (jnp.where(above, h0, 0.0), jnp.zeros_like(hi0), hi0, jnp.where(above, hi0, 0.0), 0)
+    h, _, _, _, steps = lax.while_loop(go, newton, c0)
+    return jnp.where(above, h, 0.0), steps
 
 
 def weir_flow(theta, h, R, Cd, g, threshold=0.0):
