@@ -34,7 +34,7 @@ class Programs:
     seeds' `gpsjax.sharding` mesh, or None on one device; call :meth:`place` on inputs
     made outside these programs (keys). On one device the programs are `stored.Flat`
     programs, kept in `store` (`stored.default_store()`; None: not kept) under their `key`
-    (the configs, seed and device counts), so a rerun neither traces nor lowers them.
+    (the configs and the seed count), so a rerun neither traces nor lowers them.
     """
 
     init: Any
