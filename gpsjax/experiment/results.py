@@ -193,15 +193,22 @@ def summarize(results: dict, tolerance: float = TOLERANCE_G, by: int = 33) -> di
     return finite_or_none(out)
 
 
+def dist_version(dist: str) -> Optional[str]:
+    """The installed version of the distribution `dist`, or None if it is not installed."""
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
 def versions() -> dict:
     out = {}
     for key, dist in (("jax", "jax"), ("jaxlib", "jaxlib"), ("flax", "flax"), ("optax", "optax"),
                       ("orbax", "orbax-checkpoint"), ("mujoco", "mujoco"), ("mjx", "mujoco-mjx"),
                       ("numpy", "numpy"), ("gpsjax", "gpsjax")):
-        try:
-            out[key] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            out[key] = gpsjax.__version__ if key == "gpsjax" else None
+        out[key] = dist_version(dist)
+    if out["gpsjax"] is None:
+        out["gpsjax"] = gpsjax.__version__
     out["gpsjax_git"] = _git_commit()
     return out
 

@@ -26,13 +26,14 @@ import hashlib
 import os
 import pickle
 import tempfile
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import numpy as np
 from jax import export
+
+from gpsjax.experiment.results import dist_version
 
 FORMAT = 1  # of the entries' files; bump when what they hold changes
 _TRACED = ("jax", "jaxlib", "flax", "optax", "mujoco", "mujoco-mjx", "numpy")
@@ -94,13 +95,6 @@ def _source_digest() -> str:
     return h.hexdigest()
 
 
-def _version(dist: str) -> Optional[str]:
-    try:
-        return metadata.version(dist)
-    except metadata.PackageNotFoundError:
-        return None
-
-
 def _canonical(x):
     """x as nested tuples whose repr is exact: dataclasses field by field, arrays by their
     bytes (numpy's repr elides the middle of large arrays), the rest by repr."""
@@ -123,7 +117,7 @@ def program_key(*parts) -> str:
     trace produces, and the gpsjax package's files."""
     d = jax.devices()[0]
     flags = tuple((f, str(getattr(jax.config, f))) for f in _FLAGS)
-    what = (FORMAT, _canonical(parts), d.platform, d.device_kind, tuple(_version(n) for n in _TRACED),
+    what = (FORMAT, _canonical(parts), d.platform, d.device_kind, tuple(dist_version(n) for n in _TRACED),
             flags, _source_digest())
     return hashlib.sha256(repr(what).encode()).hexdigest()[:32]
 
