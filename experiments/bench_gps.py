@@ -43,7 +43,7 @@ def _gps(cfg: GPSConfig):
     return make_gps(make_pouring(RigConfig(), TaskConfig(), cfg).problem, cfg)
 
 
-def run(seeds=(1,), parts=True, parts_seeds=(1,)) -> list[dict]:
+def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3) -> list[dict]:
     cfg = GPSConfig()
     g = _gps(cfg)
     rows = []
@@ -51,7 +51,7 @@ def run(seeds=(1,), parts=True, parts_seeds=(1,)) -> list[dict]:
         keys = jax.random.split(jax.random.PRNGKey(0), K)
         states = jax.jit(jax.vmap(g.init))(keys)
         it = jax.jit(jax.vmap(g.iteration))
-        c, r = time_call(it, states, repeats=3)
+        c, r = time_call(it, states, repeats=repeats)
         rows.append({"part": "whole iteration", "seeds": K, "compile_s": c, "run_s": r,
                      "seed_iterations_per_s": K / r})
         print(rows[-1], flush=True)

@@ -48,7 +48,7 @@ def _worker(kind: str, arg: int, repeats: int) -> dict:
     if kind == "gps":
         import bench_gps
 
-        r = bench_gps.run((arg,), parts=False)[0]
+        r = bench_gps.run((arg,), parts=False, repeats=repeats)[0]
         return {"compile_s": r["compile_s"], "run_s": r["run_s"], "rate": r["seed_iterations_per_s"],
                 "unit": "seed-iterations/s", "device": str(jax.devices()[0].device_kind)}
     raise ValueError(kind)
