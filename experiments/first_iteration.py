@@ -38,22 +38,37 @@ def seed_rows(metrics: dict) -> np.ndarray:
     return np.stack(cols + [np.asarray(metrics["accepted"], np.float64)], axis=1)
 
 
+def condition_rows(metrics: dict) -> np.ndarray:
+    """[K, N, len(COLUMNS) + 1]: each column per seed and condition (a per-seed value, as the
+    policy fit's loss, repeated over the conditions), then accepted as 0/1."""
+    K, N = np.shape(metrics["ilqg_cost_before"])[:2]
+    per = lambda a: np.broadcast_to(np.asarray(a, np.float64).reshape(K, -1), (K, N))
+    return np.stack([per(metrics[c]) for c in COLUMNS] + [per(metrics["accepted"])], axis=2)
+
+
 @app.command()
 def main(seeds: int = typer.Option(10, min=1, help="Seeds, vmapped."),
          seed: int = typer.Option(0, min=0, help="First seed."),
          iterations: int = typer.Option(1, min=1, help="Iterations to run."),
-         set_: List[str] = typer.Option([], "--set", help="SECTION.FIELD=VALUE, as pour.py's.")) -> None:
+         set_: List[str] = typer.Option([], "--set", help="SECTION.FIELD=VALUE, as pour.py's."),
+         per_condition: bool = typer.Option(False, "--per-condition",
+                                            help="A row per condition, not the maximum over them.")) -> None:
     rig_cfg, task_cfg, gps_cfg = ex.apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), set_)
     progs = ex.build_programs(rig_cfg, task_cfg, gps_cfg, seeds)
     state = progs.init(ex.seed_keys(seed, seeds))
-    typer.echo(f"first iterations, {seeds} seeds from {seed}, --set {' '.join(set_) or '(none)'}; "
-               "max over conditions of |value|\n")
-    typer.echo("| iteration | seed | " + " | ".join(COLUMNS) + " | kept |\n|" + "---:|" * (len(COLUMNS) + 3))
+    what = "per condition" if per_condition else "max over conditions of |value|"
+    typer.echo(f"first iterations, {seeds} seeds from {seed}, --set {' '.join(set_) or '(none)'}; {what}\n")
+    head = "| iteration | seed | " + ("condition | " if per_condition else "")
+    typer.echo(head + " | ".join(COLUMNS) + " | kept |\n|" + "---:|" * (len(COLUMNS) + 3 + per_condition))
     for i in range(iterations):
         state, m = progs.iteration(state)
-        for k, row in enumerate(seed_rows(jax.device_get(m))):
-            vals = " | ".join(f"{v:.3g}" for v in row[:-1])
-            typer.echo(f"| {i + 1} | {seed + k} | {vals} | {'yes' if row[-1] else 'no'} |")
+        m = jax.device_get(m)
+        rows = condition_rows(m) if per_condition else seed_rows(m)[:, None]
+        for k, seed_rows_k in enumerate(rows):
+            for c, row in enumerate(seed_rows_k):
+                vals = " | ".join(f"{v:.3g}" for v in row[:-1])
+                cond = f"{c} | " if per_condition else ""
+                typer.echo(f"| {i + 1} | {seed + k} | {cond}{vals} | {'yes' if row[-1] else 'no'} |")
 
 
 if __name__ == "__main__":

@@ -531,6 +531,21 @@ def test_first_iteration_rows_by_hand():
     np.testing.assert_array_equal(rows, np.c_[np.array(want), [1.0, 0.0]])
 
 
+def test_first_iteration_condition_rows_by_hand():
+    """experiments/first_iteration.py --per-condition: each diagnostic per seed and condition
+    as it is (signed; a [K] one repeated over the conditions), then kept as 0/1."""
+    fi = experiment_script("first_iteration")
+    m = {c: np.array([[1.0, -5.0, 2.0], [0.5, 3.0, -4.0]]) * (i + 1) for i, c in enumerate(fi.COLUMNS)}
+    m["policy_loss"] = np.array([7.0, 1e16])
+    m["accepted"] = np.array([True, False])
+    rows = fi.condition_rows(m)
+    assert rows.shape == (2, 3, len(fi.COLUMNS) + 1)
+    for k in range(2):
+        for c in range(3):
+            want = [m[col][k] if col == "policy_loss" else m[col][k, c] for col in fi.COLUMNS]
+            np.testing.assert_array_equal(rows[k, c], want + [1.0 - k])
+
+
 def test_fit_drift_is_zero_from_a_fresh_optimizer_and_not_with_momentum():
     """experiments/fit_drift.py: refitted onto its own commands, a policy's gradient is zero, so
     from a fresh Adam state it stays exactly where it is; with the momentum of an earlier fit
