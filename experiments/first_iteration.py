@@ -64,8 +64,8 @@ def main(seeds: int = typer.Option(10, min=1, help="Seeds, vmapped."),
         state, m = progs.iteration(state)
         m = jax.device_get(m)
         rows = condition_rows(m) if per_condition else seed_rows(m)[:, None]
-        for k, seed_rows_k in enumerate(rows):
-            for c, row in enumerate(seed_rows_k):
+        for k, per_seed in enumerate(rows):
+            for c, row in enumerate(per_seed):
                 vals = " | ".join(f"{v:.3g}" for v in row[:-1])
                 cond = f"{c} | " if per_condition else ""
                 typer.echo(f"| {i + 1} | {seed + k} | {cond}{vals} | {'yes' if row[-1] else 'no'} |")

@@ -62,8 +62,7 @@ class Programs:
                 _sds((K,) + key.shape[1:], key.dtype, self.mesh))
         if self.mesh is None:
             t0 = time.perf_counter()
-            entry = stored.stored(self.store, stored.program_key(self.key, "evaluate", E),
-                                  lambda: stored.export_flat(fn, *args))
+            entry = stored.traced(self.store, (self.key, "evaluate", E), fn, *args)
             c, t = stored.Flat(entry), time.perf_counter() - t0
         else:  # the fills whole on every device, params, keys and errors split by seed
             split, whole = sh.seeds_sharding(self.mesh), sh.NamedSharding(self.mesh, sh.P())
@@ -130,9 +129,8 @@ def _init_entry(rig_cfg, task_cfg, gps_cfg, seeds: int, store) -> stored.Entry:
     """The one-device init program, vmapped over seeds, from the store or traced anew: its
     result's shape is the state's (what a checkpoint restores to, known before compiling)."""
     gps = _gps(rig_cfg, task_cfg, gps_cfg)
-    return stored.stored(store, stored.program_key(rig_cfg, task_cfg, gps_cfg, seeds, "init"),
-                         lambda: stored.export_flat(jax.vmap(lambda key: gps.init(key)),
-                                                    _keys_shape(seeds)))
+    return stored.traced(store, (rig_cfg, task_cfg, gps_cfg, seeds, "init"),
+                         jax.vmap(lambda key: gps.init(key)), _keys_shape(seeds))
 
 
 @functools.lru_cache(maxsize=8)
@@ -201,10 +199,9 @@ def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, store)
     gps = _gps(rig_cfg, task_cfg, gps_cfg)
     init = _init_entry(rig_cfg, task_cfg, gps_cfg, seeds, store)
     state_shape = stored.out_shape(init)
-    it_key = stored.program_key(rig_cfg, task_cfg, gps_cfg, seeds, "iteration")
     # the iteration is traced (or loaded) and compiled on a thread while init compiles here
-    iteration = _Background(lambda: stored.Flat(stored.stored(
-        store, it_key, lambda: stored.export_flat(jax.vmap(gps.iteration), state_shape))))
+    iteration = _Background(lambda: stored.Flat(stored.traced(
+        store, (rig_cfg, task_cfg, gps_cfg, seeds, "iteration"), jax.vmap(gps.iteration), state_shape)))
     init_c = stored.Flat(init)
     return Programs(init=init_c, iteration=iteration.result(), evaluate_fn=gps.evaluate,
                     state_shape=state_shape, compile_s=time.perf_counter() - t0,

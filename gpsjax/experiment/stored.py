@@ -169,3 +169,9 @@ def stored(store: Optional[Path], key: str, trace: Callable[[], Entry]) -> Entry
         entry = trace()
         save(store, key, entry)
     return entry
+
+
+def traced(store: Optional[Path], parts: tuple, fn: Callable, *args) -> Entry:
+    """fn(*args)'s entry under program_key(*parts): from the store, or traced and exported
+    (export_flat) and saved there."""
+    return stored(store, program_key(*parts), lambda: export_flat(fn, *args))
