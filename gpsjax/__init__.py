@@ -6,11 +6,34 @@ and the mass balance of the rig is checked to 1e-3 g over thousands of physics
 steps; float32 is not enough for either. Importing gpsjax therefore turns on
 ``jax_enable_x64`` before any array is made.
 
+On a GPU the rollouts are 2,500 dependent physics steps, so their time is the
+launches, not the arithmetic. Importing gpsjax therefore also adds XLA's command
+buffers for while loops and conditionals (CUDA graphs; ``GPU_XLA_FLAGS``) to
+``XLA_FLAGS``, unless that already names ``xla_gpu_enable_command_buffer`` or
+``GPSJAX_XLA_DEFAULTS=1`` asks for XLA's own defaults. It must happen before
+JAX starts its backend, so import gpsjax before making any array. The CPU
+ignores these flags; on an H200 they made the rig at batch 10 1.55x faster and
+changed a run's numbers at float64 rounding (BENCHMARKS.md, 2026-12-20).
+
 ``gpsjax.load_policy(run_dir, seed=0, step=None)``: a trained run's policy
 (``gpsjax.trained``; imported on first use).
 """
 
-import jax
+import os
+
+GPU_XLA_FLAGS = ("--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,"
+                 "CONDITIONAL --xla_gpu_graph_min_graph_size=1")
+
+
+def _add_gpu_flags(environ=os.environ) -> None:
+    flags = environ.get("XLA_FLAGS", "")
+    if environ.get("GPSJAX_XLA_DEFAULTS", "0") != "1" and "xla_gpu_enable_command_buffer" not in flags:
+        environ["XLA_FLAGS"] = f"{flags} {GPU_XLA_FLAGS}".strip()
+
+
+_add_gpu_flags()
+
+import jax  # noqa: E402  (after XLA_FLAGS: the backend reads them when it starts)
 
 jax.config.update("jax_enable_x64", True)
 

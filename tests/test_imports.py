@@ -13,6 +13,7 @@ crosses one fails here.
 from __future__ import annotations
 
 import ast
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -142,3 +143,33 @@ def test_importing_the_library_loads_no_cli_package(package):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=PKG.parent, check=True)
     assert out.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_the_gpu_flags_are_added_unless_the_user_chose():
+    """gpsjax adds its command-buffer flags to XLA_FLAGS, keeps the user's other flags, and
+    leaves XLA_FLAGS alone where it already names the command buffers or
+    GPSJAX_XLA_DEFAULTS=1."""
+    from gpsjax import GPU_XLA_FLAGS, _add_gpu_flags
+
+    env = {}
+    _add_gpu_flags(env)
+    assert env["XLA_FLAGS"] == GPU_XLA_FLAGS
+    env = {"XLA_FLAGS": "--xla_dump_to=/tmp/d"}
+    _add_gpu_flags(env)
+    assert env["XLA_FLAGS"] == "--xla_dump_to=/tmp/d " + GPU_XLA_FLAGS
+    for env in ({"XLA_FLAGS": "--xla_gpu_enable_command_buffer="}, {"GPSJAX_XLA_DEFAULTS": "1"}):
+        before = dict(env)
+        _add_gpu_flags(env)
+        assert env == before
+
+
+def test_importing_gpsjax_sets_the_flags_before_the_backend_starts():
+    """In a fresh interpreter the flags are in XLA_FLAGS once gpsjax is imported, and the
+    backend (the CPU here, which ignores GPU flags) still starts and computes."""
+    code = ("import os, gpsjax, jax.numpy as jnp; "
+            "assert gpsjax.GPU_XLA_FLAGS in os.environ['XLA_FLAGS']; print(float(jnp.ones(3).sum()))")
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "GPSJAX_XLA_DEFAULTS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         cwd=PKG.parent)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "3.0"
