@@ -4,7 +4,8 @@
 
 For each seed count K the whole iteration is timed as one program (jit of vmap over
 seeds); for each count in --parts-seeds (default 1) its three parts are jitted (vmapped
-over that many seeds) and timed apart, to show which part grows with the batch. All on the
+over that many seeds) and timed apart, the inner loop also with 1 Adam step per policy
+fit (so the fits' own share is the difference), to show which part grows with the batch. All on the
 init state: a run's later iterations take longer (bench_states.py). Writes
 benchmarks/gps[_<platform>].json and .md.
 """
@@ -12,6 +13,7 @@ benchmarks/gps[_<platform>].json and .md.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import gpsjax  # noqa: F401
 import jax
@@ -65,13 +67,18 @@ def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3) -> list[dict]:
         dyn = fit(state, key)[0]
         c, r = time_call(jax.jit(jax.vmap(g.inner_loop)), state, dyn, key, repeats=3)
         rows.append({"part": "inner loop (10 x iLQG + policy fit)", "seeds": K, "compile_s": c, "run_s": r})
+        # the same with 1 Adam step per policy fit: the difference is the fits' 10 x 199 steps
+        one = _gps(dataclasses.replace(cfg, policy_fit=dataclasses.replace(cfg.policy_fit, num_steps=1)))
+        c, r = time_call(jax.jit(jax.vmap(one.inner_loop)), state, dyn, key, repeats=3)
+        rows.append({"part": "inner loop with 1 Adam step per policy fit", "seeds": K, "compile_s": c,
+                     "run_s": r})
         # as the iteration collects: new and held policy, and the new one on the eval draws
         both = jax.jit(jax.vmap(lambda s, k: g.collect(s.params, k, s.params, s.eval_key)))
         c, r = time_call(both, state, key, repeats=3)
         S, D = cfg.samples_per_iteration, cfg.eval_draws
         rows.append({"part": f"rollouts (new and held policy 1 + {S} each, new on {D} eval draws, "
                              f"per condition)", "seeds": K, "compile_s": c, "run_s": r})
-        for row in rows[-3:]:
+        for row in rows[-4:]:
             print(row, flush=True)
     return rows
 

@@ -4,7 +4,8 @@
 # under XLA's defaults instead. (This script's first version compared a 5-iteration pour.py with
 # and without them on 2026-12-20: BENCHMARKS.md.)
 #   1. the rig at batch 10 and one GPS iteration for one seed;
-#   2. the iteration's parts (dynamics fit, inner loop, rollouts) at one seed (bench_gps.py);
+#   2. the iteration's parts (dynamics fit, inner loop with and without the policy fits' Adam steps,
+#      rollouts) at 1 and 1,024 seeds (bench_gps.py);
 #   3. seeds 1 to 4,096 in one bench_speed run (the seed-scaling figure);
 #   4. under XLA's defaults: 1,024 seeds, to compare with 3.
 # Each step runs only if at least its allowance is left; each bench_speed row is a fresh process.
@@ -33,7 +34,7 @@ step() {
 b() { local t=$1 d=$2; shift 2; step "$t" "$d" python3 experiments/bench_speed.py --timeout "$t" "$@"; }
 nvidia-smi --query-gpu=name,memory.total,memory.used --format=csv >> "$L" 2>&1
 b 100 0 --name speed_g1 --batches 10 --seeds 1 --repeats 3
-step 90 0 python3 experiments/bench_gps.py --seeds '' --parts-seeds 1
+step 150 0 python3 experiments/bench_gps.py --seeds '' --parts-seeds 1,1024
 b 290 0 --name speed_gscale --batches '' --seeds 1,16,64,256,1024,4096 --repeats 1
 b 70 1 --name speed_gdef1024 --batches '' --seeds 1024 --repeats 1
 echo "== $(date +%T) done" >> "$L"

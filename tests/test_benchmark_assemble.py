@@ -29,3 +29,15 @@ def test_notes_replace_follow_and_omit(tmp_path, monkeypatch):
     assert bm.replaced_by_notes(["speed", "gps"]) == [
         "benchmarks/speed_pour.md (benchmarks/notes/speed_pour.md)",
         "benchmarks/speed_x.md (benchmarks/notes/speed_x.md)"]
+
+
+def test_seed_rows_from_a_device_log():
+    """seed_figure_from_log reads bench_speed's `gps K new {...}` lines, the last of a seed
+    count winning, and nothing else of the log."""
+    sf = experiment_script("seed_figure_from_log")
+    log = ["== 03:45 bench_speed ...", "rig 10 new {'compile_s': 8.6, 'run_s': 0.17, 'rate': 1.5e5}",
+           "gps 1 new {'compile_s': 29.1, 'run_s': 0.3176, 'rate': 3.15, 'unit': 'seed-iterations/s'}",
+           "gps 16 new {'compile_s': 28.6, 'run_s': 0.645, 'rate': 24.8}",
+           "gps 1 new {'compile_s': 28.0, 'run_s': 0.3088, 'rate': 3.24}", "gps 4096 new failed"]
+    assert sf.seed_rows(log) == [{"seeds": 1, "new_rate": 3.24, "old_rate": None},
+                                 {"seeds": 16, "new_rate": 24.8, "old_rate": None}]

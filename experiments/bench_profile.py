@@ -1,0 +1,133 @@
+"""Where one GPS iteration's device time goes, by the line of source that made each kernel.
+
+    python experiments/bench_profile.py [--seeds 1024] [--top 30]
+
+Traces the jitted, vmapped iteration (on the init state of K seeds, as bench_gps) with
+jax.profiler, sums the device's kernel time by the source line in each kernel's HLO
+metadata (from the compiled program's text: a fusion's line is its root's), and by file.
+A GPU's trace holds one event per kernel; the CPU's holds none (XLA:CPU runs the program
+as one event), so on the CPU only the program's total is reported. For the per-kernel view
+run it with XLA_FLAGS=--xla_gpu_enable_command_buffer= (no CUDA graphs: a graph's kernels
+can be hidden from the trace). Writes benchmarks/profile[_<platform>].json and .md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import re
+import tempfile
+
+import gpsjax  # noqa: F401
+import jax
+
+import bench_gps
+from bench_common import machine, write
+from gpsjax.gps import GPSConfig
+
+COLUMNS = ["where", "kernels", "device_ms", "share"]
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{([^}]*)\}")
+_ROW = re.compile(r'^(\d+) (?:"(.*)"|\{(.*)\})$')
+_FIELD = re.compile(r'(\w+)=("[^"]*"|\S+)')
+
+
+def _tables(hlo_text: str) -> dict[str, dict[int, object]]:
+    """The text's FileNames, FunctionNames, FileLocations and StackFrames tables."""
+    tables, cur = {}, None
+    for line in hlo_text.splitlines():
+        if line in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"):
+            cur = tables.setdefault(line, {})
+            continue
+        m = _ROW.match(line) if cur is not None else None
+        if not m:
+            cur = None if not line.strip() else cur
+            continue
+        cur[int(m.group(1))] = m.group(2) if m.group(2) is not None else {
+            k: v.strip('"') for k, v in _FIELD.findall(m.group(3))}
+    return tables
+
+
+def _short(path: str) -> str:
+    for root in ("gpsjax/", "flax/", "optax/", "mujoco/", "jax/"):
+        if root in path:
+            return root + path.split(root, 1)[1]
+    return path
+
+
+def source_lines(hlo_text: str) -> dict[str, str]:
+    """Instruction name -> "file:line (function)" of the innermost frame of its metadata's
+    stack (the file's path from gpsjax/, flax/, optax/, mujoco/ or jax/ on; "?" without
+    one), for every instruction of the compiled program's HLO text."""
+    t = _tables(hlo_text)
+    files, funcs = t.get("FileNames", {}), t.get("FunctionNames", {})
+    locs, frames = t.get("FileLocations", {}), t.get("StackFrames", {})
+    out = {}
+    for line in hlo_text.splitlines():
+        m = _INSTR.match(line)
+        if not m:
+            continue
+        meta = dict(_FIELD.findall(m.group(2)))
+        frame = frames.get(int(meta.get("stack_frame_id", "0")))
+        loc = locs.get(int(frame["file_location_id"])) if frame else None
+        out[m.group(1)] = "?" if loc is None else (
+            f"{_short(files.get(int(loc['file_name_id']), '?'))}:{loc['line']} "
+            f"({funcs.get(int(loc['function_name_id']), '?')})")
+    return out
+
+
+def device_events(trace_dir: str) -> list[dict]:
+    """The complete ('X') events of the trace's device processes (those not named /host)."""
+    f = glob.glob(f"{trace_dir}/**/*.trace.json.gz", recursive=True)[0]
+    ev = json.load(gzip.open(f))
+    ev = ev["traceEvents"] if isinstance(ev, dict) else ev
+    procs = {e["pid"]: e["args"]["name"] for e in ev if e.get("ph") == "M" and e.get("name") == "process_name"}
+    device = {p for p, n in procs.items() if "/host" not in n.lower()}
+    return [e for e in ev if e.get("ph") == "X" and e.get("pid") in device]
+
+
+def summarize(events: list[dict], where: dict[str, str], top: int) -> list[dict]:
+    """Device time by source line and by file, the largest first (top of each)."""
+    total = sum(e.get("dur", 0) for e in events) or 1.0
+    rows = []
+    for key in (lambda s: s, lambda s: s.split(":", 1)[0] + " (whole file)"):
+        dur, n = collections.Counter(), collections.Counter()
+        for e in events:
+            name = e.get("args", {}).get("hlo_op") or e["name"]
+            w = key(where.get(name, where.get(name.split(".")[0], "? (" + name[:40] + ")")))
+            dur[w] += e.get("dur", 0)
+            n[w] += 1
+        rows += [{"where": w, "kernels": n[w], "device_ms": d / 1e3, "share": f"{d / total:.1%}"}
+                 for w, d in dur.most_common(top)]
+    return rows
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", type=int, default=1024)
+    p.add_argument("--top", type=int, default=30)
+    a = p.parse_args()
+    g = bench_gps._gps(GPSConfig())
+    states = jax.jit(jax.vmap(g.init))(jax.random.split(jax.random.PRNGKey(0), a.seeds))
+    it = jax.jit(jax.vmap(g.iteration))
+    compiled = it.lower(states).compile()
+    where = source_lines(compiled.as_text())
+    jax.block_until_ready(compiled(states))
+    d = tempfile.mkdtemp()
+    with jax.profiler.trace(d, create_perfetto_trace=True):
+        jax.block_until_ready(compiled(states))
+    events = device_events(d)
+    rows = summarize(events, where, a.top)
+    total = sum(e.get("dur", 0) for e in events) / 1e3
+    plat = jax.devices()[0].platform
+    print(write("profile", rows, COLUMNS, f"One GPS iteration's device time by source line, "
+                f"{a.seeds} seeds ({plat})", suffix="" if plat == "cpu" else f"_{plat}",
+                note=f"{len(events)} device events, {total:.1f} ms of kernel time in all; "
+                     f"{len(where)} HLO instructions with metadata."))
+    print(machine())
+
+
+if __name__ == "__main__":
+    main()
