@@ -2,6 +2,8 @@
 hand-written notes in benchmarks/notes/ (a note replaces its file, an .after note follows it,
 an empty note leaves the file out, a part's GPU files come after its CPU ones)."""
 
+from pathlib import Path
+
 from conftest import experiment_script
 
 
@@ -41,3 +43,25 @@ def test_seed_rows_from_a_device_log():
            "gps 1 new {'compile_s': 28.0, 'run_s': 0.3088, 'rate': 3.24}", "gps 4096 new failed"]
     assert sf.seed_rows(log) == [{"seeds": 1, "new_rate": 3.24, "old_rate": None},
                                  {"seeds": 16, "new_rate": 24.8, "old_rate": None}]
+
+
+def _traced_probe(x):
+    import jax.numpy as jnp
+
+    return jnp.sin(x) * 3.0  # the line test_profile_maps_kernels_to_source_lines looks for
+
+
+def test_profile_maps_kernels_to_source_lines(monkeypatch):
+    """bench_profile.source_lines finds, in a compiled program's HLO text, the file, line and
+    function that made each instruction."""
+    import inspect
+
+    import jax
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "experiments"))
+    bp = experiment_script("bench_profile")
+    text = jax.jit(_traced_probe).lower(jax.numpy.ones(5)).compile().as_text()
+    where = bp.source_lines(text)
+    line = inspect.getsourcelines(_traced_probe)[1] + 3
+    assert f"test_benchmark_assemble.py:{line} (_traced_probe)" in {w.rsplit("/", 1)[-1] for w in where.values()}
+    assert bp.summarize([], where, 5) == []
