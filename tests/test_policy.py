@@ -29,7 +29,7 @@ _HI = np.array([np.pi, 300.0, 5.0, 400.0] * 4)
 # Compiled once per shape and reused across tests: compiling, not running, is what costs here.
 fit_jit = jax.jit(fit_policy, static_argnames="config")
 regress_jit = jax.jit(regress_policy, static_argnames="config")
-draw_jit = jax.jit(draw_samples, static_argnums=4)
+draw_jit = jax.jit(draw_samples, static_argnums=(4, 6))
 init_jit = jax.jit(init_policy, static_argnames=("std_floor", "hidden_bias", "kernel_scale", "bias_init"))
 SMALL = PolicyFitConfig(num_steps=10, samples_per_point=3, batch_size=None)
 MINI_PREC = dataclasses.replace(SMALL, use_precision=True, batch_size=7)
@@ -152,14 +152,18 @@ def test_policy_linearize_matches_analytic_jacobian():
 # ---------------------------------------------------------------- the samples
 
 
-def test_draw_samples_mean_covariance_and_exact_labels():
+@pytest.mark.parametrize("noise_dtype", ["float64", "float32"])
+def test_draw_samples_mean_covariance_and_exact_labels(noise_dtype):
+    """In either noise precision: float64 points, the labels exactly the local controller's,
+    the standardized residuals N(0, I) and independent between (n, t)."""
     rng = np.random.default_rng(4)
     N, T, dx, du, S = 2, 3, 3, 2, 20000
     X_hat = rng.uniform(_LO[:dx], _HI[:dx], (N, T, dx))
     U_hat = rng.normal(size=(N, T, du))
     K = rng.normal(size=(N, T, du, dx))
     scale = np.array([0.01, 1.0, 30.0])  # radians, grams: very different units
-    x, u = draw_jit(jax.random.key(4), X_hat, U_hat, K, S, scale)
+    x, u = draw_jit(jax.random.key(4), X_hat, U_hat, K, S, scale, noise_dtype)
+    assert x.dtype == u.dtype == jnp.float64
     assert x.shape == (N, T, S, dx) and u.shape == (N, T, S, du)
     x, u = np.asarray(x), np.asarray(u)
     # labels: exactly the local controller (up to float64 rounding)
@@ -275,7 +279,8 @@ def test_fit_metrics_match_numpy_reference(cfg):
     p1, _, m = fit_jit(params, init_opt_state(params, cfg), X_hat, U_hat, K, jax.random.key(11), cfg, prec)
     # rebuild the same training set from the same key split, then the losses from the formulas
     k_samples, _ = jax.random.split(jax.random.key(11))
-    xs, us = draw_jit(k_samples, X_hat, U_hat, K, cfg.samples_per_point, cfg.sample_scale * params.x_std)
+    xs, us = draw_jit(k_samples, X_hat, U_hat, K, cfg.samples_per_point, cfg.sample_scale * params.x_std,
+                      cfg.sample_dtype)
     x = np.concatenate([X_hat[:, :, None], np.asarray(xs)], axis=2)
     u = np.concatenate([U_hat[:, :, None], np.asarray(us)], axis=2)
     u_std = np.asarray(params.u_std)
@@ -332,15 +337,18 @@ def test_precision_weighting_gives_the_weighted_mean():
     np.testing.assert_allclose(policy_apply(p, X1[0]), 0.8, atol=0.02)
 
 
-def test_jit_equals_eager():
-    cfg = MINI_PREC  # the optional paths at once: minibatches and precision weights
+@pytest.mark.parametrize("sample_dtype,rtol", [("float64", 1e-10), ("float32", 1e-6)])
+def test_jit_equals_eager(sample_dtype, rtol):
+    """The fit jitted and eager agree. With float32 noise only to float32's precision: a
+    fused float32 inverse erf may round a sample's noise differently by an ulp (1e-7)."""
+    cfg = dataclasses.replace(MINI_PREC, sample_dtype=sample_dtype)  # minibatches and weights
     X_hat, U_hat, K, prec = _small_problem(14)
     params = init_jit(jax.random.key(14), X_hat, U_hat)
     args = (params, init_opt_state(params, cfg), X_hat, U_hat, K, jax.random.key(15), cfg, prec)
     out_jit = fit_jit(*args)
     with jax.disable_jit():
         out_eager = fit_policy(*args)
-    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12), out_jit, out_eager)
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=rtol, atol=1e-12), out_jit, out_eager)
     assert float(out_jit[2]["final_loss"]) < float(out_jit[2]["initial_loss"])
 
 
@@ -437,6 +445,8 @@ def test_bad_shapes_raise():
         policy_apply(params, X_hat[0, 0, :-1])
     with pytest.raises(ValueError, match="scale"):
         draw_samples(key, X_hat, U_hat, K, 3, np.ones(2))
+    with pytest.raises(ValueError, match="sample_dtype"):
+        PolicyFitConfig(sample_dtype="bfloat16")
     with pytest.raises(ValueError, match="std_floor"):
         init_policy(key, X_hat, U_hat, std_floor=0.0)
     with pytest.raises(ValueError, match="share"):

@@ -49,7 +49,9 @@ def _inputs(seed):
 def _same(a, b):
     la, ta = jax.tree.flatten(a)
     lb, tb = jax.tree.flatten(b)
-    return ta == tb and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+    # NaN where both hold it is the same (held_eval_errors is NaN until an iteration keeps a policy)
+    eq = lambda x, y: np.array_equal(x, y, equal_nan=x.dtype.kind in "fc")
+    return ta == tb and all(eq(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
 
 
 def test_a_loaded_program_equals_the_traced_function(tmp_path):

@@ -13,7 +13,8 @@ STEP_RULES = ("kl", "legacy")
 # What a run's config means where it lacks these fields: it was made before they existed,
 # when the algorithm ran without them (read by scripts that rebuild a GPSConfig from JSON).
 ABSENT_FIELDS = {"sample_held": False, "exact_history": False, "dynamics.mean": "posterior",
-                 "relative_labels": False, "reject_predicted_worse": False}
+                 "relative_labels": False, "reject_predicted_worse": False,
+                 "policy_fit.sample_dtype": "float64"}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -39,6 +39,7 @@ from gpsjax.config import check_bools, check_choice, check_ints, check_numbers, 
 from gpsjax.policy.network import PolicyParams, policy_apply
 
 _OPTIMIZERS = ("adam", "sgd")
+_SAMPLE_DTYPES = ("float32", "float64")
 
 # The status of a fit (metrics["status"], [] int32), numbered as the dynamics fit's.
 STATUS_OK = 0
@@ -58,6 +59,11 @@ class PolicyFitConfig:
     use_precision: weight each error by its controller's precision (``precision``
       argument of :func:`fit_policy`, required then).
     optimizer: "adam" (default) or "sgd".
+    sample_dtype: "float64" (default) or "float32": the precision in which the samples'
+      standard normal noise is drawn (then scaled and added to x_hat in float64). The noise
+      only spreads the points, so float32's 24 bits would do; it takes half the random bits
+      and a cheaper inverse erf, and in float64 the draws were about 17 % of a CPU
+      iteration (docs/study.md, "float32 sample noise").
     batch_size: points per step, at most all of them (consecutive windows of a walk through
       the points, minibatch_indices, so none repeats before all were used); None: the
       full batch every step. The default, 1024, is about a tenth of the paper's
@@ -73,6 +79,7 @@ class PolicyFitConfig:
     use_precision: bool = False
     optimizer: str = "adam"
     batch_size: int | None = 1024
+    sample_dtype: str = "float64"
 
     def __post_init__(self):
         check_ints(self, ("num_steps",))
@@ -81,6 +88,7 @@ class PolicyFitConfig:
         check_numbers(self, ("sample_scale",), positive=False)
         check_bools(self, ("use_precision",))
         check_choice(self, "optimizer", _OPTIMIZERS)
+        check_choice(self, "sample_dtype", _SAMPLE_DTYPES)
         check_optional_ints(self, ("batch_size",))
 
 
@@ -95,9 +103,11 @@ def init_opt_state(params: PolicyParams, config: PolicyFitConfig) -> optax.OptSt
     return make_optimizer(config).init(params.net)
 
 
-def _draw_point(key, x_hat, u_hat, K, S, scale):
-    """x_hat: [dx], u_hat: [du], K: [du, dx], scale: [dx] -> x: [S, dx], u: [S, du]."""
-    x = x_hat + scale * jax.random.normal(key, (S, x_hat.shape[-1]), x_hat.dtype)
+def _draw_point(key, x_hat, u_hat, K, S, scale, noise_dtype):
+    """x_hat: [dx], u_hat: [du], K: [du, dx], scale: [dx] -> x: [S, dx], u: [S, du]; the
+    standard normal noise drawn in noise_dtype."""
+    z = jax.random.normal(key, (S, x_hat.shape[-1]), noise_dtype).astype(x_hat.dtype)
+    x = x_hat + scale * z
     u = u_hat + (x - x_hat) @ K.T
     return x, u
 
@@ -117,11 +127,13 @@ def _check_trajectories(X_hat, U_hat, K, dx=None):
 
 
 def draw_samples(
-    key: jax.Array, X_hat: jax.Array, U_hat: jax.Array, K: jax.Array, S: int, scale: jax.Array
+    key: jax.Array, X_hat: jax.Array, U_hat: jax.Array, K: jax.Array, S: int, scale: jax.Array,
+    noise_dtype=None,
 ) -> tuple[jax.Array, jax.Array]:
     """S samples around each trajectory point, labelled by the gains.
 
-    X_hat: [N, T, dx]; U_hat: [N, T, du]; K: [N, T, du, dx]; scale: [dx] (std per entry).
+    X_hat: [N, T, dx]; U_hat: [N, T, du]; K: [N, T, du, dx]; scale: [dx] (std per entry);
+    noise_dtype: the dtype the standard normal noise is drawn in (default X_hat's).
     Returns x: [N, T, S, dx] ~ N(x_hat_t, diag(scale^2)) and
     u: [N, T, S, du] = u_hat_t + K_t (x - x_hat_t).
     """
@@ -132,7 +144,8 @@ def draw_samples(
     if scale.shape != (dx,):
         raise ValueError(f"scale must be [dx] = [{dx}], got shape {scale.shape}")
     keys = jax.random.split(key, (N, T))
-    draw = lambda k, xh, uh, Kt: _draw_point(k, xh, uh, Kt, S, scale)
+    noise_dtype = X_hat.dtype if noise_dtype is None else jnp.dtype(noise_dtype)
+    draw = lambda k, xh, uh, Kt: _draw_point(k, xh, uh, Kt, S, scale, noise_dtype)
     return jax.vmap(jax.vmap(draw))(keys, X_hat, U_hat, K)
 
 
@@ -161,7 +174,7 @@ def training_set(
         if precision.shape != (N, T, du, du):
             raise ValueError(f"precision must be [N, T, du, du] = {(N, T, du, du)}, got shape {precision.shape}")
     S = config.samples_per_point
-    xs, us = draw_samples(key, X_hat, U_hat, K, S, config.sample_scale * params.x_std)
+    xs, us = draw_samples(key, X_hat, U_hat, K, S, config.sample_scale * params.x_std, config.sample_dtype)
     x = jnp.concatenate([X_hat[:, :, None], xs], axis=2).reshape(-1, dx)
     u = jnp.concatenate([U_hat[:, :, None], us], axis=2).reshape(-1, du)
     if not config.use_precision:
