@@ -3,23 +3,26 @@
 # gpsjax turns XLA's command buffers on by itself (gpsjax/__init__.py); GPSJAX_XLA_DEFAULTS=1 runs
 # under XLA's defaults instead. (This script's first version compared a 5-iteration pour.py with
 # and without them on 2026-12-20: BENCHMARKS.md.)
-#   1. the rig at batch 10 and one GPS iteration for one seed;
-#   2. the iteration's parts (dynamics fit, inner loop with and without the policy fits' Adam steps,
+#   1. where 1,024 seeds' iteration spends its kernel time, by source line (bench_profile.py,
+#      without command buffers, so that the trace holds every kernel);
+#   2. the rig at batch 10 and one GPS iteration for one seed;
+#   3. the iteration's parts (dynamics fit, inner loop with and without the policy fits' Adam steps,
 #      rollouts) at 1 and 1,024 seeds (bench_gps.py);
-#   3. seeds 1 to 4,096 in one bench_speed run (the seed-scaling figure);
-#   4. under XLA's defaults: 1,024 seeds, to compare with 3.
+#   4. seeds 1 to 4,096 in one bench_speed run (the seed-scaling figure; 4,096 ran out of memory
+#      on 2026-12-20);
+#   5. under XLA's defaults: 1,024 seeds, to compare with 4.
 # Each step runs only if at least its allowance is left; each bench_speed row is a fresh process.
 #
 # Usage (on the device, in the repository root, with the wheels installed and the repository on
 # PYTHONPATH, as ../shared/device/README.md says):   experiments/device_speed.sh SECONDS
-# Writes under $OUT: log.txt and all.tgz (benchmarks/speed_g*, benchmarks/gps_gpu*,
+# Writes under $OUT: log.txt and all.tgz (benchmarks/speed_g*, benchmarks/gps_gpu*, profile_gpu*,
 # docs/figures/speed_g*), re-made after every step so that a cut-off call keeps what finished.
 set -u
 end=$(( $(date +%s) + $1 ))
 export PYTHONUNBUFFERED=1
 O=$(mktemp -d); L="$OUT/log.txt"  # O: what comes back
 pack() {
-  cp benchmarks/speed_g* benchmarks/gps_gpu* docs/figures/speed_g* "$O/" 2>/dev/null
+  cp benchmarks/speed_g* benchmarks/gps_gpu* benchmarks/profile_gpu* docs/figures/speed_g* "$O/" 2>/dev/null
   tar czf "$OUT/all.tgz.part" -C "$O" . && mv "$OUT/all.tgz.part" "$OUT/all.tgz"
 }
 # step SECONDS DEFAULTS CMD...: CMD with GPSJAX_XLA_DEFAULTS=DEFAULTS within SECONDS, if that much is left
@@ -33,6 +36,7 @@ step() {
 }
 b() { local t=$1 d=$2; shift 2; step "$t" "$d" python3 experiments/bench_speed.py --timeout "$t" "$@"; }
 nvidia-smi --query-gpu=name,memory.total,memory.used --format=csv >> "$L" 2>&1
+XLA_FLAGS=--xla_gpu_enable_command_buffer= step 150 0 python3 experiments/bench_profile.py --seeds 1024
 b 100 0 --name speed_g1 --batches 10 --seeds 1 --repeats 3
 step 150 0 python3 experiments/bench_gps.py --seeds '' --parts-seeds 1,1024
 b 290 0 --name speed_gscale --batches '' --seeds 1,16,64,256,1024,4096 --repeats 1
