@@ -1,13 +1,15 @@
 """Wall time of one GPS iteration (10 conditions), split into dynamics fit, inner loop, rollouts.
 
     python experiments/bench_gps.py [--seeds 1,256] [--parts-seeds 1,1024] [--no-parts]
+                                    [--set gps.FIELD=VALUE ...] [--name gps]
 
 For each seed count K the whole iteration is timed as one program (jit of vmap over
 seeds); for each count in --parts-seeds (default 1) its three parts are jitted (vmapped
 over that many seeds) and timed apart, the inner loop also with 1 Adam step per policy
 fit (so the fits' own share is the difference), to show which part grows with the batch. All on the
-init state: a run's later iterations take longer (bench_states.py). Writes
-benchmarks/gps[_<platform>].json and .md.
+init state: a run's later iterations take longer (bench_states.py). --set changes the
+algorithm's settings as pour.py's --set does (gps.* only: the rig and task are the defaults).
+Writes benchmarks/<name>[_<platform>].json and .md.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import jax
 
 from bench_common import machine, time_call, write
 from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.experiment.configs import apply_overrides
 from gpsjax.gps import GPSConfig
 
 
@@ -45,8 +48,8 @@ def _gps(cfg: GPSConfig):
     return make_gps(make_pouring(RigConfig(), TaskConfig(), cfg).problem, cfg)
 
 
-def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3) -> list[dict]:
-    cfg = GPSConfig()
+def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3, cfg=None) -> list[dict]:
+    cfg = GPSConfig() if cfg is None else cfg
     g = _gps(cfg)
     rows = []
     for K in seeds:
@@ -88,11 +91,16 @@ def main():
     p.add_argument("--seeds", default="1", help="comma-separated seed counts")
     p.add_argument("--parts-seeds", default="1", help="seed counts at which the parts are timed apart")
     p.add_argument("--no-parts", action="store_true", help="skip timing the parts apart")
+    p.add_argument("--set", action="append", default=[], help="gps.FIELD=VALUE (repeatable)")
+    p.add_argument("--name", default="gps", help="benchmarks/<name>[_<platform>].{json,md}")
     a = p.parse_args()
+    if any(not o.startswith("gps.") for o in a.set):
+        p.error(f"--set {a.set}: only gps.* settings (the rig and the task are the defaults)")
+    cfg = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), a.set)[2]
     rows = run(tuple(int(s) for s in a.seeds.split(",") if s), parts=not a.no_parts,
-               parts_seeds=tuple(int(s) for s in a.parts_seeds.split(",") if s))
+               parts_seeds=tuple(int(s) for s in a.parts_seeds.split(",") if s), cfg=cfg)
     plat = jax.devices()[0].platform
-    print(write("gps", rows, COLUMNS, f"One GPS iteration, 10 conditions, T = 50, n = 4 ({plat})",
+    print(write(a.name, rows, COLUMNS, f"One GPS iteration, 10 conditions, T = 50, n = 4 ({plat})",
                 suffix="" if plat == "cpu" else f"_{plat}",
                 note="The parts are separate programs, so they need not add up to the whole."))
     print(machine())

@@ -62,8 +62,7 @@ class PolicyFitConfig:
     sample_dtype: "float64" (default) or "float32": the precision in which the samples'
       standard normal noise is drawn (then scaled and added to x_hat in float64). The noise
       only spreads the points, so float32's 24 bits would do; it takes half the random bits
-      and a cheaper inverse erf, and in float64 the draws were about 17 % of a CPU
-      iteration (docs/study.md, "float32 sample noise").
+      and a cheaper inverse erf (a candidate default: docs/study.md, "float32 sample noise").
     batch_size: points per step, at most all of them (consecutive windows of a walk through
       the points, minibatch_indices, so none repeats before all were used); None: the
       full batch every step. The default, 1024, is about a tenth of the paper's
