@@ -12,7 +12,7 @@ buffers for while loops and conditionals (CUDA graphs; ``GPU_XLA_FLAGS``) to
 ``XLA_FLAGS``, unless that already names ``xla_gpu_enable_command_buffer`` or
 ``GPSJAX_XLA_DEFAULTS=1`` asks for XLA's own defaults. It must happen before
 JAX starts its backend, so import gpsjax before making any array. The CPU
-ignores these flags; on an H200 they made the rig at batch 10 1.55x faster and
+ignores these flags; on an H200 they made the rig at batch 10 1.56x faster and
 changed a run's numbers at float64 rounding (BENCHMARKS.md, 2026-12-20).
 
 ``gpsjax.load_policy(run_dir, seed=0, step=None)``: a trained run's policy
