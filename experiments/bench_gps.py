@@ -60,6 +60,8 @@ def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3, cfg=None) -> list[d
         rows.append({"part": "whole iteration", "seeds": K, "compile_s": c, "run_s": r,
                      "seed_iterations_per_s": K / r})
         print(rows[-1], flush=True)
+    if parts and parts_seeds:  # the GPS functions with 1 Adam step per policy fit, built once
+        one = _gps(dataclasses.replace(cfg, policy_fit=dataclasses.replace(cfg.policy_fit, num_steps=1)))
     for K in parts_seeds if parts else ():
         keys = jax.random.split(jax.random.PRNGKey(0), K)
         state = jax.jit(jax.vmap(g.init))(keys)
@@ -70,8 +72,7 @@ def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3, cfg=None) -> list[d
         dyn = fit(state, key)[0]
         c, r = time_call(jax.jit(jax.vmap(g.inner_loop)), state, dyn, key, repeats=3)
         rows.append({"part": "inner loop (10 x iLQG + policy fit)", "seeds": K, "compile_s": c, "run_s": r})
-        # the same with 1 Adam step per policy fit: the difference is the fits' 10 x 199 steps
-        one = _gps(dataclasses.replace(cfg, policy_fit=dataclasses.replace(cfg.policy_fit, num_steps=1)))
+        # the same with 1 Adam step per policy fit: the difference is the fits' other steps
         c, r = time_call(jax.jit(jax.vmap(one.inner_loop)), state, dyn, key, repeats=3)
         rows.append({"part": "inner loop with 1 Adam step per policy fit", "seeds": K, "compile_s": c,
                      "run_s": r})
