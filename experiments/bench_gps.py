@@ -1,10 +1,10 @@
 """Wall time of one GPS iteration (10 conditions), split into dynamics fit, inner loop, rollouts.
 
     python experiments/bench_gps.py [--seeds 1,256] [--parts-seeds 1,1024] [--no-parts]
-                                    [--set gps.FIELD=VALUE ...] [--name gps]
+                                    [--set gps.FIELD=VALUE ...] [--name gps] [--chunk 1024]
 
 For each seed count K the whole iteration is timed as one program (jit of vmap over
-seeds); for each count in --parts-seeds (default 1) its three parts are jitted (vmapped
+seeds; with --chunk, of gpsjax.sharding.over_seeds: that many seeds at a time); for each count in --parts-seeds (default 1) its three parts are jitted (vmapped
 over that many seeds) and timed apart, the inner loop also with 1 Adam step per policy
 fit (so the fits' own share is the difference), to show which part grows with the batch. All on the
 init state: a run's later iterations take longer (bench_states.py). --set changes the
@@ -26,7 +26,7 @@ from gpsjax.experiment.configs import apply_overrides
 from gpsjax.gps import GPSConfig
 
 
-COLUMNS = ["part", "seeds", "compile_s", "run_s", "seed_iterations_per_s"]
+COLUMNS = ["part", "seeds", "compile_s", "run_s", "seed_iterations_per_s", "peak_gb"]
 
 
 def _gps(cfg: GPSConfig):
@@ -48,17 +48,32 @@ def _gps(cfg: GPSConfig):
     return make_gps(make_pouring(RigConfig(), TaskConfig(), cfg).problem, cfg)
 
 
-def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3, cfg=None) -> list[dict]:
+def _over_seeds(fn, chunk):
+    if chunk is None:  # (older trees have no gpsjax.sharding.over_seeds)
+        return jax.vmap(fn)
+    from gpsjax.sharding import over_seeds
+    return over_seeds(fn, chunk)
+
+
+def _peak_gb():
+    """The device's peak memory in use so far (GB; None where JAX does not report it, as on
+    the CPU)."""
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats["peak_bytes_in_use"] / 1e9 if "peak_bytes_in_use" in stats else None
+
+
+def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3, cfg=None, chunk=None) -> list[dict]:
     cfg = GPSConfig() if cfg is None else cfg
     g = _gps(cfg)
     rows = []
     for K in seeds:
         keys = jax.random.split(jax.random.PRNGKey(0), K)
-        states = jax.jit(jax.vmap(g.init))(keys)
-        it = jax.jit(jax.vmap(g.iteration))
+        states = jax.jit(_over_seeds(g.init, chunk))(keys)
+        it = jax.jit(_over_seeds(g.iteration, chunk))
         c, r = time_call(it, states, repeats=repeats)
-        rows.append({"part": "whole iteration", "seeds": K, "compile_s": c, "run_s": r,
-                     "seed_iterations_per_s": K / r})
+        rows.append({"part": "whole iteration" + ("" if chunk is None else f" ({chunk} seeds a chunk)"),
+                     "seeds": K, "compile_s": c, "run_s": r, "seed_iterations_per_s": K / r,
+                     "peak_gb": _peak_gb()})
         print(rows[-1], flush=True)
     if parts and parts_seeds:  # the GPS functions with 1 Adam step per policy fit, built once
         one = _gps(dataclasses.replace(cfg, policy_fit=dataclasses.replace(cfg.policy_fit, num_steps=1)))
@@ -94,16 +109,19 @@ def main():
     p.add_argument("--no-parts", action="store_true", help="skip timing the parts apart")
     p.add_argument("--set", action="append", default=[], help="gps.FIELD=VALUE (repeatable)")
     p.add_argument("--name", default="gps", help="benchmarks/<name>[_<platform>].{json,md}")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="whole iteration: seeds a chunk (gpsjax.sharding.over_seeds; default all at once)")
     a = p.parse_args()
     if any(not o.startswith("gps.") for o in a.set):
         p.error(f"--set {a.set}: only gps.* settings (the rig and the task are the defaults)")
     cfg = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), a.set)[2]
     rows = run(tuple(int(s) for s in a.seeds.split(",") if s), parts=not a.no_parts,
-               parts_seeds=tuple(int(s) for s in a.parts_seeds.split(",") if s), cfg=cfg)
+               parts_seeds=tuple(int(s) for s in a.parts_seeds.split(",") if s), cfg=cfg, chunk=a.chunk)
     plat = jax.devices()[0].platform
     print(write(a.name, rows, COLUMNS, f"One GPS iteration, 10 conditions, T = 50, n = 4 ({plat})",
                 suffix="" if plat == "cpu" else f"_{plat}",
-                note="The parts are separate programs, so they need not add up to the whole."))
+                note="The parts are separate programs, so they need not add up to the whole. peak_gb: "
+                     "the device's peak memory in use so far in the process (GPU only)."))
     print(machine())
 
 

@@ -78,14 +78,28 @@ def source_lines(hlo_text: str) -> dict[str, str]:
     return out
 
 
-def device_events(trace_dir: str) -> list[dict]:
-    """The complete ('X') events of the trace's device processes (those not named /host)."""
+def device_events(trace_dir: str) -> tuple[list[dict], dict[str, float]]:
+    """The complete ('X') kernel events of the trace's device processes (those not named
+    /host), and the milliseconds of every device line (thread) by name, to show what was
+    kept. A GPU's device process holds the kernels on its "Stream #..." lines and, derived
+    from them, lines such as "XLA Ops" and "XLA Modules" that cover the same time again:
+    only the stream lines are kept where there are any."""
     f = glob.glob(f"{trace_dir}/**/*.trace.json.gz", recursive=True)[0]
     ev = json.load(gzip.open(f))
     ev = ev["traceEvents"] if isinstance(ev, dict) else ev
-    procs = {e["pid"]: e["args"]["name"] for e in ev if e.get("ph") == "M" and e.get("name") == "process_name"}
+    meta = lambda kind: {(e["pid"], e.get("tid")): e["args"]["name"] for e in ev
+                         if e.get("ph") == "M" and e.get("name") == kind}
+    procs = {p: n for (p, _), n in meta("process_name").items()}
     device = {p for p, n in procs.items() if "/host" not in n.lower()}
-    return [e for e in ev if e.get("ph") == "X" and e.get("pid") in device]
+    threads = {k: n for k, n in meta("thread_name").items() if k[0] in device}
+    kernels = [e for e in ev if e.get("ph") == "X" and e.get("pid") in device]
+    lines = collections.Counter()
+    for e in kernels:
+        lines[f"{procs[e['pid']]} / {threads.get((e['pid'], e.get('tid')), e.get('tid'))}"] += e.get("dur", 0) / 1e3
+    streams = {k for k, n in threads.items() if n.lower().startswith("stream")}
+    if streams:
+        kernels = [e for e in kernels if (e["pid"], e.get("tid")) in streams]
+    return kernels, dict(lines)
 
 
 def summarize(events: list[dict], where: dict[str, str], top: int) -> list[dict]:
@@ -95,7 +109,7 @@ def summarize(events: list[dict], where: dict[str, str], top: int) -> list[dict]
     for key in (lambda s: s, lambda s: s.split(":", 1)[0] + " (whole file)"):
         dur, n = collections.Counter(), collections.Counter()
         for e in events:
-            name = e.get("args", {}).get("hlo_op") or e["name"]
+            name = (e.get("args", {}).get("hlo_op") or e["name"]).lstrip("%")
             w = key(where.get(name, where.get(name.split(".")[0], "? (" + name[:40] + ")")))
             dur[w] += e.get("dur", 0)
             n[w] += 1
@@ -118,7 +132,9 @@ def main():
     d = tempfile.mkdtemp()
     with jax.profiler.trace(d, create_perfetto_trace=True):
         jax.block_until_ready(compiled(states))
-    events = device_events(d)
+    events, lines = device_events(d)
+    for line, ms in sorted(lines.items(), key=lambda kv: -kv[1]):
+        print(f"device line {line}: {ms:.1f} ms")
     rows = summarize(events, where, a.top)
     total = sum(e.get("dur", 0) for e in events) / 1e3
     plat = jax.devices()[0].platform

@@ -34,7 +34,7 @@ COLUMNS = ["measurement", "old_compile_s", "new_compile_s", "old_run_s", "new_ru
            "new_rate"]
 
 
-def _worker(kind: str, arg: int, repeats: int) -> dict:
+def _worker(kind: str, arg: int, repeats: int, chunk: int | None = None) -> dict:
     """Runs in the subprocess: one measurement of the gpsjax on PYTHONPATH."""
     sys.path.insert(0, str(HERE))
     import jax
@@ -48,9 +48,10 @@ def _worker(kind: str, arg: int, repeats: int) -> dict:
     if kind == "gps":
         import bench_gps
 
-        r = bench_gps.run((arg,), parts=False, repeats=repeats)[0]
+        r = bench_gps.run((arg,), parts=False, repeats=repeats, chunk=chunk)[0]
         return {"compile_s": r["compile_s"], "run_s": r["run_s"], "rate": r["seed_iterations_per_s"],
-                "unit": "seed-iterations/s", "device": str(jax.devices()[0].device_kind)}
+                "unit": "seed-iterations/s", "device": str(jax.devices()[0].device_kind),
+                "peak_gb": r.get("peak_gb")}
     raise ValueError(kind)
 
 
@@ -60,9 +61,12 @@ def _env(tree: Path) -> dict:
     return dict(os.environ, PYTHONPATH=path, PYTHONUNBUFFERED="1")
 
 
-def measure(tree: Path, kind: str, arg: int, repeats: int, timeout: float) -> dict:
+def measure(tree: Path, kind: str, arg: int, repeats: int, timeout: float, chunk: int | None = None) -> dict:
+    """One measurement in a fresh subprocess; chunk: a GPS iteration's seeds that many at a
+    time (bench_gps --chunk; None: all at once)."""
     env = _env(tree)
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind, str(arg), str(repeats)]
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind, str(arg), str(repeats),
+           str(chunk or 0)]
     p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
     if p.returncode or not lines:
@@ -123,7 +127,8 @@ def main():
     if len(sys.argv) > 1 and sys.argv[1] == "--worker":
         import gpsjax  # noqa: F401  (float64)
 
-        print(json.dumps(_worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))), flush=True)
+        chunk = int(sys.argv[5]) if len(sys.argv) > 5 and int(sys.argv[5]) else None
+        print(json.dumps(_worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), chunk)), flush=True)
         return
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--baseline", type=Path, help="the old code's tree (none: new only)")
@@ -139,6 +144,9 @@ def main():
     p.add_argument("--pour-rounds", type=int, default=1,
                    help="with --pour: warm runs of each tree, alternating old and new (the median)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--chunk", type=int, default=None,
+                   help="GPS seed counts above CHUNK run CHUNK seeds at a time (gpsjax.sharding.over_seeds; "
+                        "new tree only)")
     p.add_argument("--timeout", type=float, default=1800.0, help="seconds per measurement")
     p.add_argument("--note", default="")
     p.add_argument("--name", default="speed", help="benchmarks/<name>[_<platform>].{json,md}")
@@ -170,10 +178,11 @@ def compare(a, trees: dict) -> None:
 
     def both(kind, arg, old_too=True):
         got = {}
+        chunk = a.chunk if kind == "gps" and a.chunk and arg > a.chunk else None
         for name, tree in trees.items():
-            if name == "old" and not old_too:
+            if name == "old" and (not old_too or chunk):
                 continue
-            got[name] = measure(tree, kind, arg, a.repeats, a.timeout)
+            got[name] = measure(tree, kind, arg, a.repeats, a.timeout, chunk)
             print(kind, arg, name, got[name], flush=True)
         return got.get("old"), got["new"]
 
@@ -184,7 +193,8 @@ def compare(a, trees: dict) -> None:
     for K in (int(s) for s in a.seeds.split(",") if s):
         old, new = both("gps", K, old_seeds is None or K in old_seeds)
         device = new.get("device")
-        rows.append(row(f"one GPS iteration, {K} seed{'s' * (K > 1)}", old, new))
+        chunked = f", {a.chunk} at a time" if a.chunk and K > a.chunk else ""
+        rows.append(row(f"one GPS iteration, {K} seed{'s' * (K > 1)}{chunked}", old, new))
         seed_rows.append({"seeds": K, "new_rate": new["rate"], "old_rate": old and old["rate"]})
         if K >= 1024:
             rows[-1]["measurement"] += f" (x 40 iterations: {40 * new['run_s']:.0f} s)"

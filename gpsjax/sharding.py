@@ -16,6 +16,9 @@ each device holds and computes ``S / D`` of them. No ``pmap``: either
 Both give the seeds the same numbers as the unsharded ``jax.vmap`` (up to
 rounding: XLA may fuse a batch of S / D differently from one of S).
 
+On one device or each, :func:`over_seeds` can run the seeds `chunk` at a time
+(``lax.map``) instead of all at once, for more seeds than fit in a device's memory.
+
 Several hosts: call :func:`initialize_distributed` first on every process;
 ``jax.devices()`` then lists all hosts' devices, :func:`seed_mesh` spans them,
 and :func:`gather` brings sharded results to every host's NumPy.
@@ -106,12 +109,38 @@ def shard_states(states, mesh: Mesh):
     return jax.tree.map(put, states)
 
 
-def _shard(fn: Callable, mesh: Mesh, method: str, donate: bool) -> Callable:
-    """jit of vmap(fn) (one argument, a pytree [S, ...]) with its seeds axis over the mesh."""
+def over_seeds(fn: Callable, chunk: int | None = None) -> Callable:
+    """fn of one seed's pytree -> fn over a leading [S] seeds axis: ``jax.vmap(fn)`` when
+    chunk is None or S, else ``lax.map(fn, x, batch_size=chunk)``: vmapped over `chunk` seeds
+    at a time in a sequential loop of S / chunk steps (chunk must divide S). The chunks bound
+    the memory by `chunk` seeds' temporaries instead of S seeds' (a GPS iteration of 4,096
+    seeds at once needs more than a 141 GB GPU); the results are vmap's up to rounding (XLA
+    may fuse a batch of `chunk` differently from one of S). Why chunk | S: with a remainder,
+    lax.map adds a second, vmapped program for it, and on XLA:CPU (jax 0.10.2) a GPS
+    iteration of 3 seeds in chunks of 2 hung with the CPU idle."""
+    if chunk is None:
+        return jax.vmap(fn)
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"chunk={chunk!r}: must be None or an integer >= 1 (seeds per chunk)")
+
+    def chunked(x):
+        S = num_seeds(x)
+        if S % chunk:
+            raise ValueError(f"chunk={chunk}: must divide the {S} seeds")
+        return jax.vmap(fn)(x) if chunk == S else jax.lax.map(fn, x, batch_size=int(chunk))
+
+    return chunked
+
+
+def _shard(fn: Callable, mesh: Mesh, method: str, donate: bool, chunk: int | None = None) -> Callable:
+    """jit of over_seeds(fn, chunk) (one argument, a pytree [S, ...]) with its seeds axis
+    over the mesh (chunk: seeds at a time on each device)."""
     _check_mesh(mesh)
     if method not in METHODS:
         raise ValueError(f"method={method!r}: must be one of {METHODS}")
-    batched = jax.vmap(fn)
+    if method == "jit" and chunk is not None:  # a scan over a partitioned axis: not here
+        raise ValueError(f"chunk={chunk!r}: only with method='shard_map' (each device's own seeds)")
+    batched = over_seeds(fn, chunk)
     donate_argnums = (0,) if donate else ()
     if method == "shard_map":
         # vmap's outputs all carry the [S] axis, so P(SEEDS) fits every leaf. check_vma off:
@@ -131,24 +160,27 @@ def _shard(fn: Callable, mesh: Mesh, method: str, donate: bool) -> Callable:
     return call
 
 
-def sharded_init(init: Callable, mesh: Mesh, *, method: str = "shard_map") -> Callable:
+def sharded_init(init: Callable, mesh: Mesh, *, method: str = "shard_map",
+                 chunk: int | None = None) -> Callable:
     """keys: [S, ...] -> GPSState with every leaf [S, ...], sharded over the "seeds" axis.
 
     init: gpsjax.gps's ``init(key) -> GPSState`` (any function of one key).
     S must be divisible by the mesh's device count (ValueError naming both).
+    chunk: seeds vmapped at a time on each device (:func:`over_seeds`; None: all of its seeds).
     """
-    return _shard(init, mesh, method, donate=False)
+    return _shard(init, mesh, method, donate=False, chunk=chunk)
 
 
 def sharded_iteration(iteration: Callable, mesh: Mesh, *, method: str = "shard_map",
-                      donate: bool = False) -> Callable:
+                      donate: bool = False, chunk: int | None = None) -> Callable:
     """states [S, ...] -> (states [S, ...], metrics [S, ...]), seeds sharded over the mesh.
 
     iteration: gpsjax.gps's ``iteration(state) -> (state, metrics)`` of one seed.
     donate: let XLA reuse the input states' buffers (the caller must not use them again).
     Inputs not yet laid out on the mesh are moved there (shard_states does it once, up front).
+    chunk: as in :func:`sharded_init`.
     """
-    return _shard(iteration, mesh, method, donate)
+    return _shard(iteration, mesh, method, donate, chunk)
 
 
 def gather(tree) -> Any:

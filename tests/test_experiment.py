@@ -463,6 +463,7 @@ def test_seeds_vmapped_equal_single_seed_runs(full, seed1, two_seeds, tmp):
     (["--target", "250"], "--target", "250"),
     (["--set", "gps.dynamics.num_components=0"], "--set", "0"),
     (["--set", "gps.no_such_field=1"], "--set", "no_such_field"),
+    (["--seeds", "4", "--seed-chunk", "3"], "--seed-chunk", "3"),
 ])
 def test_bad_value_exits_nonzero_and_writes_nothing(tmp, args, option, value):
     out = tmp / f"bad_{option.strip('-')}_{value}"

@@ -131,8 +131,11 @@ def child(resume_dir: Path) -> dict:
         ref_m.append(m)
         got_s, m = sharded_step(got_s)
         got_m.append(m)
+    chunked_step = sh.sharded_iteration(iteration, mesh, chunk=1)  # each device: 2 seeds, 1 at a time
+    chunked_m = chunked_step(sh.shard_states(state0, mesh))[1]
     report["gps"] = {
         "diff": worst_differences((ref_s, ref_m), (got_s, got_m)),
+        "chunked": worst_differences(ref_m[0], chunked_m), "chunked_layout": layouts(chunked_m),
         "layout": layouts((got_s, got_m)),
         # the same comparison against other devices' seeds: what a mix-up would look like
         "rolled": worst_differences(jax.tree.map(lambda x: np.roll(np.asarray(x), 2, axis=0), ref_m),
@@ -270,6 +273,16 @@ def test_gps_outputs_sharded_over_four_devices(report):
     _assert_seed_layout(report["gps"]["layout"])
 
 
+def test_gps_sharded_in_chunks_matches_vmap(report):
+    """Each device's 2 seeds one at a time (over_seeds' lax.map) inside shard_map: the first
+    iteration's metrics as the vmapped run's, laid out as the unchunked ones."""
+    diff = report["gps"]["chunked"]
+    assert any("errors_g" in p for p in diff)
+    bad = {p: d for p, d in diff.items() if not d <= RTOL}
+    assert not bad, bad
+    _assert_seed_layout(report["gps"]["chunked_layout"])
+
+
 def test_experiment_seeds_split_over_devices_match_one_device(report, one_device):
     r = report["experiment"]
     assert r["devices_used"] == {"split": EXP_DEVICES, "resumed": EXP_DEVICES}
@@ -311,6 +324,34 @@ def test_one_device_sharded_equals_vmap():
     with jax.disable_jit():
         ref = jax.vmap(cheap)(keys)
     assert max(worst_differences(ref, got).values()) <= 1e-12
+
+
+def test_over_seeds_in_chunks_equals_vmap():
+    keys = jax.random.split(jax.random.PRNGKey(5), 6)
+    ref = jax.vmap(cheap)(keys)
+    for chunk in (None, 1, 2, 3, 6):
+        got = jax.jit(sh.over_seeds(cheap, chunk))(keys)
+        assert max(worst_differences(ref, got).values()) <= 1e-12, chunk
+    with pytest.raises(ValueError, match="chunk=4: must divide the 6 seeds"):
+        sh.over_seeds(cheap, 4)(keys)
+    for bad in (0, 2.0, True):
+        with pytest.raises(ValueError, match=f"chunk={bad!r}"):
+            sh.over_seeds(cheap, bad)
+    with pytest.raises(ValueError, match="only with method='shard_map'"):
+        sh.sharded_iteration(cheap, sh.seed_mesh(jax.devices()[:1]), method="jit", chunk=2)
+
+
+def test_seed_chunk_normalizes_and_names_bad_values():
+    from gpsjax.experiment import programs
+
+    assert programs.seed_chunk(8, 2, None) is None and programs.seed_chunk(8, 2, 4) is None
+    assert programs.seed_chunk(8, 2, 2) == 2 and programs.seed_chunk(8, 1, 2) == 2
+    with pytest.raises(ValueError, match=r"seed_chunk=3: must divide the 4 seeds of each device \(seeds=8 over 2"):
+        programs.seed_chunk(8, 2, 3)
+    with pytest.raises(ValueError, match="seed_chunk=0"):
+        programs.seed_chunk(8, 1, 0)
+    assert programs._store_key(1, 2, 3, 8, "init") == (1, 2, 3, 8, "init")  # unchunked keys as before
+    assert programs._store_key(1, 2, 3, 8, "init", 2) == (1, 2, 3, 8, "init", ("chunk", 2))
 
 
 def test_bad_arguments_raise():

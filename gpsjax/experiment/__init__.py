@@ -41,6 +41,7 @@ Outputs in ``out``:
      "converged_iteration": int | null (K = 1) or [K] of them,
      "summary": {...}, "generalization": {...} | null,
      "timing": {"compile_s", "run_s"}, "device": str, "devices_used": int,
+     "seed_chunk": int | null (seeds a device ran at a time; null: all),
      "versions": {...}, "status": "running" | "done" | "stopped",
      "stopped": null | {"iteration", "nonfinite", "seeds", "message"}}
 

@@ -31,7 +31,7 @@ _OPTION_OF = {
     "scale_window_min_s": "--scale-window-min", "scale_window_max_s": "--scale-window-max",
     "scale_noise_g": "--scale-noise", "inner_steps": "--inner-steps", "iterations": "--iterations",
     "seeds": "--seeds", "seed": "--seed", "eval_fills": "--eval-fills", "max_to_keep": "--max-to-keep",
-    "devices": "--devices", "out": "--out",
+    "devices": "--devices", "out": "--out", "seed_chunk": "--seed-chunk",
 }
 
 
@@ -79,6 +79,9 @@ _HELP = {
     "inner_steps": "iLQG + policy-fit pairs per iteration (default: GPSConfig's).",
     "devices": "Devices to split the seeds over (each runs seeds / devices of them); must divide --seeds. "
                "Default: the most of JAX's devices that divide --seeds.",
+    "seed_chunk": "Seeds each device runs at a time (it must divide seeds / devices); the rest wait in a "
+                  "loop. For more seeds than fit in memory at once (4,096 did not on a 141 GB H200; "
+                  "1,024 did). Default: all at once.",
     "compilation_cache": "Keep compiled programs in JAX's persistent cache (--cache-dir), and the traced "
                          "ones (jax.export) in its gpsjax_programs/, so a rerun of a configuration "
                          "starts at once.",
@@ -117,6 +120,7 @@ def main(
     keep_going: bool = typer.Option(False, "--keep-going", help=_HELP["keep_going"]),
     inner_steps: Optional[int] = typer.Option(None, hidden=True, help=_HELP["inner_steps"]),
     devices: Optional[int] = typer.Option(None, help=_HELP["devices"]),
+    seed_chunk: Optional[int] = typer.Option(None, help=_HELP["seed_chunk"]),
     compilation_cache: bool = typer.Option(True, help=_HELP["compilation_cache"]),
     cache_dir: Path = typer.Option(None, help=_HELP["cache_dir"], show_default=False),
     overrides: Optional[list[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help=_HELP["overrides"]),
@@ -134,7 +138,7 @@ def main(
         res = run_experiment(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds, seed=seed,
                              out=out, resume=resume, overwrite=overwrite, eval_fills=eval_fills,
                              progress=progress, figures=figures, max_to_keep=max_to_keep,
-                             devices=devices, stop_on_nonfinite=not keep_going)
+                             devices=devices, stop_on_nonfinite=not keep_going, seed_chunk=seed_chunk)
     except ValueError as e:
         raise _bad(e) from None
     except NonFiniteError as e:

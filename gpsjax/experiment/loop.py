@@ -28,7 +28,7 @@ from gpsjax.experiment.configs import (EVAL_KEY_SEED, eval_fill_values, experime
 from gpsjax.experiment.files import (CONFIG_FILE, RunLock, _check_resumable, _manager, _move_damaged,
                                      _restore_intact, _save, _stale_temporaries, check_out,
                                      checkpoint_steps, write_json, write_outputs)
-from gpsjax.experiment.programs import _Background, _build_programs, build_programs, seed_devices, state_shape
+from gpsjax.experiment.programs import compile_programs, seed_chunk, seed_devices, state_shape
 from gpsjax.experiment.results import (device, finite_or_none, iteration_row, summarize,
                                        use_compilation_cache, versions)
 from gpsjax.gps import GPSConfig
@@ -116,7 +116,9 @@ def _checked(rig_cfg, task_cfg, gps_cfg, o: dict):
     out = check_out(o["out"])
     config = experiment_config(rig_cfg, task_cfg, gps_cfg, iterations=o["iterations"], seeds=o["seeds"],
                                seed=o["seed"], eval_fills=o["eval_fills"])
-    return out, config, seed_devices(o["seeds"], o["devices"])
+    devices = seed_devices(o["seeds"], o["devices"])
+    o["seed_chunk"] = seed_chunk(o["seeds"], devices, o["seed_chunk"])  # as the programs use it
+    return out, config, devices
 
 
 def _locked(out: Path, made: list[Path]) -> tuple[RunLock, Optional[str]]:
@@ -185,17 +187,6 @@ class _Run:
                     p.unlink(missing_ok=True)
         for p in _stale_temporaries(self.out):
             p.unlink(missing_ok=True)
-
-
-def _compile(cfgs, seeds: int, devices: int, eval_fills: int):
-    """-> (programs, the evaluation's compile or None, compile seconds: 0 when cached in the
-    process). The evaluation compiles on a thread beside the iterations (it is needed only
-    at the end): its .result() is (compiled evaluation, its compile seconds)."""
-    misses = _build_programs.cache_info().misses
-    progs = build_programs(*cfgs, seeds, devices)
-    compile_s = progs.compile_s if _build_programs.cache_info().misses > misses else 0.0
-    evaluate = _Background(progs.evaluate, eval_fills) if eval_fills else None
-    return progs, evaluate, compile_s
 
 
 class _Recorder:
@@ -285,7 +276,7 @@ def _start(progs, run: _Run, o: dict, devices: int, resumed, compile_s: float, c
         start = 0
     results = {"config": run.config, "fills_g": o["task_cfg"].fills.tolist(), "iterations": rows,
                "converged_iteration": None, "summary": None, "generalization": None,
-               "timing": timing, "device": device(), "devices_used": devices,
+               "timing": timing, "device": device(), "devices_used": devices, "seed_chunk": o["seed_chunk"],
                "versions": code, "compilation_cache": use_compilation_cache(None),
                "status": "running", "stopped": None}
     return start, state, results
@@ -301,7 +292,7 @@ def _execute(run: _Run, cfgs, o: dict, devices: int) -> dict:
     if prewritten:
         run.ckpt_dir.mkdir(exist_ok=True)
         write_json(run.ckpt_dir / CONFIG_FILE, run.config)
-    progs, evaluate, compile_s = _compile(cfgs, o["seeds"], devices, o["eval_fills"])
+    progs, evaluate, compile_s = compile_programs(cfgs, o["seeds"], devices, o["eval_fills"], o["seed_chunk"])
     # Nothing but the lock (and the config of a folder without checkpoints) has been written up to here.
     mngr = run.open_checkpoints(o["overwrite"], resumed[3], o["max_to_keep"], prewritten)
     start, state, results = _start(progs, run, o, devices, resumed, compile_s, code)
@@ -340,7 +331,7 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
                    resume: bool = False, overwrite: bool = False, eval_fills: int = 50,
                    progress: bool = True, figures: bool = True, max_to_keep: int = 3,
                    devices: Optional[int] = None, stop_on_nonfinite: bool = True,
-                   log=_log, progress_fn: Optional[Callable] = None) -> dict:
+                   log=_log, progress_fn: Optional[Callable] = None, seed_chunk: Optional[int] = None) -> dict:
     """Run GPS for `iterations` iterations on `seeds` seeds (seed, ..., seed + seeds - 1)
     and return the results dict (the content of out/results.json, see gpsjax.experiment).
 
@@ -354,7 +345,8 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
     eval_fills: fills of the generalization test (0: none). figures: write Figure 3.
     progress: the progress bar (tqdm). devices: how many devices the seeds are split over
     (see seed_devices; default the most that divide seeds); the results equal the
-    one-device run's up to rounding.
+    one-device run's up to rounding. seed_chunk: seeds a device runs at a time (for more than
+    fit in its memory; see programs.seed_chunk); the results equal the unchunked run's likewise.
     stop_on_nonfinite: stop with :class:`NonFiniteError` at the first iteration whose
     health check finds a non-finite quantity (gpsjax.health), without checkpointing it;
     False: record it and go on. log: where notes go (stderr). progress_fn(i, state,
@@ -363,7 +355,7 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
     o = dict(iterations=iterations, seeds=seeds, seed=seed, out=out, resume=resume, overwrite=overwrite,
              eval_fills=eval_fills, progress=progress, figures=figures, max_to_keep=max_to_keep,
              devices=devices, stop_on_nonfinite=stop_on_nonfinite, progress_fn=progress_fn,
-             task_cfg=task_cfg)
+             task_cfg=task_cfg, seed_chunk=seed_chunk)
     out, config, devices = _checked(rig_cfg, task_cfg, gps_cfg, o)
     # Every check has passed. From here the run holds out's lock.
     made = _missing_dirs(out)

@@ -102,15 +102,34 @@ def seed_devices(seeds: int, devices: Optional[int] = None) -> int:
     return int(devices)
 
 
+def seed_chunk(seeds: int, devices: int, chunk: Optional[int]) -> Optional[int]:
+    """The seeds a device vmaps at a time (gpsjax.sharding.over_seeds): None (all of its
+    seeds) when chunk is None or at least seeds / devices; else chunk, which must divide
+    seeds / devices. ValueError naming the bad value."""
+    if chunk is None:
+        return None
+    per = seeds // devices
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"seed_chunk={chunk!r}: must be an integer >= 1 (seeds vmapped at a time)")
+    if chunk >= per:
+        return None
+    if per % chunk:
+        raise ValueError(f"seed_chunk={chunk}: must divide the {per} seeds of each device "
+                         f"(seeds={seeds} over {devices} device(s))")
+    return int(chunk)
+
+
 def build_programs(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, seeds: int,
-                   devices: Optional[int] = None) -> Programs:
+                   devices: Optional[int] = None, chunk: Optional[int] = None) -> Programs:
     """Compile init and iteration of make_gps, vmapped over `seeds`, on `devices` devices
     (:func:`seed_devices`; the seeds split over a `gpsjax.sharding` mesh of the first ones
-    when more than 1); cached by the (frozen, hashable) configs, the seed count and the
-    device count, so every run of a process with them reuses the programs."""
+    when more than 1), each device's seeds `chunk` at a time (:func:`seed_chunk`); cached by
+    the (frozen, hashable) configs, the seed count, the device count and the chunk, so every
+    run of a process with them reuses the programs."""
     validate(rig_cfg, task_cfg, gps_cfg, seeds=seeds)
-    return _build_programs(rig_cfg, task_cfg, gps_cfg, int(seeds), seed_devices(seeds, devices),
-                           stored.default_store())
+    devices = seed_devices(seeds, devices)
+    return _build_programs(rig_cfg, task_cfg, gps_cfg, int(seeds), devices, stored.default_store(),
+                           seed_chunk(int(seeds), devices, chunk))
 
 
 @functools.lru_cache(maxsize=8)
@@ -124,17 +143,24 @@ def _keys_shape(seeds: int, mesh=None):
     return _sds((seeds,) + k.shape, k.dtype, mesh)
 
 
+def _store_key(rig_cfg, task_cfg, gps_cfg, seeds: int, what: str, chunk=None) -> tuple:
+    """A one-device program's key in the store (the chunk only when there is one, so that
+    the unchunked programs keep their keys)."""
+    return (rig_cfg, task_cfg, gps_cfg, seeds, what) + (() if chunk is None else (("chunk", chunk),))
+
+
 @functools.lru_cache(maxsize=8)
-def _init_entry(rig_cfg, task_cfg, gps_cfg, seeds: int, store) -> stored.Entry:
-    """The one-device init program, vmapped over seeds, from the store or traced anew: its
-    result's shape is the state's (what a checkpoint restores to, known before compiling)."""
+def _init_entry(rig_cfg, task_cfg, gps_cfg, seeds: int, store, chunk=None) -> stored.Entry:
+    """The one-device init program, over seeds (`chunk` at a time), from the store or traced
+    anew: its result's shape is the state's (what a checkpoint restores to, known before
+    compiling)."""
     gps = _gps(rig_cfg, task_cfg, gps_cfg)
-    return stored.traced(store, (rig_cfg, task_cfg, gps_cfg, seeds, "init"),
-                         jax.vmap(lambda key: gps.init(key)), _keys_shape(seeds))
+    return stored.traced(store, _store_key(rig_cfg, task_cfg, gps_cfg, seeds, "init", chunk),
+                         sh.over_seeds(lambda key: gps.init(key), chunk), _keys_shape(seeds))
 
 
 @functools.lru_cache(maxsize=8)
-def _gps_functions(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int):
+def _gps_functions(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, chunk=None):
     """(mesh, traced vmapped init, jitted vmapped iteration, evaluate, keys' and state's
     ShapeDtypeStructs): nothing compiled."""
     mesh = sh.seed_mesh(jax.devices()[:devices]) if devices > 1 else None
@@ -146,10 +172,10 @@ def _gps_functions(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int):
         return gps.init(key)
 
     if mesh is None:
-        vinit, viter = jax.jit(jax.vmap(gps_init)), jax.jit(jax.vmap(iteration))
+        vinit, viter = jax.jit(sh.over_seeds(gps_init, chunk)), jax.jit(sh.over_seeds(iteration, chunk))
     else:  # shard_map: every device runs the vmapped program on its own seeds
-        vinit = sh.sharded_init(gps_init, mesh).jitted
-        viter = sh.sharded_iteration(iteration, mesh).jitted
+        vinit = sh.sharded_init(gps_init, mesh, chunk=chunk).jitted
+        viter = sh.sharded_iteration(iteration, mesh, chunk=chunk).jitted
     vinit = vinit.trace(keys)  # traced once: its output is the state's shape, its .lower() the program
     state_shape = jax.tree.map(lambda a: _sds(a.shape, a.dtype, mesh), vinit.out_info)
     return mesh, vinit, viter, evaluate, keys, state_shape
@@ -192,26 +218,27 @@ class _Background:
 
 
 @functools.lru_cache(maxsize=8)
-def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, store) -> Programs:
+def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, store, chunk=None) -> Programs:
     if devices > 1:
-        return _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds, devices)
+        return _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds, devices, chunk)
     t0 = time.perf_counter()
     gps = _gps(rig_cfg, task_cfg, gps_cfg)
-    init = _init_entry(rig_cfg, task_cfg, gps_cfg, seeds, store)
+    init = _init_entry(rig_cfg, task_cfg, gps_cfg, seeds, store, chunk)
     state_shape = stored.out_shape(init)
     # the iteration is traced (or loaded) and compiled on a thread while init compiles here
     iteration = _Background(lambda: stored.Flat(stored.traced(
-        store, (rig_cfg, task_cfg, gps_cfg, seeds, "iteration"), jax.vmap(gps.iteration), state_shape)))
+        store, _store_key(rig_cfg, task_cfg, gps_cfg, seeds, "iteration", chunk),
+        sh.over_seeds(gps.iteration, chunk), state_shape)))
     init_c = stored.Flat(init)
     return Programs(init=init_c, iteration=iteration.result(), evaluate_fn=gps.evaluate,
                     state_shape=state_shape, compile_s=time.perf_counter() - t0,
                     key=(rig_cfg, task_cfg, gps_cfg, seeds), store=store)
 
 
-def _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int) -> Programs:
+def _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, chunk=None) -> Programs:
     """Over a mesh of devices: traced and lowered every run (not stored)."""
     mesh, vinit, viter, evaluate, keys, state_shape = _gps_functions(rig_cfg, task_cfg, gps_cfg,
-                                                                     seeds, devices)
+                                                                     seeds, devices, chunk)
     # the iteration is traced, lowered and compiled on a thread while init compiles here:
     # the run's first compile takes about the longer of the two instead of their sum
     iteration = _Background(_compiled, viter, state_shape)
@@ -220,3 +247,15 @@ def _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int) -> P
     iter_c, _ = iteration.result()
     return Programs(init=init_c, iteration=iter_c, evaluate_fn=evaluate, state_shape=state_shape,
                     compile_s=time.perf_counter() - t0, mesh=mesh)
+
+
+def compile_programs(cfgs, seeds: int, devices: int, eval_fills: int, chunk=None):
+    """The run's programs for cfgs = (rig, task, gps configs) (:func:`build_programs`)
+    -> (programs, the evaluation's compile or None, compile seconds: 0 when cached in the
+    process). The evaluation compiles on a thread beside the iterations (it is needed only
+    at the end): its .result() is (compiled evaluation, its compile seconds)."""
+    misses = _build_programs.cache_info().misses
+    progs = build_programs(*cfgs, seeds, devices, chunk)
+    compile_s = progs.compile_s if _build_programs.cache_info().misses > misses else 0.0
+    evaluate = _Background(progs.evaluate, eval_fills) if eval_fills else None
+    return progs, evaluate, compile_s
