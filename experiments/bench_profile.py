@@ -8,7 +8,7 @@ metadata (from the compiled program's text: a fusion's line is its root's), and 
 A GPU's trace holds one event per kernel; the CPU's holds none (XLA:CPU runs the program
 as one event), so on the CPU only the program's total is reported. For the per-kernel view
 run it with XLA_FLAGS=--xla_gpu_enable_command_buffer= (no CUDA graphs: a graph's kernels
-can be hidden from the trace). Writes benchmarks/profile[_<platform>].json and .md.
+can be hidden from the trace). Writes benchmarks/gps_profile[_<platform>].json and .md (BENCHMARKS.md, "GPS iteration").
 """
 
 from __future__ import annotations
@@ -138,7 +138,7 @@ def main():
     rows = summarize(events, where, a.top)
     total = sum(e.get("dur", 0) for e in events) / 1e3
     plat = jax.devices()[0].platform
-    print(write("profile", rows, COLUMNS, f"One GPS iteration's device time by source line, "
+    print(write("gps_profile", rows, COLUMNS, f"One GPS iteration's device time by source line, "
                 f"{a.seeds} seeds ({plat})", suffix="" if plat == "cpu" else f"_{plat}",
                 note=f"{len(events)} device events, {total:.1f} ms of kernel time in all; "
                      f"{len(where)} HLO instructions with metadata."))

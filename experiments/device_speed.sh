@@ -22,7 +22,7 @@ end=$(( $(date +%s) + $1 ))
 export PYTHONUNBUFFERED=1
 O=$(mktemp -d); L="$OUT/log.txt"  # O: what comes back
 pack() {
-  cp benchmarks/speed_g* benchmarks/gps_gpu* benchmarks/profile_gpu* docs/figures/speed_g* "$O/" 2>/dev/null
+  cp benchmarks/speed_g* benchmarks/gps_gpu* benchmarks/gps_profile_gpu* docs/figures/speed_g* "$O/" 2>/dev/null
   tar czf "$OUT/all.tgz.part" -C "$O" . && mv "$OUT/all.tgz.part" "$OUT/all.tgz"
 }
 # step SECONDS DEFAULTS CMD...: CMD with GPSJAX_XLA_DEFAULTS=DEFAULTS within SECONDS, if that much is left

@@ -433,6 +433,7 @@ def test_seeds_vmapped_equal_single_seed_runs(full, seed1, two_seeds, tmp):
     np.testing.assert_array_equal(ex.seed_keys(5, 2)[1], jax.random.PRNGKey(6))
     rows = two_seeds["iterations"]
     assert np.shape(rows[0]["errors_g"]) == (2, TASK.num_conditions)
+    assert two_seeds["seed_chunk"] is None and two_seeds["devices_used"] == 1  # all at once
     # K = 2 and K = 1 are two XLA programs whose batched reductions round differently
     # (~1e-16); the fits amplify that to ~1e-8 g in two iterations. A wrong key
     # derivation or a mixed-up seed axis would differ by grams.
