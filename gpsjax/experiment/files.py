@@ -302,3 +302,18 @@ def _diff(a, b, prefix=""):
             out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
         return out
     return [] if a == b else [f"{prefix[:-1]}: {a!r} -> {b!r}"]
+
+
+def _missing_dirs(out: Path) -> list[Path]:
+    """out and those of its parents that do not exist yet, outermost first."""
+    missing, p = [], out.absolute()
+    while not p.exists():
+        missing.append(p)
+        p = p.parent
+    return missing[::-1]
+
+
+def _remove_empty(made: list[Path]) -> None:
+    for d in made[::-1]:
+        if d.is_dir() and not any(d.iterdir()):
+            d.rmdir()

@@ -25,10 +25,12 @@ from gpsjax import sharding as sh
 from gpsjax.config import RigConfig, TaskConfig
 from gpsjax.experiment.configs import (EVAL_KEY_SEED, eval_fill_values, experiment_config, seed_keys,
                                        validate)
-from gpsjax.experiment.files import (CONFIG_FILE, RunLock, _check_resumable, _manager, _move_damaged,
-                                     _restore_intact, _save, _stale_temporaries, check_out,
-                                     checkpoint_steps, write_json, write_outputs)
-from gpsjax.experiment.programs import compile_programs, seed_chunk, seed_devices, state_shape
+from gpsjax.experiment.files import (CONFIG_FILE, RunLock, _check_resumable, _manager, _missing_dirs,
+                                     _move_damaged, _remove_empty, _restore_intact, _save,
+                                     _stale_temporaries, check_out, checkpoint_steps, write_json,
+                                     write_outputs)
+from gpsjax.experiment.programs import (_Background, _build_programs, build_programs, seed_chunk, seed_devices,
+                                        state_shape)
 from gpsjax.experiment.results import (device, finite_or_none, iteration_row, summarize,
                                        use_compilation_cache, versions)
 from gpsjax.gps import GPSConfig
@@ -93,15 +95,6 @@ def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def _missing_dirs(out: Path) -> list[Path]:
-    """out and those of its parents that do not exist yet, outermost first."""
-    missing, p = [], out.absolute()
-    while not p.exists():
-        missing.append(p)
-        p = p.parent
-    return missing[::-1]
-
-
 def _checked(rig_cfg, task_cfg, gps_cfg, o: dict):
     """Every check of run_experiment's arguments o -> (out, config, devices); ValueError."""
     validate(rig_cfg, task_cfg, gps_cfg, iterations=o["iterations"], seeds=o["seeds"], seed=o["seed"],
@@ -132,12 +125,6 @@ def _locked(out: Path, made: list[Path]) -> tuple[RunLock, Optional[str]]:
         if isinstance(e, OSError):
             raise ValueError(f"out={str(out)!r}: cannot be written ({e})") from None
         raise
-
-
-def _remove_empty(made: list[Path]) -> None:
-    for d in made[::-1]:
-        if d.is_dir() and not any(d.iterdir()):
-            d.rmdir()
 
 
 class _Run:
@@ -263,6 +250,17 @@ def _generalization(progs, evaluate, params, task_cfg: TaskConfig, eval_fills: i
         })
 
 
+def _compile(cfgs, seeds: int, devices: int, eval_fills: int, chunk=None):
+    """-> (programs, the evaluation's compile or None, compile seconds: 0 when cached in the
+    process). The evaluation compiles on a thread beside the iterations (it is needed only
+    at the end): its .result() is (compiled evaluation, its compile seconds)."""
+    misses = _build_programs.cache_info().misses
+    progs = build_programs(*cfgs, seeds, devices, chunk)
+    compile_s = progs.compile_s if _build_programs.cache_info().misses > misses else 0.0
+    evaluate = _Background(progs.evaluate, eval_fills) if eval_fills else None
+    return progs, evaluate, compile_s
+
+
 def _start(progs, run: _Run, o: dict, devices: int, resumed, compile_s: float, code: dict) -> tuple:
     """The state to start from and the results dict so far (code: its versions) -> (start, state, results)."""
     start, state, hist, _ = resumed
@@ -292,7 +290,7 @@ def _execute(run: _Run, cfgs, o: dict, devices: int) -> dict:
     if prewritten:
         run.ckpt_dir.mkdir(exist_ok=True)
         write_json(run.ckpt_dir / CONFIG_FILE, run.config)
-    progs, evaluate, compile_s = compile_programs(cfgs, o["seeds"], devices, o["eval_fills"], o["seed_chunk"])
+    progs, evaluate, compile_s = _compile(cfgs, o["seeds"], devices, o["eval_fills"], o["seed_chunk"])
     # Nothing but the lock (and the config of a folder without checkpoints) has been written up to here.
     mngr = run.open_checkpoints(o["overwrite"], resumed[3], o["max_to_keep"], prewritten)
     start, state, results = _start(progs, run, o, devices, resumed, compile_s, code)

@@ -247,15 +247,3 @@ def _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, chun
     iter_c, _ = iteration.result()
     return Programs(init=init_c, iteration=iter_c, evaluate_fn=evaluate, state_shape=state_shape,
                     compile_s=time.perf_counter() - t0, mesh=mesh)
-
-
-def compile_programs(cfgs, seeds: int, devices: int, eval_fills: int, chunk=None):
-    """The run's programs for cfgs = (rig, task, gps configs) (:func:`build_programs`)
-    -> (programs, the evaluation's compile or None, compile seconds: 0 when cached in the
-    process). The evaluation compiles on a thread beside the iterations (it is needed only
-    at the end): its .result() is (compiled evaluation, its compile seconds)."""
-    misses = _build_programs.cache_info().misses
-    progs = build_programs(*cfgs, seeds, devices, chunk)
-    compile_s = progs.compile_s if _build_programs.cache_info().misses > misses else 0.0
-    evaluate = _Background(progs.evaluate, eval_fills) if eval_fills else None
-    return progs, evaluate, compile_s
