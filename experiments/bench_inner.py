@@ -1,6 +1,7 @@
 """The pieces of one inner step of GPS (all conditions, K seeds vmapped), timed apart: the
 legacy rule's iLQG step, the policy fit's training set (centres, then the samples around
-them), the fit with 1 and with its default Adam steps, and the samples' normal draws alone.
+them), the fit with 1 and with its default Adam steps, and the samples' normal draws alone (in
+sample_dtype and in the other precision).
 
     python experiments/bench_inner.py [--seeds 8] [--repeats 5]
 
@@ -53,13 +54,15 @@ def pieces(cfg: GPSConfig, K: int):
                                                            prob.max_command, old(s))
 
     S, n = cfg.policy_fit.samples_per_point, cfg.policy_fit.num_steps
-    draws = lambda s, tr, c, k: jax.random.normal(k, centres(s, tr, c)[0].shape[:2] + (S,) + traj.X.shape[-1:],
-                                                  cfg.policy_fit.sample_dtype)
+    draws = lambda dtype: lambda s, tr, c, k: jax.random.normal(
+        k, centres(s, tr, c)[0].shape[:2] + (S,) + traj.X.shape[-1:], dtype)
+    other = "float32" if cfg.policy_fit.sample_dtype == "float64" else "float64"
     args = (state, traj, ctrl, key)
     return [("iLQG step, legacy rule (every condition)", eta, (state, dyn)),
             ("training centres", centres, args[:3]),
             ("training set (centres + samples)", tset, args),
-            (f"the samples' normal draws alone ({cfg.policy_fit.sample_dtype})", draws, args),
+            (f"the samples' normal draws alone ({cfg.policy_fit.sample_dtype})", draws(cfg.policy_fit.sample_dtype), args),
+            (f"the same draws in {other} (policy_fit.sample_dtype={other!r})", draws(other), args),
             ("policy fit, 1 Adam step", fit(1), args),
             (f"policy fit, {n} Adam steps", fit(n), args)]
 
