@@ -68,10 +68,11 @@ def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3, cfg=None, chunk=Non
     rows = []
     for K in seeds:
         keys = jax.random.split(jax.random.PRNGKey(0), K)
-        states = jax.jit(_over_seeds(g.init, chunk))(keys)
-        it = jax.jit(_over_seeds(g.iteration, chunk))
+        c_K = chunk if chunk and chunk < K else None
+        states = jax.jit(_over_seeds(g.init, c_K))(keys)
+        it = jax.jit(_over_seeds(g.iteration, c_K))
         c, r = time_call(it, states, repeats=repeats)
-        rows.append({"part": "whole iteration" + ("" if chunk is None else f" ({chunk} seeds a chunk)"),
+        rows.append({"part": "whole iteration" + ("" if c_K is None else f" ({c_K} seeds a chunk)"),
                      "seeds": K, "compile_s": c, "run_s": r, "seed_iterations_per_s": K / r,
                      "peak_gb": _peak_gb()})
         print(rows[-1], flush=True)
@@ -114,6 +115,9 @@ def main():
     a = p.parse_args()
     if any(not o.startswith("gps.") for o in a.set):
         p.error(f"--set {a.set}: only gps.* settings (the rig and the task are the defaults)")
+    bad = [K for K in (int(s) for s in a.seeds.split(",") if s) if a.chunk and K > a.chunk and K % a.chunk]
+    if bad:
+        p.error(f"--chunk {a.chunk}: must divide the seed counts above it, not {bad}")
     cfg = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), a.set)[2]
     rows = run(tuple(int(s) for s in a.seeds.split(",") if s), parts=not a.no_parts,
                parts_seeds=tuple(int(s) for s in a.parts_seeds.split(",") if s), cfg=cfg, chunk=a.chunk)

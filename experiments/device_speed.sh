@@ -8,9 +8,9 @@
 #   2. the rig at batch 10 and one GPS iteration for one seed;
 #   3. the iteration's parts (dynamics fit, inner loop with and without the policy fits' Adam steps,
 #      rollouts) at 1 and 1,024 seeds (bench_gps.py);
-#   4. seeds 1 to 4,096 in one bench_speed run (the seed-scaling figure; 4,096 at once ran out of
-#      memory on 2026-12-20, and in chunks of 1,024 under the allocator's default 75 %: here they
-#      run 512 at a time, bench_speed --chunk);
+#   4. seeds 1 to 1,024 in one bench_speed run, then 4,096 in another, 512 at a time (bench_speed
+#      --chunk: at once they ran out of memory on 2026-12-20, and in chunks of 1,024 under the
+#      allocator's default 75 %); the seed-scaling figure from both logs: seed_figure_from_log.py;
 #   5. under XLA's defaults: 1,024 seeds, to compare with 4.
 # Each step runs only if at least its allowance is left; each bench_speed row is a fresh process.
 #
@@ -43,6 +43,7 @@ nvidia-smi --query-gpu=name,memory.total,memory.used --format=csv >> "$L" 2>&1
 XLA_FLAGS=--xla_gpu_enable_command_buffer= step 150 0 python3 experiments/bench_profile.py --seeds 1024
 b 100 0 --name speed_g1 --batches 10 --seeds 1 --repeats 3
 step 150 0 python3 experiments/bench_gps.py --seeds '' --parts-seeds 1,1024
-b 290 0 --name speed_gscale --batches '' --seeds 1,16,64,256,1024,4096 --chunk 512 --repeats 1
+b 200 0 --name speed_gscale --batches '' --seeds 1,16,64,256,1024 --repeats 1
+b 150 0 --name speed_g4096 --batches '' --seeds 4096 --chunk 512 --repeats 1
 b 70 1 --name speed_gdef1024 --batches '' --seeds 1024 --repeats 1
 echo "== $(date +%T) done" >> "$L"

@@ -332,6 +332,8 @@ def test_over_seeds_in_chunks_equals_vmap():
     for chunk in (None, 1, 2, 3, 6):
         got = jax.jit(sh.over_seeds(cheap, chunk))(keys)
         assert max(worst_differences(ref, got).values()) <= 1e-12, chunk
+        # and it does chunk: a loop over chunks, none for all seeds at once
+        assert ("scan" in str(jax.make_jaxpr(sh.over_seeds(cheap, chunk))(keys))) == (chunk not in (None, 6))
     with pytest.raises(ValueError, match="chunk=4: must divide the 6 seeds"):
         sh.over_seeds(cheap, 4)(keys)
     for bad in (0, 2.0, True):
@@ -339,6 +341,21 @@ def test_over_seeds_in_chunks_equals_vmap():
             sh.over_seeds(cheap, bad)
     with pytest.raises(ValueError, match="only with method='shard_map'"):
         sh.sharded_iteration(cheap, sh.seed_mesh(jax.devices()[:1]), method="jit", chunk=2)
+
+
+def test_chunked_evaluation_equals_vmap():
+    from gpsjax.experiment import programs
+
+    def evaluate(p, fills, key):  # one seed's errors on the fills: [E]
+        return p["w"] @ p["w"] * fills + jax.random.normal(key, fills.shape)
+
+    params = {"w": jax.random.normal(jax.random.PRNGKey(1), (4, 3))}
+    fills, keys = jnp.linspace(1.0, 2.0, 5), jax.random.split(jax.random.PRNGKey(2), 4)
+    ref = programs._evaluation(evaluate, None)(params, fills, keys)
+    assert ref.shape == (4, 5)
+    for chunk in (1, 2):
+        got = jax.jit(programs._evaluation(evaluate, chunk))(params, fills, keys)
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=0)
 
 
 def test_seed_chunk_normalizes_and_names_bad_values():

@@ -79,9 +79,9 @@ _HELP = {
     "inner_steps": "iLQG + policy-fit pairs per iteration (default: GPSConfig's).",
     "devices": "Devices to split the seeds over (each runs seeds / devices of them); must divide --seeds. "
                "Default: the most of JAX's devices that divide --seeds.",
-    "seed_chunk": "Seeds each device runs at a time (it must divide seeds / devices); the rest wait in a "
-                  "loop. For more seeds than fit in memory at once (4,096 did not on a 141 GB H200; "
-                  "1,024 did). Default: all at once.",
+    "seed_chunk": "Seeds each device runs at a time, the rest waiting in a loop (below seeds / devices it must "
+                  "divide that; at or above it, all run at once). For more seeds than fit in memory at once "
+                  "(4,096 did not on a 141 GB H200; 512 at a time did). Default: all at once.",
     "compilation_cache": "Keep compiled programs in JAX's persistent cache (--cache-dir), and the traced "
                          "ones (jax.export) in its gpsjax_programs/, so a rerun of a configuration "
                          "starts at once.",

@@ -145,7 +145,8 @@ class _Run:
                                                                 o["resume"])
         if not self.steps:
             return 0, None, None, []
-        return _restore_intact(self.ckpt_dir, self.steps, state_shape(*cfgs, o["seeds"], devices), self.log)
+        shape = state_shape(*cfgs, o["seeds"], devices, o["seed_chunk"])
+        return _restore_intact(self.ckpt_dir, self.steps, shape, self.log)
 
     def open_checkpoints(self, overwrite: bool, damaged, max_to_keep: int, prewritten: bool):
         """Clear what a killed run left, move the damaged checkpoints aside -> the manager."""

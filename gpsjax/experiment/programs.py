@@ -34,7 +34,8 @@ class Programs:
     seeds' `gpsjax.sharding` mesh, or None on one device; call :meth:`place` on inputs
     made outside these programs (keys). On one device the programs are `stored.Flat`
     programs, kept in `store` (`stored.default_store()`; None: not kept) under their `key`
-    (the configs and the seed count), so a rerun neither traces nor lowers them.
+    (the configs, the seed count and the chunk), so a rerun neither traces nor lowers them.
+    chunk: the seeds run at a time (`seed_chunk`; None: all), the evaluation's too on one device.
     """
 
     init: Any
@@ -45,6 +46,7 @@ class Programs:
     mesh: Any = None
     key: Any = None
     store: Optional[Path] = None
+    chunk: Optional[int] = None
     _evaluate: dict = dataclasses.field(default_factory=dict, compare=False, repr=False)
 
     def place(self, tree):
@@ -57,7 +59,7 @@ class Programs:
             return self._evaluate[E], 0.0
         K = jax.tree.leaves(self.state_shape)[0].shape[0]
         key = self.state_shape.key
-        fn = jax.vmap(self.evaluate_fn, in_axes=(0, None, 0))
+        fn = _evaluation(self.evaluate_fn, self.chunk if self.mesh is None else None)
         args = (self.state_shape.params, jax.ShapeDtypeStruct((E,), jnp.float64),
                 _sds((K,) + key.shape[1:], key.dtype, self.mesh))
         if self.mesh is None:
@@ -70,6 +72,15 @@ class Programs:
             c, t = _compiled(jitted, *args)
         self._evaluate[E] = c
         return c, t
+
+
+def _evaluation(evaluate_fn, chunk):
+    """(params [K, ...], fills [E], keys [K, 2]) -> errors [K, E]: evaluate_fn over the seeds,
+    `chunk` at a time (gpsjax.sharding.over_seeds; None: all), the fills shared."""
+    if chunk is None:
+        return jax.vmap(evaluate_fn, in_axes=(0, None, 0))
+    return lambda params, fills, keys: sh.over_seeds(lambda pk: evaluate_fn(pk[0], fills, pk[1]),
+                                                     chunk)((params, keys))
 
 
 def _sds(shape, dtype, mesh):
@@ -182,13 +193,15 @@ def _gps_functions(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, chunk=N
 
 
 def state_shape(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, seeds: int,
-                devices: Optional[int] = None):
+                devices: Optional[int] = None, chunk: Optional[int] = None):
     """The GPSState's ShapeDtypeStructs (with their shardings) of a run, without compiling:
-    what a checkpoint must restore to."""
+    what a checkpoint must restore to (the same for any chunk; given, the run's own init is
+    the one traced)."""
     devices = seed_devices(seeds, devices)
+    chunk = seed_chunk(int(seeds), devices, chunk)
     if devices == 1:
-        return stored.out_shape(_init_entry(rig_cfg, task_cfg, gps_cfg, int(seeds), stored.default_store()))
-    return _gps_functions(rig_cfg, task_cfg, gps_cfg, int(seeds), devices)[-1]
+        return stored.out_shape(_init_entry(rig_cfg, task_cfg, gps_cfg, int(seeds), stored.default_store(), chunk))
+    return _gps_functions(rig_cfg, task_cfg, gps_cfg, int(seeds), devices, chunk)[-1]
 
 
 class _Background:
@@ -232,7 +245,8 @@ def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, store,
     init_c = stored.Flat(init)
     return Programs(init=init_c, iteration=iteration.result(), evaluate_fn=gps.evaluate,
                     state_shape=state_shape, compile_s=time.perf_counter() - t0,
-                    key=(rig_cfg, task_cfg, gps_cfg, seeds), store=store)
+                    key=(rig_cfg, task_cfg, gps_cfg, seeds) + (() if chunk is None else (("chunk", chunk),)),
+                    store=store, chunk=chunk)
 
 
 def _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, chunk=None) -> Programs:
