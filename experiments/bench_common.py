@@ -71,3 +71,11 @@ def write(name: str, rows: list[dict], columns: list[str], title: str, suffix: s
     md = f"### {title}\n\nMachine: {m}. `{cmd}`.{note}\n\n{markdown_table(rows, columns)}\n"
     (BENCH_DIR / f"{name}{suffix}.md").write_text(md)
     return md
+
+
+def chunk_error(seeds: str, chunk: int | None) -> str | None:
+    """The usage error of --chunk against the comma-separated seed counts (None if fine):
+    the chunk must divide every count above it (gpsjax.sharding.over_seeds; the counts at
+    or below it run all at once)."""
+    bad = [K for K in (int(s) for s in seeds.split(",") if s) if chunk and K > chunk and K % chunk]
+    return f"--chunk {chunk}: must divide the seed counts above it, not {bad}" if bad else None

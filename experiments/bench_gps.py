@@ -4,10 +4,11 @@
                                     [--set gps.FIELD=VALUE ...] [--name gps] [--chunk 1024]
 
 For each seed count K the whole iteration is timed as one program (jit of vmap over
-seeds; with --chunk, of gpsjax.sharding.over_seeds: that many seeds at a time); for each count in --parts-seeds (default 1) its three parts are jitted (vmapped
-over that many seeds) and timed apart, the inner loop also with 1 Adam step per policy
-fit (so the fits' own share is the difference), to show which part grows with the batch. All on the
-init state: a run's later iterations take longer (bench_states.py). --set changes the
+seeds; with --chunk, of gpsjax.sharding.over_seeds: that many seeds at a time); for each
+count in --parts-seeds (default 1) its three parts are jitted (vmapped over that many seeds)
+and timed apart, the inner loop also with 1 Adam step per policy fit (so the fits' own share
+is the difference), to show which part grows with the batch. All on the init state: a run's
+later iterations take longer (bench_states.py). --set changes the
 algorithm's settings as pour.py's --set does (gps.* only: the rig and task are the defaults).
 Writes benchmarks/<name>[_<platform>].json and .md.
 """
@@ -20,7 +21,7 @@ import dataclasses
 import gpsjax  # noqa: F401
 import jax
 
-from bench_common import machine, time_call, write
+from bench_common import chunk_error, machine, time_call, write
 from gpsjax.config import RigConfig, TaskConfig
 from gpsjax.experiment.configs import apply_overrides
 from gpsjax.gps import GPSConfig
@@ -115,9 +116,8 @@ def main():
     a = p.parse_args()
     if any(not o.startswith("gps.") for o in a.set):
         p.error(f"--set {a.set}: only gps.* settings (the rig and the task are the defaults)")
-    bad = [K for K in (int(s) for s in a.seeds.split(",") if s) if a.chunk and K > a.chunk and K % a.chunk]
-    if bad:
-        p.error(f"--chunk {a.chunk}: must divide the seed counts above it, not {bad}")
+    if chunk_error(a.seeds, a.chunk):
+        p.error(chunk_error(a.seeds, a.chunk))
     cfg = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), a.set)[2]
     rows = run(tuple(int(s) for s in a.seeds.split(",") if s), parts=not a.no_parts,
                parts_seeds=tuple(int(s) for s in a.parts_seeds.split(",") if s), cfg=cfg, chunk=a.chunk)

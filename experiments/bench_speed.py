@@ -151,9 +151,11 @@ def main():
     p.add_argument("--note", default="")
     p.add_argument("--name", default="speed", help="benchmarks/<name>[_<platform>].{json,md}")
     a = p.parse_args()
-    bad = [K for K in (int(s) for s in a.seeds.split(",") if s) if a.chunk and K > a.chunk and K % a.chunk]
-    if bad:
-        p.error(f"--chunk {a.chunk}: must divide the seed counts above it, not {bad}")
+    sys.path.insert(0, str(HERE))
+    from bench_common import chunk_error  # (jax is imported, its backend not started)
+
+    if chunk_error(a.seeds, a.chunk):
+        p.error(chunk_error(a.seeds, a.chunk))
     trees = {"new": ROOT}
     worktree = None
     if a.baseline_commit:

@@ -65,3 +65,11 @@ def test_profile_maps_kernels_to_source_lines(monkeypatch):
     line = inspect.getsourcelines(_traced_probe)[1] + 3
     assert f"test_benchmark_assemble.py:{line} (_traced_probe)" in {w.rsplit("/", 1)[-1] for w in where.values()}
     assert bp.summarize([], where, 5) == []
+
+
+def test_chunk_error_names_the_counts_a_chunk_does_not_divide(monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "experiments"))
+    bc = experiment_script("bench_common")
+    assert bc.chunk_error("1,16,1024,4096", 512) is None  # 1 and 16 run at once
+    assert bc.chunk_error("1,1000,4096", None) is None
+    assert bc.chunk_error("1,1000,1536,4096", 512) == "--chunk 512: must divide the seed counts above it, not [1000]"

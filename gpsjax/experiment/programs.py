@@ -154,10 +154,15 @@ def _keys_shape(seeds: int, mesh=None):
     return _sds((seeds,) + k.shape, k.dtype, mesh)
 
 
+def _chunk_tag(chunk) -> tuple:
+    """What a chunk adds to a program's key: nothing without one, so that the unchunked
+    programs keep the keys they had before chunks existed."""
+    return () if chunk is None else (("chunk", chunk),)
+
+
 def _store_key(rig_cfg, task_cfg, gps_cfg, seeds: int, what: str, chunk=None) -> tuple:
-    """A one-device program's key in the store (the chunk only when there is one, so that
-    the unchunked programs keep their keys)."""
-    return (rig_cfg, task_cfg, gps_cfg, seeds, what) + (() if chunk is None else (("chunk", chunk),))
+    """A one-device init or iteration program's key in the store."""
+    return (rig_cfg, task_cfg, gps_cfg, seeds, what) + _chunk_tag(chunk)
 
 
 @functools.lru_cache(maxsize=8)
@@ -245,7 +250,7 @@ def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, store,
     init_c = stored.Flat(init)
     return Programs(init=init_c, iteration=iteration.result(), evaluate_fn=gps.evaluate,
                     state_shape=state_shape, compile_s=time.perf_counter() - t0,
-                    key=(rig_cfg, task_cfg, gps_cfg, seeds) + (() if chunk is None else (("chunk", chunk),)),
+                    key=(rig_cfg, task_cfg, gps_cfg, seeds) + _chunk_tag(chunk),
                     store=store, chunk=chunk)
 
 
