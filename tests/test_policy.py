@@ -352,6 +352,27 @@ def test_jit_equals_eager(sample_dtype, rtol):
     assert float(out_jit[2]["final_loss"]) < float(out_jit[2]["initial_loss"])
 
 
+def test_float32_steps_follow_float64_steps():
+    """step_dtype="float32": the same fit as float64 steps to float32's precision, on the same
+    training set (the draws stay float64); the network and the optimizer state come back in
+    float64, and the full-batch losses are float64 evaluations (the initial one exact)."""
+    X_hat, U_hat, K, prec = _small_problem(16)
+    params = perturbed(init_jit(jax.random.key(16), X_hat, U_hat), np.random.default_rng(16), 0.2)
+    out = {}
+    for dtype in ("float64", "float32"):
+        cfg = dataclasses.replace(MINI_PREC, step_dtype=dtype)
+        out[dtype] = fit_jit(params, init_opt_state(params, cfg), X_hat, U_hat, K, jax.random.key(17), cfg, prec)
+    (p64, s64, m64), (p32, s32, m32) = out["float64"], out["float32"]
+    assert m32["loss"].dtype == jnp.float32 and m64["loss"].dtype == jnp.float64
+    for a, b in zip(jax.tree.leaves((p32, s32)), jax.tree.leaves((p64, s64))):
+        assert a.dtype == b.dtype
+        np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
+    assert float(m32["initial_loss"]) == float(m64["initial_loss"])
+    np.testing.assert_allclose(m32["final_loss"], m64["final_loss"], rtol=1e-5)
+    np.testing.assert_allclose(m32["loss"], m64["loss"], rtol=1e-5)
+    assert np.max(np.abs(np.asarray(p32.net["params"]["out"]["kernel"]) - np.asarray(p64.net["params"]["out"]["kernel"]))) > 0
+
+
 def test_fit_to_controllers_is_fit_policy_on_their_arrays():
     X_hat, U_hat, K, prec = _small_problem(22)
     X_end = np.random.default_rng(23).normal(size=(X_hat.shape[0], 1, X_hat.shape[2]))
@@ -447,6 +468,8 @@ def test_bad_shapes_raise():
         draw_samples(key, X_hat, U_hat, K, 3, np.ones(2))
     with pytest.raises(ValueError, match="sample_dtype"):
         PolicyFitConfig(sample_dtype="bfloat16")
+    with pytest.raises(ValueError, match="step_dtype"):
+        PolicyFitConfig(step_dtype="float16")
     with pytest.raises(ValueError, match="std_floor"):
         init_policy(key, X_hat, U_hat, std_floor=0.0)
     with pytest.raises(ValueError, match="share"):

@@ -39,7 +39,7 @@ from gpsjax.config import check_bools, check_choice, check_ints, check_numbers, 
 from gpsjax.policy.network import PolicyParams, policy_apply
 
 _OPTIMIZERS = ("adam", "sgd")
-_SAMPLE_DTYPES = ("float32", "float64")
+_SAMPLE_DTYPES = ("float32", "float64")  # sample_dtype's and step_dtype's choices
 
 # The status of a fit (metrics["status"], [] int32), numbered as the dynamics fit's.
 STATUS_OK = 0
@@ -69,6 +69,12 @@ class PolicyFitConfig:
       10 x 50 x 21 points: on a CPU a step costs about 5x less than a full-batch
       one and fits the benchmark's linear controller as well (benchmarks/policy.md);
       smaller problems get full batches anyway.
+    step_dtype: "float64" (default) or "float32": the precision of the optimizer's steps.
+      float32 runs them on float32 copies of the network, its optimizer state, the
+      normalization and the training set (the paper's Caffe trained in float32), and casts
+      the network and the optimizer state back after the last step; the training set, its
+      draws and the full-batch losses in the metrics stay float64. Why: the steps are
+      bandwidth-bound on a GPU, the largest part of a many-seed iteration after the physics.
     """
 
     num_steps: int = 200
@@ -79,6 +85,7 @@ class PolicyFitConfig:
     optimizer: str = "adam"
     batch_size: int | None = 1024
     sample_dtype: str = "float64"
+    step_dtype: str = "float64"
 
     def __post_init__(self):
         check_ints(self, ("num_steps",))
@@ -88,6 +95,7 @@ class PolicyFitConfig:
         check_bools(self, ("use_precision",))
         check_choice(self, "optimizer", _OPTIMIZERS)
         check_choice(self, "sample_dtype", _SAMPLE_DTYPES)
+        check_choice(self, "step_dtype", _SAMPLE_DTYPES)
         check_optional_ints(self, ("batch_size",))
 
 
@@ -264,16 +272,19 @@ def regress_policy(
     B = None if config.batch_size is None else min(config.batch_size, P)
     opt = make_optimizer(config)
     grad_fn = jax.value_and_grad(_loss)
-    batch = _minibatches(x, u, W, key, B)
+    low = _as_dtype(config.step_dtype)
+    p_step = low(params)
+    batch = _minibatches(*low((x, u, W)), key, B)
 
     def step(carry, i):
         net, state = carry
-        loss, g = grad_fn(net, params, *batch(i))
+        loss, g = grad_fn(net, p_step, *batch(i))
         updates, state = opt.update(g, state, net)
         return (optax.apply_updates(net, updates), state), loss
 
     initial_loss = _loss(params.net, params, x, u, W)
-    (net, opt_state), losses = jax.lax.scan(step, (params.net, opt_state), jnp.arange(config.num_steps))
+    carry, losses = jax.lax.scan(step, low((params.net, opt_state)), jnp.arange(config.num_steps))
+    net, opt_state = _like(carry, (params.net, opt_state))
     params = params.replace(net=net)
     metrics = {
         "loss": losses,
@@ -283,6 +294,19 @@ def regress_policy(
     }
     metrics["status"] = _fit_status((x, u, W), (params, opt_state, metrics["final_loss"]))
     return params, opt_state, metrics
+
+
+def _as_dtype(name: str):
+    """tree -> the tree with its floating leaves cast to dtype `name` (the identity where they
+    have it already, so a float64 fit traces no casts)."""
+    dtype = jnp.dtype(name)
+    cast = lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) and a.dtype != dtype else a
+    return lambda tree: jax.tree.map(cast, tree)
+
+
+def _like(tree, ref):
+    """tree with every leaf cast to the dtype of ref's leaf."""
+    return jax.tree.map(lambda a, r: a if a.dtype == r.dtype else a.astype(r.dtype), tree, ref)
 
 
 def _finite(tree) -> jax.Array:
