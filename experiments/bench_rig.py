@@ -1,10 +1,12 @@
 """Rig throughput: 25-second rollouts per second and physics steps per second.
 
-    python experiments/bench_rig.py [--quick] [--batches 10,1024,16384]
+    python experiments/bench_rig.py [--quick] [--batches 10,1024,16384] [--unroll 1x1,5x1] [--name rig]
 
 Batched MJX rollouts (jit of vmap of the T-step scan) beside plain MuJoCo stepping
 the same wrist model in a Python loop (the physics alone, no water or scale).
-Writes benchmarks/rig[_<platform>].json and .md.
+--unroll: MJX rows for each Rig.unroll (substeps x samples: how many iterations of the rig's
+two inner loops one loop body holds; the results do not depend on it, the program's size does).
+Writes benchmarks/<name>[_<platform>].json and .md.
 """
 
 from __future__ import annotations
@@ -31,15 +33,16 @@ def _policy(carry, s, t, key):
     return carry, jnp.reshape(0.004 * s[1] - 0.3 * (t > 20), (1,))
 
 
-def mjx_row(batch: int, repeats: int = 3) -> dict:
+def mjx_row(batch: int, repeats: int = 3, unroll: tuple[int, int] = (1, 1)) -> dict:
     rig_cfg, task_cfg = RigConfig(), TaskConfig()
-    rig = make_rig(rig_cfg, task_cfg)
+    rig = make_rig(rig_cfg, task_cfg, unroll=unroll)
     fills = jnp.linspace(task_cfg.fill_min_g, task_cfg.fill_max_g, batch)
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
     fn = jax.jit(jax.vmap(lambda f, k: rollout(rig, _policy, 0.0, f, k).error))
     compile_s, run_s = time_call(fn, fills, keys, repeats=repeats)
     steps = task_cfg.horizon * round(task_cfg.dt / rig_cfg.physics_dt)
-    return {"implementation": "MJX rollout (jit+vmap)", "batch": batch, "compile_s": compile_s,
+    name = "MJX rollout (jit+vmap)" + ("" if unroll == (1, 1) else f", unroll {unroll[0]}x{unroll[1]}")
+    return {"implementation": name, "batch": batch, "compile_s": compile_s,
             "run_s": run_s, "rollouts_per_s": batch / run_s, "physics_steps_per_s": batch * steps / run_s}
 
 
@@ -60,15 +63,27 @@ def mujoco_row(n_rollouts: int = 3) -> dict:
             "run_s": run_s, "rollouts_per_s": 1 / run_s, "physics_steps_per_s": steps / run_s}
 
 
-def run(batches=(10, 1024, 16384), repeats: int = 3) -> list[dict]:
+def run(batches=(10, 1024, 16384), repeats: int = 3, unrolls=((1, 1),)) -> list[dict]:
     rows = []
     if jax.devices()[0].platform == "cpu":
         rows.append(mujoco_row())
         print(rows[-1], flush=True)
     for b in batches:
-        rows.append(mjx_row(b, repeats))
-        print(rows[-1], flush=True)
+        for unroll in unrolls:
+            rows.append(mjx_row(b, repeats, unroll))
+            print(rows[-1], flush=True)
     return rows
+
+
+def parse_unrolls(text: str) -> tuple[tuple[int, int], ...]:
+    """'1x1,5x1' -> ((1, 1), (5, 1)); a bad entry raises ValueError naming it."""
+    out = []
+    for item in text.split(","):
+        parts = item.strip().split("x")
+        if len(parts) != 2 or not all(p.isdigit() and int(p) >= 1 for p in parts):
+            raise ValueError(f"--unroll entry {item!r}: must be SUBSTEPSxSAMPLES, e.g. 5x1")
+        out.append((int(parts[0]), int(parts[1])))
+    return tuple(out)
 
 
 def main():
@@ -77,11 +92,17 @@ def main():
     p.add_argument("--quick", action="store_true", help="batches 10 and 64 only")
     p.add_argument("--repeats", type=int, default=3, help="timed calls after the first (median)")
     p.add_argument("--note", default="", help="a sentence for the table (how it was measured)")
+    p.add_argument("--unroll", default="1x1", help="comma-separated Rig.unroll values, SUBSTEPSxSAMPLES")
+    p.add_argument("--name", default="rig", help="benchmarks/<name>[_<platform>].{json,md}")
     a = p.parse_args()
     batches = (10, 64) if a.quick else tuple(int(b) for b in a.batches.split(","))
-    rows = run(batches, a.repeats)
+    try:
+        unrolls = parse_unrolls(a.unroll)
+    except ValueError as e:
+        p.error(str(e))
+    rows = run(batches, a.repeats, unrolls)
     plat = jax.devices()[0].platform
-    md = write("rig", rows, COLUMNS, f"Rig rollouts (T = 50 steps of 0.5 s, 2,500 physics steps), {plat}",
+    md = write(a.name, rows, COLUMNS, f"Rig rollouts (T = 50 steps of 0.5 s, 2,500 physics steps), {plat}",
                suffix="" if plat == "cpu" else f"_{plat}", note=a.note)
     print(md)
     print(machine())

@@ -4,6 +4,8 @@ an empty note leaves the file out, a part's GPU files come after its CPU ones)."
 
 from pathlib import Path
 
+import pytest
+
 from conftest import experiment_script
 
 
@@ -73,3 +75,12 @@ def test_chunk_error_names_the_counts_a_chunk_does_not_divide(monkeypatch):
     assert bc.chunk_error("1,16,1024,4096", 512) is None  # 1 and 16 run at once
     assert bc.chunk_error("1,1000,4096", None) is None
     assert bc.chunk_error("1,1000,1536,4096", 512) == "--chunk 512: must divide the seed counts above it, not [1000]"
+
+
+def test_bench_rig_reads_unroll_pairs_and_names_a_bad_one(monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "experiments"))
+    br = experiment_script("bench_rig")
+    assert br.parse_unrolls("1x1, 5x1,2x10") == ((1, 1), (5, 1), (2, 10))
+    for bad in ["5", "0x1", "5x1x2", "ax1", "1x1,"]:
+        with pytest.raises(ValueError, match="--unroll entry"):
+            br.parse_unrolls(bad)

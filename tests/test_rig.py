@@ -196,6 +196,27 @@ def test_jit_equals_eager():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-9)
 
 
+def test_unrolled_inner_loops_roll_out_the_same():
+    """Rig.unroll changes the program, not the result: the substep and sample loops unrolled
+    by counts that leave remainders (5 substeps by 2, 10 samples by 3), on three control
+    steps of two lanes, against the rolled loops; and a bad unroll is refused by name."""
+    task = dataclasses.replace(RIG.task_cfg, horizon=3)
+    U = jnp.array([[2.0], [2.0], [-0.5]]) * jnp.ones((2, 1, 1))
+    fills, keys = jnp.array([390.0, 385.0]), jax.random.split(jax.random.PRNGKey(8), 2)
+    out = {}
+    for unroll in [(1, 1), (2, 3)]:
+        rig = make_rig(RIG.rig_cfg, task, unroll=unroll)
+        fn = jax.vmap(lambda u, f, k: rollout(rig, open_loop, u, f, k))
+        out[unroll] = jax.jit(fn)(U, fills, keys)
+        jaxpr = str(jax.make_jaxpr(fn)(U, fills, keys))
+        assert all(f"unroll={k}" in jaxpr for k in unroll if k > 1)  # the program did change
+    assert float(jnp.min(out[(1, 1)].poured[:, -1])) > 1.0  # the water moved in both lanes
+    for a, b in zip(jax.tree.leaves(out[(1, 1)]), jax.tree.leaves(out[(2, 3)])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="unroll"):
+        make_rig(RIG.rig_cfg, task, unroll=(0, 1))
+
+
 def test_vmap_over_conditions_equals_loop():
     """B lanes (the task's fills, repeated; each lane its own commands and key) against
     the single rollout, lane by lane."""

@@ -32,11 +32,19 @@ OBS_DIM = 4
 
 @struct.dataclass
 class Rig:
-    """The MJX model with the configs it was built from (static)."""
+    """The MJX model with the configs it was built from (static).
+
+    unroll: (substeps, samples), how many iterations of the step's two inner loops (the
+    physics substeps of a scale sample, the scale samples of a control step) one loop body
+    holds (lax.fori_loop's unroll). The results do not depend on it (tests/test_rig.py), only
+    the program's size and, on a GPU where a small batch is bound by the loops' sequential
+    depth, maybe its speed (`experiments/bench_rig.py --unroll`).
+    """
 
     model: Any
     rig_cfg: RigConfig = struct.field(pytree_node=False)
     task_cfg: TaskConfig = struct.field(pytree_node=False)
+    unroll: tuple[int, int] = struct.field(pytree_node=False, default=(1, 1))
 
 
 @struct.dataclass
@@ -55,9 +63,13 @@ class RigState:
     t: jax.Array  # control steps taken
 
 
-def make_rig(rig_cfg: RigConfig = RigConfig(), task_cfg: TaskConfig = TaskConfig()) -> Rig:
+def make_rig(rig_cfg: RigConfig = RigConfig(), task_cfg: TaskConfig = TaskConfig(),
+             unroll: tuple[int, int] = (1, 1)) -> Rig:
     check_compatible(rig_cfg, task_cfg)
-    return Rig(model=wrist.mjx_model(rig_cfg), rig_cfg=rig_cfg, task_cfg=task_cfg)
+    if not (isinstance(unroll, tuple) and len(unroll) == 2
+            and all(isinstance(k, int) and not isinstance(k, bool) and k >= 1 for k in unroll)):
+        raise ValueError(f"unroll={unroll!r}: must be a pair of ints >= 1 (substeps, samples)")
+    return Rig(model=wrist.mjx_model(rig_cfg), rig_cfg=rig_cfg, task_cfg=task_cfg, unroll=unroll)
 
 
 def reset(rig: Rig, fill, key) -> RigState:
@@ -99,7 +111,8 @@ def _physics_step(rig: Rig, state: RigState, u) -> RigState:
 
 def _scale_sample(rig: Rig, state: RigState, u) -> RigState:
     """The physics steps of one internal scale period, then the scale samples the bowl."""
-    state = lax.fori_loop(0, rig.rig_cfg.substeps_per_sample, lambda _, s: _physics_step(rig, s, u), state)
+    state = lax.fori_loop(0, rig.rig_cfg.substeps_per_sample, lambda _, s: _physics_step(rig, s, u), state,
+                          unroll=rig.unroll[0])
     return state.replace(fir=scale.fir_push(state.fir, state.bowl_g))
 
 
@@ -108,7 +121,7 @@ def step(rig: Rig, state: RigState, u) -> RigState:
     cfg = rig.rig_cfg
     u = jnp.clip(jnp.reshape(u, ()), -cfg.max_velocity, cfg.max_velocity)
     n = samples_per_control(cfg, rig.task_cfg)
-    state = lax.fori_loop(0, n, lambda _, s: _scale_sample(rig, s, u), state)
+    state = lax.fori_loop(0, n, lambda _, s: _scale_sample(rig, s, u), state, unroll=rig.unroll[1])
     k_read, key = jax.random.split(state.key)
     reading = scale.read(scale.fir_output(state.fir, state.window), k_read,
                          cfg.scale_noise_g, cfg.scale_quantum_g)
