@@ -352,16 +352,21 @@ def test_jit_equals_eager(sample_dtype, rtol):
     assert float(out_jit[2]["final_loss"]) < float(out_jit[2]["initial_loss"])
 
 
-def test_float32_steps_follow_float64_steps():
+@pytest.mark.parametrize("base", [SMALL, MINI_PREC], ids=["full-batch", "minibatch-weighted"])
+def test_float32_steps_follow_float64_steps(base):
     """step_dtype="float32": the same fit as float64 steps to float32's precision, on the same
     training set (the draws stay float64); the network and the optimizer state come back in
-    float64, and the full-batch losses are float64 evaluations (the initial one exact)."""
+    float64, and the full-batch losses are float64 evaluations (the initial one exact). The
+    float64 fit has no float32 value anywhere in its program."""
     X_hat, U_hat, K, prec = _small_problem(16)
     params = perturbed(init_jit(jax.random.key(16), X_hat, U_hat), np.random.default_rng(16), 0.2)
     out = {}
     for dtype in ("float64", "float32"):
-        cfg = dataclasses.replace(MINI_PREC, step_dtype=dtype)
-        out[dtype] = fit_jit(params, init_opt_state(params, cfg), X_hat, U_hat, K, jax.random.key(17), cfg, prec)
+        cfg = dataclasses.replace(base, step_dtype=dtype)
+        args = (params, init_opt_state(params, cfg), X_hat, U_hat, K, jax.random.key(17), cfg, prec)
+        out[dtype] = fit_jit(*args)
+        jaxpr = str(jax.make_jaxpr(fit_policy, static_argnums=6)(*args))
+        assert ("f32[" in jaxpr) == (dtype == "float32")
     (p64, s64, m64), (p32, s32, m32) = out["float64"], out["float32"]
     assert m32["loss"].dtype == jnp.float32 and m64["loss"].dtype == jnp.float64
     for a, b in zip(jax.tree.leaves((p32, s32)), jax.tree.leaves((p64, s64))):

@@ -1,6 +1,7 @@
 """The rig end to end: mass balance, flow onset and stop, scale, wrist, MJX vs MuJoCo."""
 
 import dataclasses
+import re
 import math
 
 import jax
@@ -209,7 +210,10 @@ def test_unrolled_inner_loops_roll_out_the_same():
         fn = jax.vmap(lambda u, f, k: rollout(rig, open_loop, u, f, k))
         out[unroll] = jax.jit(fn)(U, fills, keys)
         jaxpr = str(jax.make_jaxpr(fn)(U, fills, keys))
-        assert all(f"unroll={k}" in jaxpr for k in unroll if k > 1)  # the program did change
+        # each loop's scan has its own count (5 substeps, 10 samples): its unroll is the first
+        # after its length, before another scan's
+        for length, k in zip((5, 10), unroll):
+            assert re.search(rf"length={length}\b(?:(?!length=).)*?unroll={k}\b", jaxpr, re.S)
     assert float(jnp.min(out[(1, 1)].poured[:, -1])) > 1.0  # the water moved in both lanes
     for a, b in zip(jax.tree.leaves(out[(1, 1)]), jax.tree.leaves(out[(2, 3)])):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)

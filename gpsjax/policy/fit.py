@@ -39,7 +39,7 @@ from gpsjax.config import check_bools, check_choice, check_ints, check_numbers, 
 from gpsjax.policy.network import PolicyParams, policy_apply
 
 _OPTIMIZERS = ("adam", "sgd")
-_SAMPLE_DTYPES = ("float32", "float64")  # sample_dtype's and step_dtype's choices
+_FLOAT_DTYPES = ("float32", "float64")  # sample_dtype's and step_dtype's choices
 
 # The status of a fit (metrics["status"], [] int32), numbered as the dynamics fit's.
 STATUS_OK = 0
@@ -73,8 +73,9 @@ class PolicyFitConfig:
       float32 runs them on float32 copies of the network, its optimizer state, the
       normalization and the training set (the paper's Caffe trained in float32), and casts
       the network and the optimizer state back after the last step; the training set, its
-      draws and the full-batch losses in the metrics stay float64. Why: the steps are
-      bandwidth-bound on a GPU, the largest part of a many-seed iteration after the physics.
+      draws and the full-batch losses in the metrics stay float64. Why: on a GPU the steps
+      are bound by memory bandwidth, 22 % of a 1,024-seed iteration's kernel time in float64
+      (BENCHMARKS.md); how much float32 saves there is not measured yet.
     """
 
     num_steps: int = 200
@@ -94,8 +95,8 @@ class PolicyFitConfig:
         check_numbers(self, ("sample_scale",), positive=False)
         check_bools(self, ("use_precision",))
         check_choice(self, "optimizer", _OPTIMIZERS)
-        check_choice(self, "sample_dtype", _SAMPLE_DTYPES)
-        check_choice(self, "step_dtype", _SAMPLE_DTYPES)
+        check_choice(self, "sample_dtype", _FLOAT_DTYPES)
+        check_choice(self, "step_dtype", _FLOAT_DTYPES)
         check_optional_ints(self, ("batch_size",))
 
 
@@ -257,7 +258,7 @@ def regress_policy(
     key: where the minibatches' walk through the points starts (minibatch_indices; unused
     with full batch).
     Returns the new params and optimizer state, and metrics:
-    loss: [num_steps] (the loss of the (mini)batch before each step),
+    loss: [num_steps] (the loss of the (mini)batch before each step, in config.step_dtype),
     initial_loss, final_loss (full batch, before the first and after the last step),
     mse: mean squared error in raw control units after the fit (unweighted, all points);
     status: [] int32, STATUS_OK, STATUS_NONFINITE_DATA or STATUS_NONFINITE (the worst).
