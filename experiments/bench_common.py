@@ -79,3 +79,18 @@ def chunk_error(seeds: str, chunk: int | None) -> str | None:
     or below it run all at once)."""
     bad = [K for K in (int(s) for s in seeds.split(",") if s) if chunk and K > chunk and K % chunk]
     return f"--chunk {chunk}: must divide the seed counts above it, not {bad}" if bad else None
+
+
+def parse_unrolls(text: str) -> tuple[tuple[int, int] | None, ...]:
+    """'1x1,5x1,default' -> ((1, 1), (5, 1), None): Rig.unroll values, None for make_rig's
+    default; a bad entry raises ValueError naming it."""
+    out = []
+    for item in text.split(","):
+        parts = item.strip().split("x")
+        if item.strip() == "default":
+            out.append(None)
+        elif len(parts) != 2 or not all(p.isdigit() and int(p) >= 1 for p in parts):
+            raise ValueError(f"--unroll entry {item!r}: must be SUBSTEPSxSAMPLES, e.g. 5x1, or 'default'")
+        else:
+            out.append((int(parts[0]), int(parts[1])))
+    return tuple(out)

@@ -2,6 +2,7 @@
 
     python experiments/bench_gps.py [--seeds 1,256] [--parts-seeds 1,1024] [--no-parts]
                                     [--set gps.FIELD=VALUE ...] [--name gps] [--chunk 1024]
+                                    [--unroll 5x1]
 
 For each seed count K the whole iteration is timed as one program (jit of vmap over
 seeds; with --chunk, of gpsjax.sharding.over_seeds: that many seeds at a time); for each
@@ -10,6 +11,8 @@ and timed apart, the inner loop also with 1 Adam step per policy fit (so the fit
 is the difference), to show which part grows with the batch. All on the init state: a run's
 later iterations take longer (bench_states.py). --set changes the
 algorithm's settings as pour.py's --set does (gps.* only: the rig and task are the defaults).
+--unroll SUBSTEPSxSAMPLES: the rig's loop unrolling (Rig.unroll; default: make_rig's for this
+platform), which changes the program and not the results.
 Writes benchmarks/<name>[_<platform>].json and .md.
 """
 
@@ -21,7 +24,7 @@ import dataclasses
 import gpsjax  # noqa: F401
 import jax
 
-from bench_common import chunk_error, machine, time_call, write
+from bench_common import chunk_error, machine, parse_unrolls, time_call, write
 from gpsjax.config import RigConfig, TaskConfig
 from gpsjax.experiment.configs import apply_overrides
 from gpsjax.gps import GPSConfig
@@ -30,8 +33,9 @@ from gpsjax.gps import GPSConfig
 COLUMNS = ["part", "seeds", "compile_s", "run_s", "seed_iterations_per_s", "peak_gb"]
 
 
-def _gps(cfg: GPSConfig):
-    """The default GPS functions of whichever tree is on the path.
+def _gps(cfg: GPSConfig, unroll=None):
+    """The default GPS functions of whichever tree is on the path (unroll: the rig's, where
+    given; trees before 2026-12-21 take none).
 
     bench_speed runs this file against older trees too; the ones before the task split
     (e.g. 1905018, the commit before the speed work) have no gpsjax.tasks and build GPS
@@ -46,7 +50,8 @@ def _gps(cfg: GPSConfig):
         return make_gps_parts(cfg, lambda p, c, f, k: rollout(rig, p, c, f, k), tc.fills,
                               T=tc.horizon, dt=tc.dt)
     from gpsjax.gps import make_gps
-    return make_gps(make_pouring(RigConfig(), TaskConfig(), cfg).problem, cfg)
+    task = make_pouring(RigConfig(), TaskConfig(), cfg, **({} if unroll is None else {"unroll": unroll}))
+    return make_gps(task.problem, cfg)
 
 
 def _over_seeds(fn, chunk):
@@ -63,9 +68,10 @@ def _peak_gb():
     return stats["peak_bytes_in_use"] / 1e9 if "peak_bytes_in_use" in stats else None
 
 
-def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3, cfg=None, chunk=None) -> list[dict]:
+def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3, cfg=None, chunk=None, unroll=None) -> list[dict]:
     cfg = GPSConfig() if cfg is None else cfg
-    g = _gps(cfg)
+    g = _gps(cfg, unroll)
+    rig = "" if unroll is None else f", rig unroll {unroll[0]}x{unroll[1]}"
     rows = []
     for K in seeds:
         keys = jax.random.split(jax.random.PRNGKey(0), K)
@@ -73,12 +79,12 @@ def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3, cfg=None, chunk=Non
         states = jax.jit(_over_seeds(g.init, c_K))(keys)
         it = jax.jit(_over_seeds(g.iteration, c_K))
         c, r = time_call(it, states, repeats=repeats)
-        rows.append({"part": "whole iteration" + ("" if c_K is None else f" ({c_K} seeds a chunk)"),
+        rows.append({"part": "whole iteration" + ("" if c_K is None else f" ({c_K} seeds a chunk)") + rig,
                      "seeds": K, "compile_s": c, "run_s": r, "seed_iterations_per_s": K / r,
                      "peak_gb": _peak_gb()})
         print(rows[-1], flush=True)
     if parts and parts_seeds:  # the GPS functions with 1 Adam step per policy fit, built once
-        one = _gps(dataclasses.replace(cfg, policy_fit=dataclasses.replace(cfg.policy_fit, num_steps=1)))
+        one = _gps(dataclasses.replace(cfg, policy_fit=dataclasses.replace(cfg.policy_fit, num_steps=1)), unroll)
     for K in parts_seeds if parts else ():
         keys = jax.random.split(jax.random.PRNGKey(0), K)
         state = jax.jit(jax.vmap(g.init))(keys)
@@ -113,19 +119,30 @@ def main():
     p.add_argument("--name", default="gps", help="benchmarks/<name>[_<platform>].{json,md}")
     p.add_argument("--chunk", type=int, default=None,
                    help="whole iteration: seeds a chunk (gpsjax.sharding.over_seeds; default all at once)")
+    p.add_argument("--unroll", default="default",
+                   help="the rig's Rig.unroll, SUBSTEPSxSAMPLES (default: make_rig's for this platform)")
     a = p.parse_args()
+    try:
+        unrolls = parse_unrolls(a.unroll)
+    except ValueError as e:
+        p.error(str(e))
+    if len(unrolls) != 1:
+        p.error(f"--unroll {a.unroll!r}: one SUBSTEPSxSAMPLES or 'default'")
+    unroll = unrolls[0]
     if any(not o.startswith("gps.") for o in a.set):
         p.error(f"--set {a.set}: only gps.* settings (the rig and the task are the defaults)")
     if chunk_error(a.seeds, a.chunk):
         p.error(chunk_error(a.seeds, a.chunk))
     cfg = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), a.set)[2]
     rows = run(tuple(int(s) for s in a.seeds.split(",") if s), parts=not a.no_parts,
-               parts_seeds=tuple(int(s) for s in a.parts_seeds.split(",") if s), cfg=cfg, chunk=a.chunk)
+               parts_seeds=tuple(int(s) for s in a.parts_seeds.split(",") if s), cfg=cfg, chunk=a.chunk,
+               unroll=unroll)
     plat = jax.devices()[0].platform
     print(write(a.name, rows, COLUMNS, f"One GPS iteration, 10 conditions, T = 50, n = 4 ({plat})",
                 suffix="" if plat == "cpu" else f"_{plat}",
                 note="The parts are separate programs, so they need not add up to the whole. peak_gb: "
-                     "the device's peak memory in use so far in the process (GPU only)."))
+                     "the device's peak memory in use so far in the process (GPU only). The rig's "
+                     "loops unrolled as named, else by make_rig's default for the platform."))
     print(machine())
 
 

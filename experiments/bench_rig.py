@@ -5,7 +5,8 @@
 Batched MJX rollouts (jit of vmap of the T-step scan) beside plain MuJoCo stepping
 the same wrist model in a Python loop (the physics alone, no water or scale).
 --unroll: MJX rows for each Rig.unroll (substeps x samples: how many iterations of the rig's
-two inner loops one loop body holds; the results do not depend on it, the program's size does).
+two inner loops one loop body holds; the results do not depend on it, the program's size does;
+"default", the default: make_rig's for this platform, gpsjax.rig.rig.default_unroll).
 Writes benchmarks/<name>[_<platform>].json and .md.
 """
 
@@ -20,10 +21,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from bench_common import machine, time_call, write
+from bench_common import machine, parse_unrolls, time_call, write
 from gpsjax.config import RigConfig, TaskConfig
 from gpsjax.rig import wrist
-from gpsjax.rig.rig import make_rig, rollout
+from gpsjax.rig.rig import default_unroll, make_rig, rollout
 
 COLUMNS = ["implementation", "batch", "compile_s", "run_s", "rollouts_per_s", "physics_steps_per_s"]
 
@@ -33,8 +34,10 @@ def _policy(carry, s, t, key):
     return carry, jnp.reshape(0.004 * s[1] - 0.3 * (t > 20), (1,))
 
 
-def mjx_row(batch: int, repeats: int = 3, unroll: tuple[int, int] = (1, 1)) -> dict:
+def mjx_row(batch: int, repeats: int = 3, unroll: tuple[int, int] | None = None) -> dict:
+    """unroll: Rig.unroll (None: make_rig's default for this platform)."""
     rig_cfg, task_cfg = RigConfig(), TaskConfig()
+    unroll = default_unroll() if unroll is None else unroll
     rig = make_rig(rig_cfg, task_cfg, unroll=unroll)
     fills = jnp.linspace(task_cfg.fill_min_g, task_cfg.fill_max_g, batch)
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
@@ -63,7 +66,7 @@ def mujoco_row(n_rollouts: int = 3) -> dict:
             "run_s": run_s, "rollouts_per_s": 1 / run_s, "physics_steps_per_s": steps / run_s}
 
 
-def run(batches=(10, 1024, 16384), repeats: int = 3, unrolls=((1, 1),)) -> list[dict]:
+def run(batches=(10, 1024, 16384), repeats: int = 3, unrolls=(None,)) -> list[dict]:
     rows = []
     if jax.devices()[0].platform == "cpu":
         rows.append(mujoco_row())
@@ -75,24 +78,14 @@ def run(batches=(10, 1024, 16384), repeats: int = 3, unrolls=((1, 1),)) -> list[
     return rows
 
 
-def parse_unrolls(text: str) -> tuple[tuple[int, int], ...]:
-    """'1x1,5x1' -> ((1, 1), (5, 1)); a bad entry raises ValueError naming it."""
-    out = []
-    for item in text.split(","):
-        parts = item.strip().split("x")
-        if len(parts) != 2 or not all(p.isdigit() and int(p) >= 1 for p in parts):
-            raise ValueError(f"--unroll entry {item!r}: must be SUBSTEPSxSAMPLES, e.g. 5x1")
-        out.append((int(parts[0]), int(parts[1])))
-    return tuple(out)
-
-
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batches", default="10,1024,16384", help="comma-separated batch sizes")
     p.add_argument("--quick", action="store_true", help="batches 10 and 64 only")
     p.add_argument("--repeats", type=int, default=3, help="timed calls after the first (median)")
     p.add_argument("--note", default="", help="a sentence for the table (how it was measured)")
-    p.add_argument("--unroll", default="1x1", help="comma-separated Rig.unroll values, SUBSTEPSxSAMPLES")
+    p.add_argument("--unroll", default="default",
+                   help="comma-separated Rig.unroll values, SUBSTEPSxSAMPLES or 'default' (the platform's)")
     p.add_argument("--name", default="rig", help="benchmarks/<name>[_<platform>].{json,md}")
     a = p.parse_args()
     batches = (10, 64) if a.quick else tuple(int(b) for b in a.batches.split(","))

@@ -80,7 +80,7 @@ def test_chunk_error_names_the_counts_a_chunk_does_not_divide(monkeypatch):
 def test_bench_rig_reads_unroll_pairs_and_names_a_bad_one(monkeypatch):
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "experiments"))
     br = experiment_script("bench_rig")
-    assert br.parse_unrolls("1x1, 5x1,2x10") == ((1, 1), (5, 1), (2, 10))
+    assert br.parse_unrolls("1x1, 5x1,2x10,default") == ((1, 1), (5, 1), (2, 10), None)
     for bad in ["5", "0x1", "5x1x2", "ax1", "1x1,"]:
         with pytest.raises(ValueError, match="--unroll entry"):
             br.parse_unrolls(bad)

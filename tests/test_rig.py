@@ -7,6 +7,7 @@ import math
 import jax
 import jax.numpy as jnp
 import mujoco
+from jax import lax
 import numpy as np
 import pytest
 from mujoco import mjx
@@ -198,27 +199,45 @@ def test_jit_equals_eager():
 
 
 def test_unrolled_inner_loops_roll_out_the_same():
-    """Rig.unroll changes the program, not the result: the substep and sample loops unrolled
-    by counts that leave remainders (5 substeps by 2, 10 samples by 3), on three control
-    steps of two lanes, against the rolled loops; and a bad unroll is refused by name."""
-    task = dataclasses.replace(RIG.task_cfg, horizon=3)
-    U = jnp.array([[2.0], [2.0], [-0.5]]) * jnp.ones((2, 1, 1))
-    fills, keys = jnp.array([390.0, 385.0]), jax.random.split(jax.random.PRNGKey(8), 2)
-    out = {}
-    for unroll in [(1, 1), (2, 3)]:
-        rig = make_rig(RIG.rig_cfg, task, unroll=unroll)
-        fn = jax.vmap(lambda u, f, k: rollout(rig, open_loop, u, f, k))
-        out[unroll] = jax.jit(fn)(U, fills, keys)
-        jaxpr = str(jax.make_jaxpr(fn)(U, fills, keys))
+    """Rig.unroll changes the program, not the result: the GPU's default (the 5 substeps of a
+    scale sample in one loop body) against the module's rolled program (its second use here:
+    one compile less), on a pour past the onset and back. Each count reaches its own loop, also
+    with remainders (5 substeps by 2, 10 samples by 3: the jaxpr only, as the remainders are
+    lax.scan's, and that compile takes 18 s here); a bad unroll is refused by name."""
+    U = jnp.asarray(np.where(np.arange(T) < 3, 2.0, -0.5).reshape(T, 1))
+    key = jax.random.PRNGKey(8)
+    assert RIG.unroll != (5, 1)
+    for unroll in [(5, 1), (2, 3)]:
+        rig = make_rig(RIG.rig_cfg, RIG.task_cfg, unroll=unroll)
+        fn = lambda u, f, k: rollout(rig, open_loop, u, f, k)
+        jaxpr = str(jax.make_jaxpr(fn)(U, 390.0, key))
         # each loop's scan has its own count (5 substeps, 10 samples): its unroll is the first
         # after its length, before another scan's
         for length, k in zip((5, 10), unroll):
-            assert re.search(rf"length={length}\b(?:(?!length=).)*?unroll={k}\b", jaxpr, re.S)
-    assert float(jnp.min(out[(1, 1)].poured[:, -1])) > 1.0  # the water moved in both lanes
-    for a, b in zip(jax.tree.leaves(out[(1, 1)]), jax.tree.leaves(out[(2, 3)])):
+            assert re.search(rf"length={length}\b(?:(?!length=).)*?unroll={k}\b", jaxpr, re.S), unroll
+        if unroll == (5, 1):
+            unrolled, rolled = jax.jit(fn)(U, 390.0, key), _roll(U, 390.0, key)
+    assert float(rolled.poured[-1]) > 1.0  # the water moved
+    for a, b in zip(jax.tree.leaves(rolled), jax.tree.leaves(unrolled)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="unroll"):
-        make_rig(RIG.rig_cfg, task, unroll=(0, 1))
+        make_rig(RIG.rig_cfg, RIG.task_cfg, unroll=(0, 1))
+
+
+def test_make_rig_unrolls_by_the_platform_unless_told(monkeypatch):
+    """make_rig's default Rig.unroll is default_unroll()'s for JAX's default backend: the
+    substep loop whole on a GPU, nothing on the CPU or an unknown backend; a given one wins.
+    And a loop unrolled past its length (a rig of 4 substeps under the GPU's 5) is its length."""
+    from gpsjax.rig import rig as rig_module
+
+    for backend, want in [("gpu", (5, 1)), ("cpu", (1, 1)), ("tpu", (1, 1))]:
+        monkeypatch.setattr(rig_module.jax, "default_backend", lambda b=backend: b)
+        assert rig_module.default_unroll() == want, backend
+        assert make_rig(RIG.rig_cfg, RIG.task_cfg).unroll == want, backend
+        assert make_rig(RIG.rig_cfg, RIG.task_cfg, unroll=(2, 3)).unroll == (2, 3)
+    monkeypatch.undo()
+    f = lambda x, k: lax.fori_loop(0, 4, lambda i, c: c * 1.5 + i, x, unroll=k)
+    np.testing.assert_array_equal(jax.jit(f, static_argnums=1)(2.0, 5), f(2.0, 1))
 
 
 def test_vmap_over_conditions_equals_loop():

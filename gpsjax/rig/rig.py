@@ -38,7 +38,7 @@ class Rig:
     physics substeps of a scale sample, the scale samples of a control step) one loop body
     holds (lax.fori_loop's unroll). The results do not depend on it (tests/test_rig.py), only
     the program's size and, on a GPU where a small batch is bound by the loops' sequential
-    depth, maybe its speed (`experiments/bench_rig.py --unroll`).
+    depth, its speed (`experiments/bench_rig.py --unroll`; make_rig's default: default_unroll).
     """
 
     model: Any
@@ -63,9 +63,24 @@ class RigState:
     t: jax.Array  # control steps taken
 
 
+# Rig.unroll where make_rig is not given one, by JAX's default backend. On a GPU a small batch
+# is bound by the loops' sequential depth: the 5 substeps of a scale sample in one loop body
+# took one seed's GPS iteration from 0.31 to 0.27 s on an H200, 1,024 seeds' within 1 %, for
+# 9 s more compile (BENCHMARKS.md, 2026-12-21). On the CPU it gained nothing and doubled the
+# rig's compile (benchmarks/rig_unroll.md).
+PLATFORM_UNROLL = {"gpu": (5, 1)}
+
+
+def default_unroll() -> tuple[int, int]:
+    """Rig.unroll for JAX's default backend: PLATFORM_UNROLL's, else (1, 1)."""
+    return PLATFORM_UNROLL.get(jax.default_backend(), (1, 1))
+
+
 def make_rig(rig_cfg: RigConfig = RigConfig(), task_cfg: TaskConfig = TaskConfig(),
-             unroll: tuple[int, int] = (1, 1)) -> Rig:
+             unroll: tuple[int, int] | None = None) -> Rig:
+    """The rig of rig_cfg and task_cfg; unroll: Rig.unroll (None: default_unroll())."""
     check_compatible(rig_cfg, task_cfg)
+    unroll = default_unroll() if unroll is None else unroll
     if not (isinstance(unroll, tuple) and len(unroll) == 2
             and all(isinstance(k, int) and not isinstance(k, bool) and k >= 1 for k in unroll)):
         raise ValueError(f"unroll={unroll!r}: must be a pair of ints >= 1 (substeps, samples)")

@@ -87,9 +87,10 @@ class Pouring:
 
 
 def make_pouring(rig_cfg: RigConfig = RigConfig(), task_cfg: TaskConfig = TaskConfig(),
-                 gps_cfg: GPSConfig = GPSConfig()) -> Pouring:
-    """The pouring task on the MJX rig of rig_cfg and task_cfg."""
-    rig = make_rig(rig_cfg, task_cfg)
+                 gps_cfg: GPSConfig = GPSConfig(), unroll: tuple[int, int] | None = None) -> Pouring:
+    """The pouring task on the MJX rig of rig_cfg and task_cfg (unroll: make_rig's, the
+    rig's loop unrolling, which changes the program and not the results)."""
+    rig = make_rig(rig_cfg, task_cfg, unroll)
     problem = pouring_problem(task_cfg, gps_cfg, lambda p, c, f, k: rollout(rig, p, c, f, k),
                               rig_cfg.max_velocity)
     return Pouring(rig=rig, problem=problem, baselines=baseline_controllers(rig_cfg, task_cfg))
