@@ -24,7 +24,7 @@ import numpy as np
 from bench_common import machine, parse_unrolls, time_call, write
 from gpsjax.config import RigConfig, TaskConfig
 from gpsjax.rig import wrist
-from gpsjax.rig.rig import default_unroll, make_rig, rollout
+from gpsjax.rig.rig import make_rig, rollout
 
 COLUMNS = ["implementation", "batch", "compile_s", "run_s", "rollouts_per_s", "physics_steps_per_s"]
 
@@ -35,10 +35,11 @@ def _policy(carry, s, t, key):
 
 
 def mjx_row(batch: int, repeats: int = 3, unroll: tuple[int, int] | None = None) -> dict:
-    """unroll: Rig.unroll (None: make_rig's default for this platform)."""
+    """unroll: Rig.unroll (None: make_rig's default for this platform). bench_speed runs this
+    file against older trees too: those before 3990e2b take no unroll and have none."""
     rig_cfg, task_cfg = RigConfig(), TaskConfig()
-    unroll = default_unroll() if unroll is None else unroll
-    rig = make_rig(rig_cfg, task_cfg, unroll=unroll)
+    rig = make_rig(rig_cfg, task_cfg) if unroll is None else make_rig(rig_cfg, task_cfg, unroll=unroll)
+    unroll = getattr(rig, "unroll", (1, 1))
     fills = jnp.linspace(task_cfg.fill_min_g, task_cfg.fill_max_g, batch)
     keys = jax.random.split(jax.random.PRNGKey(0), batch)
     fn = jax.jit(jax.vmap(lambda f, k: rollout(rig, _policy, 0.0, f, k).error))
