@@ -65,9 +65,10 @@ class RigState:
 
 # Rig.unroll where make_rig is not given one, by JAX's default backend. On a GPU a small batch
 # is bound by the loops' sequential depth: the 5 substeps of a scale sample in one loop body
-# took one seed's GPS iteration from 0.31 to 0.27 s on an H200, 1,024 seeds' within 1 %, for
-# 9 s more compile (BENCHMARKS.md, 2026-12-21). On the CPU it gained nothing and doubled the
-# rig's compile (benchmarks/rig_unroll.md).
+# took one seed's GPS iteration from 0.30 to 0.27 s on an H200, 1,024 seeds' within 1 %, for
+# 6-7 s more compile: a cold 40-iteration run of one seed loses, a warm one (pour.py's
+# compilation cache) gains (BENCHMARKS.md, 2026-12-21). On the CPU it gained nothing and
+# doubled the rig's compile (benchmarks/rig_unroll.md).
 PLATFORM_UNROLL = {"gpu": (5, 1)}
 
 
