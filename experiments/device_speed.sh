@@ -11,12 +11,15 @@
 #   4. seeds 1 to 1,024 in one bench_speed run, then 4,096 in another, 512 at a time (bench_speed
 #      --chunk: at once they ran out of memory on 2026-12-20, and in chunks of 1,024 under the
 #      allocator's default 75 %); the seed-scaling figure from both logs: seed_figure_from_log.py;
-#   5. under XLA's defaults: 1,024 seeds, to compare with 4.
+#   5. under XLA's defaults: 1,024 seeds, to compare with 4;
+#   6. one seed's iteration with the rig's platform default unroll (5x1 on a GPU) against 1x1,
+#      alternating, and 1,024 seeds with the many-seed settings (float32 steps and noise, 2 eval
+#      draws; README) beside the defaults (BENCHMARKS.md, "Eighth session").
 # Each step runs only if at least its allowance is left; each bench_speed row is a fresh process.
 #
 # Usage (on the device, in the repository root, with the wheels installed and the repository on
 # PYTHONPATH, as ../shared/device/README.md says):   experiments/device_speed.sh SECONDS
-# Writes under $OUT: log.txt and all.tgz (benchmarks/speed_g*, benchmarks/gps_gpu*, profile_gpu*,
+# Writes under $OUT: log.txt and all.tgz (benchmarks/speed_g*, benchmarks/gps_g*, gps_profile_gpu*,
 # docs/figures/speed_g*), re-made after every step so that a cut-off call keeps what finished.
 set -u
 end=$(( $(date +%s) + $1 ))
@@ -26,7 +29,7 @@ export PYTHONUNBUFFERED=1
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.95}
 O=$(mktemp -d); L="$OUT/log.txt"  # O: what comes back
 pack() {
-  cp benchmarks/speed_g* benchmarks/gps_gpu* benchmarks/gps_profile_gpu* docs/figures/speed_g* "$O/" 2>/dev/null
+  cp benchmarks/speed_g* benchmarks/gps_g* benchmarks/gps_profile_gpu* docs/figures/speed_g* "$O/" 2>/dev/null
   tar czf "$OUT/all.tgz.part" -C "$O" . && mv "$OUT/all.tgz.part" "$OUT/all.tgz"
 }
 # step SECONDS DEFAULTS CMD...: CMD with GPSJAX_XLA_DEFAULTS=DEFAULTS within SECONDS, if that much is left
@@ -46,4 +49,9 @@ step 150 0 python3 experiments/bench_gps.py --seeds '' --parts-seeds 1,1024
 b 200 0 --name speed_gscale --batches '' --seeds 1,16,64,256,1024 --repeats 1
 b 150 0 --name speed_g4096 --batches '' --seeds 4096 --chunk 512 --repeats 1
 b 70 1 --name speed_gdef1024 --batches '' --seeds 1024 --repeats 1
+for u in default 1x1 default 1x1; do
+  step 70 0 python3 experiments/bench_gps.py --seeds 1 --no-parts --unroll $u --name gps_g1_$u
+done
+step 150 0 python3 experiments/bench_gps.py --seeds 1024 --no-parts --name gps_g1024_many \
+  --set gps.policy_fit.step_dtype=float32 --set gps.policy_fit.sample_dtype=float32 --set gps.eval_draws=2
 echo "== $(date +%T) done" >> "$L"
