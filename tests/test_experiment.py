@@ -657,6 +657,29 @@ def test_2_boolean_on_the_command_line(tmp):
     assert not out.exists()
 
 
+def test_many_seeds_sets_its_three_settings_and_set_comes_after(tmp, monkeypatch):
+    """--many-seeds: float32 steps and noise, 2 eval draws; a --set of the same field wins;
+    without it the defaults (float64, 8 draws). Checked on the configs the run would get."""
+    from gpsjax.experiment import cli
+
+    class Stop(Exception):
+        pass
+
+    got = []
+
+    def run_experiment(rig_cfg, task_cfg, gps_cfg, **kw):
+        got.append(gps_cfg)
+        raise Stop
+
+    monkeypatch.setattr(cli, "run_experiment", run_experiment)
+    for args in (["--many-seeds"], ["--many-seeds", "--set", "gps.eval_draws=4"], []):
+        r = runner.invoke(ex.app, ["--out", str(tmp / "many"), "--no-progress", "--no-compilation-cache", *args])
+        assert isinstance(r.exception, Stop), r.output
+    assert [(g.policy_fit.step_dtype, g.policy_fit.sample_dtype, g.eval_draws) for g in got] == [
+        ("float32", "float32", 2), ("float32", "float32", 4), ("float64", "float64", 8)]
+    assert len(ex.MANY_SEEDS) == 3 and not (tmp / "many").exists()
+
+
 def _poisoned_programs(monkeypatch, at: int, poison):
     """build_programs whose iteration gets poison(state) as its input on call number `at`."""
     build = ex.build_programs

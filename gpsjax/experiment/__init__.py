@@ -83,8 +83,8 @@ run with :class:`NonFiniteError` before it is checkpointed (``stop_on_nonfinite`
 the CLI's ``--keep-going`` turns that off).
 """
 
-from gpsjax.experiment.configs import (EVAL_FILL_SEED, EVAL_KEY_SEED, MAX_EVAL_FILLS, MAX_ITERATIONS, MAX_SEED,
-                                       apply_overrides, check_memory, config_to_json, eval_fill_values,
+from gpsjax.experiment.configs import (EVAL_FILL_SEED, EVAL_KEY_SEED, MANY_SEEDS, MAX_EVAL_FILLS, MAX_ITERATIONS,
+                                       MAX_SEED, apply_overrides, check_memory, config_to_json, eval_fill_values,
                                        experiment_config, memory_estimate, seed_keys, upgrade_config,
                                        validate)
 from gpsjax.experiment.files import (CONFIG_FILE, DAMAGED_DIR, LOCK_FILE, RunLock, _diff, _manager, _restore,

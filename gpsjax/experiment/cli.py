@@ -12,7 +12,7 @@ from typing import Optional
 import typer
 
 from gpsjax.config import RigConfig, TaskConfig
-from gpsjax.experiment.configs import apply_overrides, validate
+from gpsjax.experiment.configs import MANY_SEEDS, apply_overrides, validate
 from gpsjax.experiment.loop import NonFiniteError, run_experiment
 from gpsjax.experiment.results import default_cache_dir, use_compilation_cache
 from gpsjax.gps import GPSConfig
@@ -86,6 +86,8 @@ _HELP = {
                          "ones (jax.export) in its gpsjax_programs/, so a rerun of a configuration "
                          "starts at once.",
     "cache_dir": "The compilation cache's folder (default $XDG_CACHE_HOME/gpsjax/jax, i.e. ~/.cache/gpsjax/jax).",
+    "many_seeds": "Settings for a study of many seeds: float32 Adam steps and sample noise in the policy "
+                  "fits, 2 eval draws (README; --set applies after them). Not the defaults.",
     "overrides": "Advanced: override any config field, SECTION.FIELD=VALUE with SECTION rig, task or gps "
                  "(nested: gps.policy_fit.num_steps=50), VALUE as JSON. Repeatable; applied after the "
                  "other options.",
@@ -123,6 +125,7 @@ def main(
     seed_chunk: Optional[int] = typer.Option(None, help=_HELP["seed_chunk"]),
     compilation_cache: bool = typer.Option(True, help=_HELP["compilation_cache"]),
     cache_dir: Path = typer.Option(None, help=_HELP["cache_dir"], show_default=False),
+    many_seeds: bool = typer.Option(False, "--many-seeds", help=_HELP["many_seeds"]),
     overrides: Optional[list[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help=_HELP["overrides"]),
 ) -> None:
     """Run guided policy search on the pouring rig, write the results, the figures and
@@ -130,7 +133,8 @@ def main(
     try:
         rig_cfg, task_cfg, gps_cfg = _configs(cup_radius, cup_height, scale_window_min, scale_window_max,
                                               scale_noise, horizon, rate_hz, conditions, fill_min, fill_max,
-                                              target, history, inner_steps, overrides)
+                                              target, history, inner_steps,
+                                              (MANY_SEEDS if many_seeds else ()) + tuple(overrides or ()))
         validate(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds, seed=seed,
                  eval_fills=eval_fills)
         if compilation_cache:
