@@ -87,7 +87,7 @@ def parse_unrolls(text: str) -> tuple[tuple[int, int] | None, ...]:
     out = []
     for item in text.split(","):
         parts = item.strip().split("x")
-        if item.strip() == "default":
+        if parts == ["default"]:
             out.append(None)
         elif len(parts) != 2 or not all(p.isdigit() and int(p) >= 1 for p in parts):
             raise ValueError(f"--unroll entry {item!r}: must be SUBSTEPSxSAMPLES, e.g. 5x1, or 'default'")

@@ -72,8 +72,6 @@ def _replaced(cfg, changes: dict):
     return dataclasses.replace(cfg, **kw) if kw else cfg
 
 
-# fields that moved: the old spellings of --set keep working (and old configs restore,
-# gpsjax.experiment.configs.upgrade_config)
 # pour.py --many-seeds: the settings that cut a many-seed study's bytes (README). float32 Adam
 # steps and sample noise in the policy fits, and 2 eval draws (under the default rule only
 # reported). On an H200 they took 1,024 seeds' iteration from 5.44 to 4.06 s, and 10-seed
@@ -81,6 +79,8 @@ def _replaced(cfg, changes: dict):
 # float64 runs' intervals (docs/study.md). Applied before the --set overrides.
 MANY_SEEDS = ("gps.policy_fit.step_dtype=float32", "gps.policy_fit.sample_dtype=float32", "gps.eval_draws=2")
 
+# fields that moved: the old spellings of --set keep working (and old configs restore,
+# gpsjax.experiment.configs.upgrade_config)
 MOVED = {"task.history": "gps.history", "gps.cost": "task.cost"}
 
 
