@@ -1,6 +1,6 @@
 """Where one GPS iteration's device time goes, by the line of source that made each kernel.
 
-    python experiments/bench_profile.py [--seeds 1024] [--top 30]
+    python experiments/bench_profile.py [--seeds 1024] [--top 30] [--set gps.FIELD=VALUE ...]
 
 Traces the jitted, vmapped iteration (on the init state of K seeds, as bench_gps) with
 jax.profiler, sums the device's kernel time by the source line in each kernel's HLO
@@ -8,7 +8,8 @@ metadata (from the compiled program's text: a fusion's line is its root's), and 
 A GPU's trace holds one event per kernel; the CPU's holds none (XLA:CPU runs the program
 as one event), so on the CPU only the program's total is reported. For the per-kernel view
 run it with XLA_FLAGS=--xla_gpu_enable_command_buffer= (no CUDA graphs: a graph's kernels
-can be hidden from the trace). Writes benchmarks/gps_profile[_<platform>].json and .md (BENCHMARKS.md, "GPS iteration").
+can be hidden from the trace). --set changes the algorithm's settings as bench_gps's does. Writes
+benchmarks/<name>[_<platform>].json and .md (default gps_profile; BENCHMARKS.md, "GPS iteration").
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ import jax
 
 import bench_gps
 from bench_common import machine, write
+from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.experiment.configs import apply_overrides
 from gpsjax.gps import GPSConfig
 
 COLUMNS = ["where", "kernels", "device_ms", "share"]
@@ -122,8 +125,12 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=int, default=1024)
     p.add_argument("--top", type=int, default=30)
+    p.add_argument("--set", action="append", default=[], help="gps.FIELD=VALUE (repeatable), as bench_gps's")
+    p.add_argument("--name", default="gps_profile", help="benchmarks/<name>[_<platform>].{json,md}")
     a = p.parse_args()
-    g = bench_gps._gps(GPSConfig())
+    if any(not o.startswith("gps.") for o in a.set):
+        p.error(f"--set {a.set}: only gps.* settings (the rig and the task are the defaults)")
+    g = bench_gps._gps(apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), a.set)[2])
     states = jax.jit(jax.vmap(g.init))(jax.random.split(jax.random.PRNGKey(0), a.seeds))
     it = jax.jit(jax.vmap(g.iteration))
     compiled = it.lower(states).compile()
@@ -138,8 +145,9 @@ def main():
     rows = summarize(events, where, a.top)
     total = sum(e.get("dur", 0) for e in events) / 1e3
     plat = jax.devices()[0].platform
-    print(write("gps_profile", rows, COLUMNS, f"One GPS iteration's device time by source line, "
-                f"{a.seeds} seeds ({plat})", suffix="" if plat == "cpu" else f"_{plat}",
+    settings = f", {' '.join(a.set)}" if a.set else ""
+    print(write(a.name, rows, COLUMNS, f"One GPS iteration's device time by source line, "
+                f"{a.seeds} seeds{settings} ({plat})", suffix="" if plat == "cpu" else f"_{plat}",
                 note=f"{len(events)} device events, {total:.1f} ms of kernel time in all; "
                      f"{len(where)} HLO instructions with metadata."))
     print(machine())
