@@ -10,7 +10,8 @@ count in --parts-seeds (default 1) its three parts are jitted (vmapped over that
 and timed apart, the inner loop also with 1 Adam step per policy fit (so the fits' own share
 is the difference), to show which part grows with the batch. All on the init state: a run's
 later iterations take longer (bench_states.py). --set changes the
-algorithm's settings as pour.py's --set does (gps.* only: the rig and task are the defaults).
+algorithm's settings as pour.py's --set does (gps.* only, and rig.dtype, the physics'
+precision: the rig and task are otherwise the defaults).
 --unroll SUBSTEPSxSAMPLES: the rig's loop unrolling (Rig.unroll; default: make_rig's for this
 platform), which changes the program and not the results.
 Writes benchmarks/<name>[_<platform>].json and .md.
@@ -33,7 +34,7 @@ from gpsjax.gps import GPSConfig
 COLUMNS = ["part", "seeds", "compile_s", "run_s", "seed_iterations_per_s", "peak_gb"]
 
 
-def _gps(cfg: GPSConfig, unroll=None):
+def _gps(cfg: GPSConfig, unroll=None, rig_cfg=None):
     """The default GPS functions of whichever tree is on the path (unroll: the rig's, where
     given; trees before 2026-12-21 take none).
 
@@ -50,7 +51,8 @@ def _gps(cfg: GPSConfig, unroll=None):
         return make_gps_parts(cfg, lambda p, c, f, k: rollout(rig, p, c, f, k), tc.fills,
                               T=tc.horizon, dt=tc.dt)
     from gpsjax.gps import make_gps
-    task = make_pouring(RigConfig(), TaskConfig(), cfg, **({} if unroll is None else {"unroll": unroll}))
+    task = make_pouring(RigConfig() if rig_cfg is None else rig_cfg, TaskConfig(), cfg,
+                        **({} if unroll is None else {"unroll": unroll}))
     return make_gps(task.problem, cfg)
 
 
@@ -68,10 +70,12 @@ def _peak_gb():
     return stats["peak_bytes_in_use"] / 1e9 if "peak_bytes_in_use" in stats else None
 
 
-def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3, cfg=None, chunk=None, unroll=None) -> list[dict]:
+def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3, cfg=None, chunk=None, unroll=None,
+        rig_cfg=None) -> list[dict]:
     cfg = GPSConfig() if cfg is None else cfg
-    g = _gps(cfg, unroll)
+    g = _gps(cfg, unroll, rig_cfg)
     rig = "" if unroll is None else f", rig unroll {unroll[0]}x{unroll[1]}"
+    rig += "" if rig_cfg is None or rig_cfg.dtype == "float64" else f", rig {rig_cfg.dtype}"
     rows = []
     for K in seeds:
         keys = jax.random.split(jax.random.PRNGKey(0), K)
@@ -84,7 +88,8 @@ def run(seeds=(1,), parts=True, parts_seeds=(1,), repeats=3, cfg=None, chunk=Non
                      "peak_gb": _peak_gb()})
         print(rows[-1], flush=True)
     if parts and parts_seeds:  # the GPS functions with 1 Adam step per policy fit, built once
-        one = _gps(dataclasses.replace(cfg, policy_fit=dataclasses.replace(cfg.policy_fit, num_steps=1)), unroll)
+        one = _gps(dataclasses.replace(cfg, policy_fit=dataclasses.replace(cfg.policy_fit, num_steps=1)), unroll,
+                   rig_cfg)
     for K in parts_seeds if parts else ():
         keys = jax.random.split(jax.random.PRNGKey(0), K)
         state = jax.jit(jax.vmap(g.init))(keys)
@@ -129,14 +134,14 @@ def main():
     if len(unrolls) != 1:
         p.error(f"--unroll {a.unroll!r}: one SUBSTEPSxSAMPLES or 'default'")
     unroll = unrolls[0]
-    if any(not o.startswith("gps.") for o in a.set):
-        p.error(f"--set {a.set}: only gps.* settings (the rig and the task are the defaults)")
+    if any(not (o.startswith("gps.") or o.startswith("rig.dtype=")) for o in a.set):
+        p.error(f"--set {a.set}: only gps.* settings and rig.dtype (the rig and the task are the defaults)")
     if chunk_error(a.seeds, a.chunk):
         p.error(chunk_error(a.seeds, a.chunk))
-    cfg = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), a.set)[2]
+    rig_cfg, _, cfg = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), a.set)
     rows = run(tuple(int(s) for s in a.seeds.split(",") if s), parts=not a.no_parts,
                parts_seeds=tuple(int(s) for s in a.parts_seeds.split(",") if s), cfg=cfg, chunk=a.chunk,
-               unroll=unroll)
+               unroll=unroll, rig_cfg=rig_cfg)
     plat = jax.devices()[0].platform
     print(write(a.name, rows, COLUMNS, f"One GPS iteration, 10 conditions, T = 50, n = 4 ({plat})",
                 suffix="" if plat == "cpu" else f"_{plat}",

@@ -128,9 +128,10 @@ def main():
     p.add_argument("--set", action="append", default=[], help="gps.FIELD=VALUE (repeatable), as bench_gps's")
     p.add_argument("--name", default="gps_profile", help="benchmarks/<name>[_<platform>].{json,md}")
     a = p.parse_args()
-    if any(not o.startswith("gps.") for o in a.set):
-        p.error(f"--set {a.set}: only gps.* settings (the rig and the task are the defaults)")
-    g = bench_gps._gps(apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), a.set)[2])
+    if any(not (o.startswith("gps.") or o.startswith("rig.dtype=")) for o in a.set):
+        p.error(f"--set {a.set}: only gps.* settings and rig.dtype, as bench_gps's")
+    rig_cfg, _, cfg = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), a.set)
+    g = bench_gps._gps(cfg, None, rig_cfg)
     states = jax.jit(jax.vmap(g.init))(jax.random.split(jax.random.PRNGKey(0), a.seeds))
     it = jax.jit(jax.vmap(g.iteration))
     compiled = it.lower(states).compile()

@@ -99,6 +99,7 @@ RIG_BOUNDS = {
     "scale_window_min_s": 60.0, "scale_window_max_s": 60.0, "scale_quantum_g": 1e3,
     "scale_noise_g": 1e3,
 }
+RIG_DTYPES = ("float64", "float32")
 NON_NEGATIVE = ("head_threshold_cm", "drop_height_cm", "scale_noise_g")
 
 
@@ -134,8 +135,13 @@ class RigConfig:
     scale_window_max_s: float = 1.0
     scale_quantum_g: float = 0.1
     scale_noise_g: float = 0.2
+    # The physics' precision: "float64" (the default), or "float32" for many-seed studies on a
+    # GPU, where the physics is bound by memory bandwidth (gpsjax.rig.rig, RIG_DTYPES). The
+    # observations and the grams poured come out in float64 either way.
+    dtype: str = "float64"
 
     def __post_init__(self):
+        check_choice(self, "dtype", RIG_DTYPES)
         for name, top in RIG_BOUNDS.items():
             check_numbers(self, (name,), positive=name not in NON_NEGATIVE, upper=top)
         check_numbers(self, ("joint_min", "joint_max"), positive=False)

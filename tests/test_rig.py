@@ -295,7 +295,7 @@ BAD_RIG = [
     ("torque_limit", -1.0), ("max_velocity", 0.0), ("scale_noise_g", -0.1),
     ("physics_dt", 0.03),  # 1/20 s is not a whole number of 0.03 s steps
     ("scale_window_min_s", 0.01),  # shorter than one internal sample
-    ("joint_max", 4.0), ("drop_height_cm", float("nan")),
+    ("joint_max", 4.0), ("drop_height_cm", float("nan")), ("dtype", "float16"),
 ]
 BAD_TASK = [("horizon", 0), ("cost", None), ("num_conditions", -3), ("target_g", 250.0),
             ("fill_min_g", 500.0), ("rate_hz", -2.0), ("pid_max_velocity", 0.0),

@@ -66,6 +66,9 @@ class HostRig:
 
     def __init__(self, rig_cfg: RigConfig = RigConfig(), task_cfg: TaskConfig = TaskConfig()):
         check_compatible(rig_cfg, task_cfg)
+        if rig_cfg.dtype != "float64":
+            raise ValueError(f"RigConfig.dtype={rig_cfg.dtype!r}: the host rig runs MuJoCo's C library "
+                             f"in float64; the float32 physics is the MJX rig's (gpsjax.rig.rig)")
         self.rig_cfg, self.task_cfg = rig_cfg, task_cfg
         self.model = wrist.mj_model(rig_cfg)
         # MJX's one CG iteration solves the hinge's limit exactly (wrist.SOLVER_ITERATIONS);

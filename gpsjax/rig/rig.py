@@ -20,6 +20,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 from jax import lax
 from mujoco import mjx
@@ -85,32 +86,46 @@ def make_rig(rig_cfg: RigConfig = RigConfig(), task_cfg: TaskConfig = TaskConfig
     if not (isinstance(unroll, tuple) and len(unroll) == 2
             and all(isinstance(k, int) and not isinstance(k, bool) and k >= 1 for k in unroll)):
         raise ValueError(f"unroll={unroll!r}: must be a pair of ints >= 1 (substeps, samples)")
-    return Rig(model=wrist.mjx_model(rig_cfg), rig_cfg=rig_cfg, task_cfg=task_cfg, unroll=unroll)
+    model = wrist.mjx_model(rig_cfg)
+    if rig_cfg.dtype != "float64":
+        dtype = jnp.dtype(rig_cfg.dtype)
+        model = jax.tree.map(lambda x: x.astype(dtype) if _is_float(x) else x, model)
+    return Rig(model=model, rig_cfg=rig_cfg, task_cfg=task_cfg, unroll=unroll)
+
+
+def _is_float(x) -> bool:
+    return isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating)
+
+
+def _precision(rig: Rig):
+    """The context the physics is traced in: JAX's 64-bit mode off for a float32 rig, so that
+    MJX's own constants (jnp.eye, jnp.zeros) are float32 too and no op promotes the physics
+    back to float64 (under the 64-bit mode gpsjax runs in, a third of a float32 model's step
+    did)."""
+    return jax.enable_x64(rig.rig_cfg.dtype == "float64")
+
+
+def _dtype(rig: Rig):
+    return jnp.dtype(rig.rig_cfg.dtype)
 
 
 def reset(rig: Rig, fill, key) -> RigState:
     """An upright cup holding `fill` grams, an empty bowl and a settled, tared scale."""
-    cfg = rig.rig_cfg
+    cfg, dtype = rig.rig_cfg, _dtype(rig)
     k_window, k_read, key = jax.random.split(key, 3)
-    fill = jnp.asarray(fill, dtype=jnp.float64)
-    data = mjx.make_data(rig.model)
-    data = data.replace(qpos=jnp.full_like(data.qpos, cfg.joint_min))
-    zero = jnp.zeros((), jnp.float64)
-    reading = scale.read(zero, k_read, cfg.scale_noise_g, cfg.scale_quantum_g)
-    return RigState(
-        data=data,
-        cup_g=fill,
-        head_cm=zero,
-        fall=jnp.zeros((cfg.fall_steps,), jnp.float64),
-        bowl_g=zero,
-        fir=jnp.zeros((cfg.window_max_samples,), jnp.float64),
-        window=scale.draw_window(k_window, cfg.window_min_samples, cfg.window_max_samples),
-        reading=reading,
-        prev_reading=reading,
-        fill=fill,
-        key=key,
-        t=jnp.zeros((), jnp.int32),
-    )
+    # the random draws in float64 and int64 whatever the physics' precision, so that a
+    # float32 rig draws the same delay window and noise as the float64 one on the same key
+    window = scale.draw_window(k_window, cfg.window_min_samples, cfg.window_max_samples).astype(jnp.int32)
+    reading = scale.read(jnp.zeros((), jnp.float64), k_read, cfg.scale_noise_g, cfg.scale_quantum_g).astype(dtype)
+    fill = jnp.asarray(fill).astype(dtype)
+    with _precision(rig):
+        data = mjx.make_data(rig.model)
+        data = data.replace(qpos=jnp.full_like(data.qpos, cfg.joint_min))
+        zero = jnp.zeros((), dtype)
+        return RigState(data=data, cup_g=fill, head_cm=zero, fall=jnp.zeros((cfg.fall_steps,), dtype),
+                        bowl_g=zero, fir=jnp.zeros((cfg.window_max_samples,), dtype), window=window,
+                        reading=reading, prev_reading=reading, fill=fill, key=key,
+                        t=jnp.zeros((), jnp.int32))
 
 
 def _physics_step(rig: Rig, state: RigState, u) -> RigState:
@@ -135,29 +150,32 @@ def _scale_sample(rig: Rig, state: RigState, u) -> RigState:
 def step(rig: Rig, state: RigState, u) -> RigState:
     """One control step (1 / rate_hz s) with wrist velocity command u: [1] or scalar (rad/s)."""
     cfg = rig.rig_cfg
-    u = jnp.clip(jnp.reshape(u, ()), -cfg.max_velocity, cfg.max_velocity)
+    u = jnp.clip(jnp.reshape(u, ()), -cfg.max_velocity, cfg.max_velocity).astype(_dtype(rig))
     n = samples_per_control(cfg, rig.task_cfg)
-    state = lax.fori_loop(0, n, lambda _, s: _scale_sample(rig, s, u), state, unroll=rig.unroll[1])
+    with _precision(rig):
+        state = lax.fori_loop(0, n, lambda _, s: _scale_sample(rig, s, u), state, unroll=rig.unroll[1])
     k_read, key = jax.random.split(state.key)
-    reading = scale.read(scale.fir_output(state.fir, state.window), k_read,
-                         cfg.scale_noise_g, cfg.scale_quantum_g)
+    # the readout in float64 (the noise drawn as the float64 rig's: see reset)
+    filtered = scale.fir_output(state.fir.astype(jnp.float64), state.window)
+    reading = scale.read(filtered, k_read, cfg.scale_noise_g, cfg.scale_quantum_g).astype(state.reading.dtype)
     return state.replace(reading=reading, prev_reading=state.reading, key=key, t=state.t + 1)
 
 
 def observe(rig: Rig, state: RigState) -> jax.Array:
     """The paper's 4-D state s: [4] (see the module docstring)."""
     target = rig.task_cfg.target_g
+    f64 = lambda x: x.astype(jnp.float64)  # (a float32 rig's, as the learner's precision)
     return jnp.stack([
-        state.data.qpos[0],
-        target - state.reading,
-        state.prev_reading - state.reading,
-        state.fill - state.reading,
+        f64(state.data.qpos[0]),
+        target - f64(state.reading),
+        f64(state.prev_reading) - f64(state.reading),
+        f64(state.fill) - f64(state.reading),
     ])
 
 
 def ground_truth(state: RigState) -> jax.Array:
-    """Grams poured once the stream has landed: bowl + in flight (= fill - cup)."""
-    return state.bowl_g + jnp.sum(state.fall)
+    """Grams poured once the stream has landed: bowl + in flight (= fill - cup), float64."""
+    return (state.bowl_g + jnp.sum(state.fall)).astype(jnp.float64)
 
 
 class Rollout(NamedTuple):
@@ -217,7 +235,7 @@ def rollout(rig: Rig, policy: Policy, carry0, fill, key, reset_key=None) -> Roll
         carry, u = policy(carry, s, t, k)
         u = jnp.clip(jnp.reshape(u, (1,)), -lim, lim)
         new = step(rig, state, u)
-        return (new, carry), (s, u, ground_truth(state), state.data.qpos[0], state.cup_g)
+        return (new, carry), (s, u, ground_truth(state), s[0], state.cup_g.astype(jnp.float64))
 
     (final, _), (S, U, poured, angle, cup) = lax.scan(
         body, (state0, carry0), (jnp.arange(T), jax.random.split(k_policy, T)))
@@ -226,8 +244,8 @@ def rollout(rig: Rig, policy: Policy, carry0, fill, key, reset_key=None) -> Roll
         S=app(S, observe(rig, final)),
         U=U,
         poured=app(poured, ground_truth(final)),
-        angle=app(angle, final.data.qpos[0]),
-        cup_g=app(cup, final.cup_g),
+        angle=app(angle, final.data.qpos[0].astype(jnp.float64)),
+        cup_g=app(cup, final.cup_g.astype(jnp.float64)),
         error=ground_truth(final) - rig.task_cfg.target_g,
     )
 

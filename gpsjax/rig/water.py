@@ -42,6 +42,12 @@ _EPS = 1e-7  # clamps |cos|, sin away from 0 so every rate stays finite
 _BISECTION_STEPS = 32  # halves a <= 30 cm bracket to below 1e-8 cm
 _MAX_STEPS = 48  # safeguarded Newton steps of the head, at most (bisection alone needs 32)
 _SIN_MIN = 0.05
+# The Newton loop stops when a step moves h by less than max(1e-9, _TOL_EPS eps) of the
+# bracket. In float64 that is 1e-9. In float32 (RigConfig.dtype) the volume's closed form
+# cancels to about 1e-3 of the head (against float64's head on 20,000 random angles, volumes
+# and guesses), so steps below 1.2e-4 of the bracket refine nothing; at 8 eps, 23 of those
+# lanes ran to _MAX_STEPS, and vmapped, every lane waited for them.
+_TOL_EPS = 1024
 
 
 def _S(a, R):
@@ -137,7 +143,7 @@ def head_steps(theta, V, R, H, guess=None):
     sliver = (0.75 * V / (jnp.sqrt(2.0 * R) * H)) ** (2.0 / 3.0)
     tangent = jnp.clip(jnp.where(A0 > _EPS, (V - cap) / jnp.maximum(A0, _EPS), sliver), 0.0, hi0)
     h0 = tangent if guess is None else jnp.where(guess > 0, jnp.clip(guess, 0.0, hi0), tangent)
-    tol = 1e-9 * hi0
+    tol = max(1e-9, _TOL_EPS * float(jnp.finfo(jnp.result_type(hi0)).eps)) * hi0  # (see _TOL_EPS)
 
     def newton(c):
         h, lo, hi, _, k = c

@@ -1,0 +1,68 @@
+"""The float32 rig (RigConfig.dtype) against the float64 one on the same keys.
+
+The float32 physics is for many-seed studies on a GPU, where the physics is bound by memory
+bandwidth (BENCHMARKS.md). Its draws (the delay window, the scale's noise) are the float64
+rig's, so the two differ only by the physics' rounding: bounded here on the hardest rollouts
+test_rig has (full-speed flips, tilt-and-return pours, random commands; 50 to 600 g).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gpsjax.config import RigConfig, TaskConfig
+from gpsjax.rig.rig import make_rig, reset, rollout, step
+
+B, SEED = 24, 21
+
+
+def _controls(T, seed):
+    """Full-speed flips, tilt-and-return pours and random commands: [B, T, 1]; fills [B]."""
+    rng = np.random.default_rng(seed)
+    U = rng.uniform(-0.6, 1.0, (B, T, 1))
+    k = B // 3
+    U[:k] = np.sign(U[:k])
+    U[k:2 * k] = np.where(np.arange(T)[None, :, None] < rng.integers(2, 30, (k, 1, 1)), 1.0, -1.0)
+    return jnp.asarray(U), jnp.asarray(rng.uniform(50.0, 600.0, B))
+
+
+def _rollouts(dtype):
+    rig = make_rig(RigConfig(dtype=dtype), TaskConfig())
+    U, fills = _controls(rig.task_cfg.horizon, SEED)
+    keys = jax.random.split(jax.random.PRNGKey(SEED), B)
+    return jax.jit(jax.vmap(lambda u, f, k: rollout(rig, lambda c, s, t, key: (c, c[t]), u, f, k)))(U, fills, keys)
+
+
+def test_float32_physics_traces_no_float64_op():
+    """The physics substeps of a float32 rig (MJX's step, the water, the fall) are float32
+    throughout: under gpsjax's 64-bit mode MJX's own constants promoted a third of a float32
+    model's step to float64 before the physics was traced with the mode off."""
+    rig = make_rig(RigConfig(dtype="float32"), TaskConfig())
+    state = reset(rig, 300.0, jax.random.PRNGKey(0))
+    assert state.data.qpos.dtype == jnp.float32 and state.cup_g.dtype == jnp.float32
+    jaxpr = jax.make_jaxpr(lambda s: step(rig, s, jnp.float64(0.5)))(state).jaxpr
+    loops = [e for e in jaxpr.eqns if e.primitive.name in ("scan", "while")]  # the scale samples
+    assert len(loops) == 1 and "f32" in str(loops[0]) and "f64" not in str(loops[0])
+
+
+def test_float32_rollouts_stay_within_a_bound_of_float64():
+    a, b = _rollouts("float64"), _rollouts("float32")
+    for x in (b.S, b.poured, b.angle, b.cup_g, b.error):
+        assert x.dtype == jnp.float64  # what the learner sees, in its precision
+    poured = np.asarray(a.poured)
+    assert poured[:, -1].max() > 400.0 and (np.diff(poured, axis=1) > 1.0).mean() > 0.1  # they pour hard
+    d = lambda x, y: np.abs(np.asarray(x) - np.asarray(y))
+    # measured at 2026-12-22: 1.1e-3 g poured, 6e-6 rad, 4e-4 g at T; a reading rounds to the
+    # other side of a 0.1 g step where the bowls differ by that
+    assert d(a.poured, b.poured).max() < 1e-2 and d(a.error, b.error).max() < 1e-2
+    assert d(a.angle, b.angle).max() < 1e-4 and d(a.cup_g, b.cup_g).max() < 1e-2
+    readings = d(a.S[..., 1], b.S[..., 1])
+    assert readings.max() < RigConfig().scale_quantum_g + 1e-3 and (readings > 1e-3).mean() < 0.01
+
+
+def test_the_host_rig_refuses_float32():
+    from gpsjax.rig.host import HostRig
+
+    with pytest.raises(ValueError, match="dtype='float32'"):
+        HostRig(RigConfig(dtype="float32"), TaskConfig())
