@@ -66,3 +66,22 @@ def test_the_host_rig_refuses_float32():
 
     with pytest.raises(ValueError, match="dtype='float32'"):
         HostRig(RigConfig(dtype="float32"), TaskConfig())
+
+
+def test_the_float32_head_converges_in_a_few_steps_to_float64s():
+    """The head's Newton loop in float32 on random angles, volumes and guesses near the root:
+    within 2e-3 of the float64 head, and no lane runs long (vmapped, every lane waits for the
+    slowest: with a tolerance of 8 eps, 23 of these lanes ran to the cap of 48)."""
+    from gpsjax.rig import water
+
+    R, H, n = 4.0, 12.0, 20_000
+    rng = np.random.default_rng(3)
+    theta, V = rng.uniform(0.2, 3.0, n), rng.uniform(1.0, 600.0, n)
+    ref = np.asarray(jax.vmap(lambda t, v: water.head(t, v, R, H))(jnp.asarray(theta), jnp.asarray(V)))
+    guess = ref * (1 + 0.01 * rng.standard_normal(n))
+    with jax.enable_x64(False):
+        args = [jnp.asarray(a, jnp.float32) for a in (theta, V, guess)]
+        h, steps = jax.vmap(lambda t, v, g: water.head_steps(t, v, R, H, g))(*args)
+    assert h.dtype == jnp.float32 and (ref > 0.1).mean() > 0.3  # most lanes pour
+    assert np.max(np.abs(np.asarray(h, np.float64) - ref) / np.maximum(ref, 1e-3)) < 2e-3
+    assert int(np.max(steps)) <= 6
