@@ -231,10 +231,12 @@ def test_make_rig_unrolls_by_the_platform_unless_told(monkeypatch):
     from gpsjax.rig import rig as rig_module
 
     for backend, want in [("gpu", (5, 1)), ("cpu", (1, 1)), ("tpu", (1, 1))]:
-        monkeypatch.setattr(rig_module.jax, "default_backend", lambda b=backend: b)
-        assert rig_module.default_unroll() == want, backend
-        assert make_rig(RIG.rig_cfg, RIG.task_cfg).unroll == want, backend
-        assert make_rig(RIG.rig_cfg, RIG.task_cfg, unroll=(2, 3)).unroll == (2, 3)
+        assert rig_module.default_unroll(backend) == want, backend
+    assert rig_module.default_unroll() == rig_module.default_unroll(jax.default_backend())
+    assert make_rig(RIG.rig_cfg, RIG.task_cfg).unroll == rig_module.default_unroll()
+    monkeypatch.setattr(rig_module, "default_unroll", lambda: (5, 1))  # as on a GPU
+    assert make_rig(RIG.rig_cfg, RIG.task_cfg).unroll == (5, 1)
+    assert make_rig(RIG.rig_cfg, RIG.task_cfg, unroll=(2, 3)).unroll == (2, 3)
     monkeypatch.undo()
     f = lambda x, k: lax.fori_loop(0, 4, lambda i, c: c * 1.5 + i, x, unroll=k)
     np.testing.assert_array_equal(jax.jit(f, static_argnums=1)(2.0, 5), f(2.0, 1))

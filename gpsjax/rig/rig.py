@@ -73,9 +73,9 @@ class RigState:
 PLATFORM_UNROLL = {"gpu": (5, 1)}
 
 
-def default_unroll() -> tuple[int, int]:
-    """Rig.unroll for JAX's default backend: PLATFORM_UNROLL's, else (1, 1)."""
-    return PLATFORM_UNROLL.get(jax.default_backend(), (1, 1))
+def default_unroll(backend: str | None = None) -> tuple[int, int]:
+    """Rig.unroll for the backend (default: JAX's default backend): PLATFORM_UNROLL's, else (1, 1)."""
+    return PLATFORM_UNROLL.get(jax.default_backend() if backend is None else backend, (1, 1))
 
 
 def make_rig(rig_cfg: RigConfig = RigConfig(), task_cfg: TaskConfig = TaskConfig(),
