@@ -13,25 +13,17 @@ import pytest
 
 from gpsjax.config import RigConfig, TaskConfig
 from gpsjax.rig.rig import make_rig, reset, rollout, step
+from test_rig import _aggressive_controls, open_loop
 
 B, SEED = 24, 21
 
 
-def _controls(T, seed):
-    """Full-speed flips, tilt-and-return pours and random commands: [B, T, 1]; fills [B]."""
-    rng = np.random.default_rng(seed)
-    U = rng.uniform(-0.6, 1.0, (B, T, 1))
-    k = B // 3
-    U[:k] = np.sign(U[:k])
-    U[k:2 * k] = np.where(np.arange(T)[None, :, None] < rng.integers(2, 30, (k, 1, 1)), 1.0, -1.0)
-    return jnp.asarray(U), jnp.asarray(rng.uniform(50.0, 600.0, B))
-
-
 def _rollouts(dtype):
     rig = make_rig(RigConfig(dtype=dtype), TaskConfig())
-    U, fills = _controls(rig.task_cfg.horizon, SEED)
+    U, fills = _aggressive_controls(B, SEED)  # (test_rig's, for its default horizon)
+    assert U.shape[1] == rig.task_cfg.horizon
     keys = jax.random.split(jax.random.PRNGKey(SEED), B)
-    return jax.jit(jax.vmap(lambda u, f, k: rollout(rig, lambda c, s, t, key: (c, c[t]), u, f, k)))(U, fills, keys)
+    return jax.jit(jax.vmap(lambda u, f, k: rollout(rig, open_loop, u, f, k)))(U, jnp.asarray(fills), keys)
 
 
 def test_float32_physics_traces_no_float64_op():
@@ -53,7 +45,7 @@ def test_float32_rollouts_stay_within_a_bound_of_float64():
     poured = np.asarray(a.poured)
     assert poured[:, -1].max() > 400.0 and (np.diff(poured, axis=1) > 1.0).mean() > 0.1  # they pour hard
     d = lambda x, y: np.abs(np.asarray(x) - np.asarray(y))
-    # measured at 2026-12-22: 1.1e-3 g poured, 6e-6 rad, 4e-4 g at T; a reading rounds to the
+    # measured at 2026-12-22: 1.2e-3 g poured, 7e-6 rad, 3e-4 g at T; a reading rounds to the
     # other side of a 0.1 g step where the bowls differ by that
     assert d(a.poured, b.poured).max() < 1e-2 and d(a.error, b.error).max() < 1e-2
     assert d(a.angle, b.angle).max() < 1e-4 and d(a.cup_g, b.cup_g).max() < 1e-2
