@@ -56,6 +56,16 @@ def _gps(cfg: GPSConfig, unroll=None, rig_cfg=None):
     return make_gps(task.problem, cfg)
 
 
+def configs_of(sets) -> tuple[RigConfig, GPSConfig]:
+    """The rig's and GPS's configs of --set's gps.FIELD=VALUE and rig.dtype=VALUE items (the
+    rig and the task otherwise the defaults); ValueError names a setting outside them."""
+    if any(not (o.startswith("gps.") or o.startswith("rig.dtype=")) for o in sets):
+        raise ValueError(f"--set {list(sets)}: only gps.* settings and rig.dtype (the rig and the task are "
+                         f"the defaults)")
+    rig_cfg, _, cfg = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), list(sets))
+    return rig_cfg, cfg
+
+
 def _over_seeds(fn, chunk):
     if chunk is None:  # (older trees have no gpsjax.sharding.over_seeds)
         return jax.vmap(fn)
@@ -120,7 +130,7 @@ def main():
     p.add_argument("--seeds", default="1", help="comma-separated seed counts")
     p.add_argument("--parts-seeds", default="1", help="seed counts at which the parts are timed apart")
     p.add_argument("--no-parts", action="store_true", help="skip timing the parts apart")
-    p.add_argument("--set", action="append", default=[], help="gps.FIELD=VALUE (repeatable)")
+    p.add_argument("--set", action="append", default=[], help="gps.FIELD=VALUE or rig.dtype=VALUE (repeatable)")
     p.add_argument("--name", default="gps", help="benchmarks/<name>[_<platform>].{json,md}")
     p.add_argument("--chunk", type=int, default=None,
                    help="whole iteration: seeds a chunk (gpsjax.sharding.over_seeds; default all at once)")
@@ -134,11 +144,12 @@ def main():
     if len(unrolls) != 1:
         p.error(f"--unroll {a.unroll!r}: one SUBSTEPSxSAMPLES or 'default'")
     unroll = unrolls[0]
-    if any(not (o.startswith("gps.") or o.startswith("rig.dtype=")) for o in a.set):
-        p.error(f"--set {a.set}: only gps.* settings and rig.dtype (the rig and the task are the defaults)")
+    try:
+        rig_cfg, cfg = configs_of(a.set)
+    except ValueError as e:
+        p.error(str(e))
     if chunk_error(a.seeds, a.chunk):
         p.error(chunk_error(a.seeds, a.chunk))
-    rig_cfg, _, cfg = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), a.set)
     rows = run(tuple(int(s) for s in a.seeds.split(",") if s), parts=not a.no_parts,
                parts_seeds=tuple(int(s) for s in a.parts_seeds.split(",") if s), cfg=cfg, chunk=a.chunk,
                unroll=unroll, rig_cfg=rig_cfg)

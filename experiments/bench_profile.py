@@ -27,9 +27,6 @@ import jax
 
 import bench_gps
 from bench_common import machine, write
-from gpsjax.config import RigConfig, TaskConfig
-from gpsjax.experiment.configs import apply_overrides
-from gpsjax.gps import GPSConfig
 
 COLUMNS = ["where", "kernels", "device_ms", "share"]
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{([^}]*)\}")
@@ -125,12 +122,13 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=int, default=1024)
     p.add_argument("--top", type=int, default=30)
-    p.add_argument("--set", action="append", default=[], help="gps.FIELD=VALUE (repeatable), as bench_gps's")
+    p.add_argument("--set", action="append", default=[], help="gps.FIELD=VALUE or rig.dtype=VALUE (repeatable), as bench_gps's")
     p.add_argument("--name", default="gps_profile", help="benchmarks/<name>[_<platform>].{json,md}")
     a = p.parse_args()
-    if any(not (o.startswith("gps.") or o.startswith("rig.dtype=")) for o in a.set):
-        p.error(f"--set {a.set}: only gps.* settings and rig.dtype, as bench_gps's")
-    rig_cfg, _, cfg = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), a.set)
+    try:
+        rig_cfg, cfg = bench_gps.configs_of(a.set)
+    except ValueError as e:
+        p.error(str(e))
     g = bench_gps._gps(cfg, None, rig_cfg)
     states = jax.jit(jax.vmap(g.init))(jax.random.split(jax.random.PRNGKey(0), a.seeds))
     it = jax.jit(jax.vmap(g.iteration))

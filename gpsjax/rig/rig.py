@@ -20,7 +20,6 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 from jax import lax
 from mujoco import mjx
@@ -87,14 +86,10 @@ def make_rig(rig_cfg: RigConfig = RigConfig(), task_cfg: TaskConfig = TaskConfig
             and all(isinstance(k, int) and not isinstance(k, bool) and k >= 1 for k in unroll)):
         raise ValueError(f"unroll={unroll!r}: must be a pair of ints >= 1 (substeps, samples)")
     model = wrist.mjx_model(rig_cfg)
-    if rig_cfg.dtype != "float64":
+    if rig_cfg.dtype != "float64":  # (every leaf of MJX's model is a jax.Array)
         dtype = jnp.dtype(rig_cfg.dtype)
-        model = jax.tree.map(lambda x: x.astype(dtype) if _is_float(x) else x, model)
+        model = jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, model)
     return Rig(model=model, rig_cfg=rig_cfg, task_cfg=task_cfg, unroll=unroll)
-
-
-def _is_float(x) -> bool:
-    return isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating)
 
 
 def _precision(rig: Rig):
