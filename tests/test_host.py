@@ -9,8 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import gpsjax  # noqa: F401  (float64)
+from gpsjax import experiment as ex
 from gpsjax.config import RigConfig, TaskConfig
-from gpsjax.gps import make_gps, rig_policy
+from gpsjax.gps import rig_policy
 from gpsjax.gps.host import HostGPS, host_rollout
 from gpsjax.rig.host import HostRig
 from gpsjax.rig.rig import make_rig, rollout
@@ -59,21 +60,23 @@ def test_a_network_policy_rolls_out_alike():
 
 def test_gps_with_host_side_collection_equals_the_fused_program():
     """The defaults' path (the common-draw comparison with the held policy's samples); the
-    eval-draw comparison goes through the same collect_lanes / split_lanes."""
+    eval-draw comparison goes through the same collect_lanes / split_lanes. The fused program
+    is the experiment runner's for one seed (build_programs: test_experiment's, traced and
+    compiled once for the suite, kept on disk), seed 0 its only lane."""
     rig_cfg, task, cfg = tiny_configs()
-    fused = make_gps(make_pouring(rig_cfg, task, cfg).problem, cfg)
+    fused = ex.build_programs(rig_cfg, task, cfg, 1)
     host = HostGPS(pouring_problem(task, cfg, None, rig_cfg.max_velocity), cfg, HostRig(rig_cfg, task))
-    key = jax.random.PRNGKey(0)
-    a, b = jax.jit(fused.init)(key), host.init(key)
-    _close(a, b, "init")
-    step = jax.jit(fused.iteration)
+    lane = lambda tree: jax.tree.map(lambda x: x[0], tree)
+    a, b = fused.init(ex.seed_keys(0, 1)), host.init(jax.random.PRNGKey(0))
+    _close(lane(a), b, "init")
     for i in range(2):
-        a, ma = step(a)
+        a, ma = fused.iteration(a)
         b, mb = host.iteration(b)
+        ma = lane(ma)
         assert bool(ma["accepted"]) == bool(mb["accepted"])
         for k in ("errors_g", "eval_errors_g", "candidate_eval_errors_g"):
             np.testing.assert_allclose(np.asarray(mb[k]), np.asarray(ma[k]), atol=GRAMS, err_msg=f"{i} {k}")
-        _close(a, b, f"iteration {i + 1}")
+        _close(lane(a), b, f"iteration {i + 1}")
 
 
 def _close(a, b, where: str):

@@ -120,10 +120,13 @@ def child(resume_dir: Path) -> dict:
     except ValueError as e:
         report["six_seeds"] = str(e)
 
+    # the GPS iteration sharded in chunks (each device's 2 seeds one at a time, over_seeds'
+    # lax.map inside shard_map); the unchunked sharded iteration is the experiment runner's,
+    # checked on the MJX rig below, so only this one is compiled here
     init, iteration = tiny_gps()
     state0 = jax.jit(jax.vmap(init))(keys)
     step = jax.jit(jax.vmap(iteration))
-    sharded_step = sh.sharded_iteration(iteration, mesh)
+    sharded_step = sh.sharded_iteration(iteration, mesh, chunk=1)
     ref_s, got_s = state0, sh.shard_states(state0, mesh)
     ref_m, got_m = [], []
     for _ in range(ITERS):
@@ -131,11 +134,8 @@ def child(resume_dir: Path) -> dict:
         ref_m.append(m)
         got_s, m = sharded_step(got_s)
         got_m.append(m)
-    chunked_step = sh.sharded_iteration(iteration, mesh, chunk=1)  # each device: 2 seeds, 1 at a time
-    chunked_m = chunked_step(sh.shard_states(state0, mesh))[1]
     report["gps"] = {
         "diff": worst_differences((ref_s, ref_m), (got_s, got_m)),
-        "chunked": worst_differences(ref_m[0], chunked_m), "chunked_layout": layouts(chunked_m),
         "layout": layouts((got_s, got_m)),
         # the same comparison against other devices' seeds: what a mix-up would look like
         "rolled": worst_differences(jax.tree.map(lambda x: np.roll(np.asarray(x), 2, axis=0), ref_m),
@@ -259,6 +259,8 @@ def test_indivisible_seed_count_names_both(report):
 
 
 def test_gps_sharded_matches_unsharded(report):
+    """In chunks, each device's 2 seeds one at a time: two iterations' states and metrics as
+    the vmapped run's, and a mix-up of seeds would show."""
     r = report["gps"]
     diff = r["diff"]
     assert any("errors_g" in p for p in diff) and any(".dynamics.F" in p for p in diff)
@@ -271,16 +273,6 @@ def test_gps_sharded_matches_unsharded(report):
 
 def test_gps_outputs_sharded_over_four_devices(report):
     _assert_seed_layout(report["gps"]["layout"])
-
-
-def test_gps_sharded_in_chunks_matches_vmap(report):
-    """Each device's 2 seeds one at a time (over_seeds' lax.map) inside shard_map: the first
-    iteration's metrics as the vmapped run's, laid out as the unchunked ones."""
-    diff = report["gps"]["chunked"]
-    assert any("errors_g" in p for p in diff)
-    bad = {p: d for p, d in diff.items() if not d <= RTOL}
-    assert not bad, bad
-    _assert_seed_layout(report["gps"]["chunked_layout"])
 
 
 def test_experiment_seeds_split_over_devices_match_one_device(report, one_device):
