@@ -175,26 +175,38 @@ def _ilqg(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, eta, ref=
 def _bounded_step(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, bound):
     """The iLQG step with the smallest eta in [eta_min, eta_max] whose trajectory's KL to
     pi_old is within bound (bisection in log eta; KL falls as eta grows); eta_max when
-    none is."""
-    step = lambda d, tr, lam, eta: _ilqg(problem, config, pi_old, pi, d, tr, lam, eta)
+    none is.
+
+    One loop of B + 3 iLQG steps, B = _ETA_BISECTION_STEPS: the bisection's B midpoints,
+    then eta_min (whose KL decides whether the bound is active), eta_max (the model's own
+    forecast of staying with pi_old: the predicted improvement compares two forecasts of
+    one model) and the chosen eta. The step is traced once, not four times (its trace is
+    most of the KL rule's compile)."""
+    B = _ETA_BISECTION_STEPS
     kl = _kl_to(config, pi_old, tr)
-    kl_at = lambda log_eta: kl(step(d, tr, lam, jnp.exp(log_eta))[0])
+    step = lambda eta: _ilqg(problem, config, pi_old, pi, d, tr, lam, eta)
+    lo0 = jnp.log(config.eta_min)
+    out0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(step, jnp.exp(lo0)))
 
-    def bisect(_, lo_hi):
-        lo, hi = lo_hi
+    def body(i, c):
+        lo, hi, min_ok, stay_cost, out = c
         mid = 0.5 * (lo + hi)
-        over = kl_at(mid) > bound
-        return jnp.where(over, mid, lo), jnp.where(over, hi, mid)
+        chosen = jnp.where(min_ok, config.eta_min, jnp.exp(hi))
+        eta = jnp.where(i < B, jnp.exp(mid),
+                        jnp.where(i == B, jnp.exp(lo0), jnp.where(i == B + 1, config.eta_max, chosen)))
+        res = step(eta)
+        k = kl(res[0])
+        over = k > bound
+        lo, hi = jnp.where((i < B) & over, mid, lo), jnp.where((i < B) & ~over, mid, hi)
+        min_ok = jnp.where(i == B, k <= bound, min_ok)
+        stay_cost = jnp.where(i == B + 1, total_cost(problem.cost, res[0].X, res[0].U), stay_cost)
+        out = jax.tree.map(lambda new, old: jnp.where(i == B + 2, new, old), res, out)
+        return lo, hi, min_ok, stay_cost, out
 
-    lo, hi = jnp.log(config.eta_min), jnp.log(config.eta_max)
-    _, hi = jax.lax.fori_loop(0, _ETA_BISECTION_STEPS, bisect, (lo, hi))
-    eta = jnp.where(kl_at(lo) <= bound, config.eta_min, jnp.exp(hi))
-    # the model's own forecast of staying with pi_old (the step at eta_max):
-    # the predicted improvement compares two forecasts of one model
-    stay = step(d, tr, lam, config.eta_max)[0]
-    tr, ctrl, info = step(d, tr, lam, eta)
-    return tr, ctrl, {**info, "eta": eta, "kl": kl(tr),
-                      "model_cost_old": total_cost(problem.cost, stay.X, stay.U)}
+    init = (lo0, jnp.log(config.eta_max), jnp.zeros((), bool), jnp.zeros((), tr.X.dtype), out0)
+    _, hi, min_ok, stay_cost, (tr, ctrl, info) = jax.lax.fori_loop(0, B + 3, body, init)
+    eta = jnp.where(min_ok, config.eta_min, jnp.exp(hi))
+    return tr, ctrl, {**info, "eta": eta, "kl": kl(tr), "model_cost_old": stay_cost}
 
 
 def _eta_step(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, eta, ref=None):
