@@ -121,7 +121,8 @@ def test_a_rerun_of_build_programs_traces_nothing_and_computes_the_same(tmp_path
     assert len(list(tmp_path.glob("*.pkl"))) == 2  # init and iteration
     keys = ex.seed_keys(5, 1)
     s1, m1 = first.iteration(first.init(keys))
-    ev1 = first.evaluate(3)[0]  # written now, on first use
+    # written now, on first use; 4 fills as test_experiment's runs (its compiled program)
+    ev1 = first.evaluate(4)[0]
 
     def no_trace(*a, **kw):
         raise AssertionError("traced again")
@@ -133,6 +134,6 @@ def test_a_rerun_of_build_programs_traces_nothing_and_computes_the_same(tmp_path
     assert _same((s1, m1), (s2, m2))
     assert jax.tree.map(lambda a: (a.shape, a.dtype), again.state_shape) == jax.tree.map(
         lambda a: (a.shape, a.dtype), first.state_shape)
-    fills = jnp.asarray([210.0, 300.0, 390.0])
-    assert _same(ev1(s1.params, fills, keys), again.evaluate(3)[0](s2.params, fills, keys))
+    fills = jnp.asarray([210.0, 270.0, 330.0, 390.0])
+    assert _same(ev1(s1.params, fills, keys), again.evaluate(4)[0](s2.params, fills, keys))
     programs._init_entry.cache_clear()
