@@ -177,35 +177,32 @@ def _bounded_step(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, b
     pi_old is within bound (bisection in log eta; KL falls as eta grows); eta_max when
     none is.
 
-    One loop of B + 3 iLQG steps, B = _ETA_BISECTION_STEPS: the bisection's B midpoints,
-    then eta_min (whose KL decides whether the bound is active), eta_max (the model's own
+    One loop of B + 2 iLQG steps, B = _ETA_BISECTION_STEPS: the bisection's B midpoints,
+    then eta_min (whose KL decides whether the bound is active) and eta_max (the model's own
     forecast of staying with pi_old: the predicted improvement compares two forecasts of
-    one model) and the chosen eta. The step is traced once, not four times (its trace is
-    most of the KL rule's compile)."""
+    one model); then the step at the chosen eta. The step is traced twice, in the loop's
+    body and for the chosen eta, not four times (its trace is most of the KL rule's compile)."""
     B = _ETA_BISECTION_STEPS
     kl = _kl_to(config, pi_old, tr)
     step = lambda eta: _ilqg(problem, config, pi_old, pi, d, tr, lam, eta)
     lo0 = jnp.log(config.eta_min)
-    out0 = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(step, jnp.exp(lo0)))
 
     def body(i, c):
-        lo, hi, min_ok, stay_cost, out = c
+        lo, hi, min_ok, stay_cost = c
         mid = 0.5 * (lo + hi)
-        chosen = jnp.where(min_ok, config.eta_min, jnp.exp(hi))
-        eta = jnp.where(i < B, jnp.exp(mid),
-                        jnp.where(i == B, jnp.exp(lo0), jnp.where(i == B + 1, config.eta_max, chosen)))
-        res = step(eta)
-        k = kl(res[0])
+        eta = jnp.where(i < B, jnp.exp(mid), jnp.where(i == B, jnp.exp(lo0), config.eta_max))
+        planned = step(eta)[0]
+        k = kl(planned)
         over = k > bound
         lo, hi = jnp.where((i < B) & over, mid, lo), jnp.where((i < B) & ~over, mid, hi)
         min_ok = jnp.where(i == B, k <= bound, min_ok)
-        stay_cost = jnp.where(i == B + 1, total_cost(problem.cost, res[0].X, res[0].U), stay_cost)
-        out = jax.tree.map(lambda new, old: jnp.where(i == B + 2, new, old), res, out)
-        return lo, hi, min_ok, stay_cost, out
+        stay_cost = jnp.where(i == B + 1, total_cost(problem.cost, planned.X, planned.U), stay_cost)
+        return lo, hi, min_ok, stay_cost
 
-    init = (lo0, jnp.log(config.eta_max), jnp.zeros((), bool), jnp.zeros((), tr.X.dtype), out0)
-    _, hi, min_ok, stay_cost, (tr, ctrl, info) = jax.lax.fori_loop(0, B + 3, body, init)
+    init = (lo0, jnp.log(config.eta_max), jnp.zeros((), bool), jnp.zeros((), tr.X.dtype))
+    _, hi, min_ok, stay_cost = jax.lax.fori_loop(0, B + 2, body, init)
     eta = jnp.where(min_ok, config.eta_min, jnp.exp(hi))
+    tr, ctrl, info = step(eta)
     return tr, ctrl, {**info, "eta": eta, "kl": kl(tr), "model_cost_old": stay_cost}
 
 
