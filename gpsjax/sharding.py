@@ -7,11 +7,13 @@ each device holds and computes ``S / D`` of them. No ``pmap``: either
 
 * ``method="shard_map"`` (the default): ``jax.jit(shard_map(jax.vmap(fn)))``.
   Every device runs the vmapped program on its own seeds with no collective
-  at all; in particular the while loops of iLQG's retries, batched by vmap,
-  stop when the device's own seeds are done, not when all seeds are; or
+  at all; in particular the batched while loops (the head's Newton steps, the
+  rounds of iLQG's retries on the lanes that need them) stop when the device's
+  own seeds are done, not when all seeds are; or
 * ``method="jit"``: ``jax.jit(jax.vmap(fn))`` with ``NamedSharding`` in/out
   shardings, left to XLA's SPMD partitioner (which must all-reduce each
-  batched loop's predicate over the devices).
+  batched loop's predicate over the devices, and gathers the lanes that
+  iLQG retries from all of them).
 
 Both give the seeds the same numbers as the unsharded ``jax.vmap`` (up to
 rounding: XLA may fuse a batch of S / D differently from one of S).

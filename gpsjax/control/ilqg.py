@@ -24,9 +24,11 @@ model cost-to-go of the gains actually returned).
 
 Regularization is Levenberg-Marquardt on Quu: if any Cholesky factor of
 Quu + reg I is not finite, reg grows (x reg_factor, at least reg_min) and the
-whole pass is redone inside the compiled program (``lax.while_loop``, at most
-``max_tries`` passes). If every try fails, the gains are zero, Q_uu is the
-identity and ``ok`` is False: the caller gets no NaN.
+whole pass is redone inside the compiled program, at most ``max_tries`` passes
+in all (the retries' regs are known in advance, so they run side by side, and
+batched only on the lanes that need them: gpsjax.control.lanes). If every try fails,
+the gains are zero, Q_uu is the identity and ``ok`` is False: the caller gets
+no NaN.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from gpsjax.control import linalg
 from gpsjax.control.controller import LinearGaussianController, Trajectory, controller_from_precision
 from gpsjax.control.cost import Cost, QuadraticCost, policy_deviation_cost, quadratize, total_cost
 from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
+from gpsjax.control.lanes import only_where
 
 Step = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
@@ -187,6 +190,21 @@ def _backward_once(dynamics: LinearGaussianDynamics, qc: QuadraticCost, reg) -> 
     )
 
 
+def _retries(dynamics: LinearGaussianDynamics, qc: QuadraticCost, reg0, config: ILQGConfig):
+    """(the pass that ends the retries after a failed first try at reg0, the tries in all).
+
+    Try i >= 1 uses reg_i = min(max(reg_{i-1} reg_factor, reg_min), reg_max); the tries end at
+    the first that succeeds, at a failure at reg_max, or at max_tries. The regs do not depend on
+    the passes, so all max_tries - 1 of them run at once (vmapped) and the first that ends the
+    tries is taken: what a loop of tries would return, in one pass's depth."""
+    grow = lambda r, _: (jnp.minimum(jnp.maximum(r * config.reg_factor, config.reg_min), config.reg_max),) * 2
+    _, regs = jax.lax.scan(grow, reg0, None, length=config.max_tries - 1)
+    res = jax.vmap(lambda r: _backward_once(dynamics, qc, r))(regs)
+    ends = (res.ok | (regs >= config.reg_max)).at[-1].set(True)
+    i = jnp.argmax(ends)
+    return jax.tree.map(lambda a: a[i], res), (i + 2).astype(jnp.int32)
+
+
 def backward_pass(
     dynamics: LinearGaussianDynamics,
     quadratic_cost: QuadraticCost,
@@ -206,24 +224,14 @@ def backward_pass(
     dtype = dynamics.F.dtype
     reg0 = jnp.asarray(config.reg_init if reg is None else reg, dtype)
 
-    template = jax.eval_shape(lambda r: _backward_once(dynamics, qc, r), reg0)
-    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), template)
-
-    def cond(state):
-        reg_c, tries, res, exhausted = state
-        return (~res.ok) & (tries < config.max_tries) & (~exhausted)
-
-    def body(state):
-        reg_c, tries, _, _ = state
-        res = _backward_once(dynamics, qc, reg_c)
-        exhausted = (~res.ok) & (reg_c >= config.reg_max)
-        reg_next = jnp.where(
-            res.ok, reg_c, jnp.minimum(jnp.maximum(reg_c * config.reg_factor, config.reg_min), config.reg_max)
-        )
-        return reg_next, tries + 1, res, exhausted
-
-    init = (reg0, jnp.zeros((), jnp.int32), zeros, jnp.zeros((), bool))
-    _, tries, res, _ = jax.lax.while_loop(cond, body, init)
+    first = _backward_once(dynamics, qc, reg0)
+    # a failed first try is retried only where it can be (reg below reg_max, tries left), and
+    # the retries run on those lanes alone (gpsjax.control.lanes): batched, a loop of them ran every
+    # lane through all max_tries passes whenever one lane of the batch failed them all
+    res, tries = first, jnp.ones((), jnp.int32)
+    if config.max_tries > 1:
+        res, tries = only_where((~first.ok) & (reg0 < config.reg_max), lambda a: _retries(*a, config),
+                                (dynamics, qc, reg0), (res, tries))
 
     ok = res.ok
     T, du = qc.U.shape
