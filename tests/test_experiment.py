@@ -13,6 +13,7 @@ import csv
 import dataclasses
 import json
 import math
+import shutil
 import os
 
 import jax
@@ -414,6 +415,24 @@ def test_resume_equals_an_uninterrupted_run(full, resumed):
     assert final["converged_iteration"] == full["converged_iteration"]
     # the first two rows came from the checkpoint, untouched
     assert final["iterations"][:2] == first["iterations"]
+
+
+def test_checkpoint_every_keeps_every_nth_and_the_last_and_resumes_to_the_same(full, tmp):
+    out = tmp / "every2"
+    r = run(out, checkpoint_every=2)
+    ckpt = out / "checkpoints"
+    steps = lambda: sorted(int(p.name) for p in ckpt.iterdir() if p.name.isdigit())
+    assert steps() == [2, 3] and r["checkpoint_every"] == 2 and full["checkpoint_every"] == 1
+    assert [a["errors_g"] for a in r["iterations"]] == [b["errors_g"] for b in full["iterations"]]
+    # killed after iteration 3 was computed but before it was saved: the resume recomputes it
+    shutil.rmtree(ckpt / "3")
+    again = run(out, checkpoint_every=2, resume=True)
+    assert steps() == [2, 3]
+    assert [a["errors_g"] for a in again["iterations"]] == [b["errors_g"] for b in full["iterations"]]
+    assert again["generalization"]["errors_g"] == full["generalization"]["errors_g"]
+    with pytest.raises(ValueError, match="checkpoint_every=0"):
+        run(tmp / "every0", checkpoint_every=0)
+    assert not (tmp / "every0").exists()
 
 
 def test_resume_with_another_config_fails_and_writes_nothing(resumed):

@@ -42,6 +42,7 @@ Outputs in ``out``:
      "summary": {...}, "generalization": {...} | null,
      "timing": {"compile_s", "run_s"}, "device": str, "devices_used": int,
      "seed_chunk": int | null (seeds a device ran at a time; null: all),
+     "checkpoint_every": int (checkpoints of every N-th iteration and the last),
      "versions": {...}, "status": "running" | "done" | "stopped",
      "stopped": null | {"iteration", "nonfinite", "seeds", "message"}}
 

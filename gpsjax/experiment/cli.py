@@ -31,6 +31,7 @@ _OPTION_OF = {
     "scale_window_min_s": "--scale-window-min", "scale_window_max_s": "--scale-window-max",
     "scale_noise_g": "--scale-noise", "inner_steps": "--inner-steps", "iterations": "--iterations",
     "seeds": "--seeds", "seed": "--seed", "eval_fills": "--eval-fills", "max_to_keep": "--max-to-keep",
+    "checkpoint_every": "--checkpoint-every",
     "devices": "--devices", "out": "--out", "seed_chunk": "--seed-chunk",
 }
 
@@ -74,6 +75,9 @@ _HELP = {
     "animate": "Write OUT/pour.gif at the end: the final policy (seed SEED) pouring three fills "
                "(gpsjax.animation.animate_run).",
     "max_to_keep": "Checkpoints kept (the latest ones).",
+    "checkpoint_every": "Checkpoint every N-th iteration and the last (a resume recomputes the ones after the "
+                        "latest checkpoint, to the same results): for many seeds, whose checkpoint is large "
+                        "(about 0.8 GB at 1,024).",
     "keep_going": "Run through iterations whose health check finds NaN or inf (recorded as null with a "
                   "status in results.json); by default the run stops at the first one.",
     "inner_steps": "iLQG + policy-fit pairs per iteration (default: GPSConfig's).",
@@ -119,6 +123,7 @@ def main(
     figures: bool = typer.Option(True, help=_HELP["figures"]),
     animate: bool = typer.Option(False, help=_HELP["animate"]),
     max_to_keep: int = typer.Option(3, help=_HELP["max_to_keep"]),
+    checkpoint_every: int = typer.Option(1, help=_HELP["checkpoint_every"]),
     keep_going: bool = typer.Option(False, "--keep-going", help=_HELP["keep_going"]),
     inner_steps: Optional[int] = typer.Option(None, hidden=True, help=_HELP["inner_steps"]),
     devices: Optional[int] = typer.Option(None, help=_HELP["devices"]),
@@ -142,7 +147,7 @@ def main(
         res = run_experiment(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds, seed=seed,
                              out=out, resume=resume, overwrite=overwrite, eval_fills=eval_fills,
                              progress=progress, figures=figures, max_to_keep=max_to_keep,
-                             devices=devices, stop_on_nonfinite=not keep_going, seed_chunk=seed_chunk)
+                             checkpoint_every=checkpoint_every, devices=devices, stop_on_nonfinite=not keep_going, seed_chunk=seed_chunk)
     except ValueError as e:
         raise _bad(e) from None
     except NonFiniteError as e:

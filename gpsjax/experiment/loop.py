@@ -99,9 +99,10 @@ def _checked(rig_cfg, task_cfg, gps_cfg, o: dict):
     """Every check of run_experiment's arguments o -> (out, config, devices); ValueError."""
     validate(rig_cfg, task_cfg, gps_cfg, iterations=o["iterations"], seeds=o["seeds"], seed=o["seed"],
              eval_fills=o["eval_fills"])
-    m = o["max_to_keep"]
-    if isinstance(m, bool) or not isinstance(m, int) or m < 1:
-        raise ValueError(f"max_to_keep={m!r}: must be an integer >= 1")
+    for name in ("max_to_keep", "checkpoint_every"):
+        m = o[name]
+        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+            raise ValueError(f"{name}={m!r}: must be an integer >= 1")
     if o["resume"] and o["overwrite"]:
         raise ValueError("resume and overwrite exclude each other")
     if not isinstance(o["stop_on_nonfinite"], bool):
@@ -182,8 +183,11 @@ class _Recorder:
     every iteration: record (the results row; the stop at a non-finite iteration, before it
     is checkpointed), checkpoint, write (results.json and errors.csv)."""
 
-    def __init__(self, run: _Run, results: dict, mngr, seed: int, stop: bool, note: Callable):
+    def __init__(self, run: _Run, results: dict, mngr, seed: int, stop: bool, note: Callable,
+                 every: int = 1, last: int = 0, start: int = 0):
         self.run, self.results, self.mngr, self.seed, self.stop, self.note = run, results, mngr, seed, stop, note
+        self.every, self.last = every, last  # checkpoint iterations every, every-th and the last
+        self.latest = start or None  # the latest checkpointed iteration
         self.rows, self.timing = results["iterations"], results["timing"]
         # results.json is rewritten after every iteration, unless writing it costs more than
         # 5 % of the time since the last write (a long run's file grows); always at the end
@@ -199,8 +203,7 @@ class _Recorder:
         self.rows.append(row)
         if not row["nonfinite"]:
             return
-        last = i - 1 if i > 1 else None
-        msg = _nonfinite_message(row, last, self.run.out, self.stop)
+        msg = _nonfinite_message(row, self.latest, self.run.out, self.stop)
         if not self.stop:
             self.note(msg)
             return
@@ -209,11 +212,13 @@ class _Recorder:
                                    "seeds": row["nonfinite_seeds"], "message": msg}
         self.refresh()
         write_outputs(self.run.out, self.results)
-        raise NonFiniteError(msg, i, row["nonfinite"], row["nonfinite_seeds"], last)
+        raise NonFiniteError(msg, i, row["nonfinite"], row["nonfinite_seeds"], self.latest)
 
     def checkpoint(self, i, state, metrics, wall_s) -> None:
+        if i % self.every and i != self.last:
+            return
         _save(self.mngr, i, state, {"rows": self.rows, "timing": self.timing})
-        self.run.checkpointed = True
+        self.run.checkpointed, self.latest = True, i
 
     def write(self, i, state, metrics, wall_s) -> None:
         self.refresh()
@@ -276,6 +281,7 @@ def _start(progs, run: _Run, o: dict, devices: int, resumed, compile_s: float, c
     results = {"config": run.config, "fills_g": o["task_cfg"].fills.tolist(), "iterations": rows,
                "converged_iteration": None, "summary": None, "generalization": None,
                "timing": timing, "device": device(), "devices_used": devices, "seed_chunk": o["seed_chunk"],
+               "checkpoint_every": o["checkpoint_every"],
                "versions": code, "compilation_cache": use_compilation_cache(None),
                "status": "running", "stopped": None}
     return start, state, results
@@ -300,7 +306,8 @@ def _execute(run: _Run, cfgs, o: dict, devices: int) -> dict:
         bar, show = progress_bar(o["iterations"], start, f"compiled in {compile_s:.1f} s"
                                  + (" (cached in this process)" if not compile_s else "")
                                  + (f"; resuming after iteration {start}" if start else ""))
-    rec = _Recorder(run, results, mngr, o["seed"], o["stop_on_nonfinite"], bar.write if bar else run.log)
+    rec = _Recorder(run, results, mngr, o["seed"], o["stop_on_nonfinite"], bar.write if bar else run.log,
+                    o["checkpoint_every"], o["iterations"], start)
     shown = (lambda i, s, m, w: show(rec.rows[-1])) if show else None
     gathered = lambda s: (lambda new, m: (new, sh.gather(m)))(*progs.iteration(s))
     try:
@@ -328,7 +335,7 @@ def _execute(run: _Run, cfgs, o: dict, devices: int) -> dict:
 def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, *,
                    iterations: int = 40, seeds: int = 1, seed: int = 0, out="runs/pour",
                    resume: bool = False, overwrite: bool = False, eval_fills: int = 50,
-                   progress: bool = True, figures: bool = True, max_to_keep: int = 3,
+                   progress: bool = True, figures: bool = True, max_to_keep: int = 3, checkpoint_every: int = 1,
                    devices: Optional[int] = None, stop_on_nonfinite: bool = True,
                    log=_log, progress_fn: Optional[Callable] = None, seed_chunk: Optional[int] = None) -> dict:
     """Run GPS for `iterations` iterations on `seeds` seeds (seed, ..., seed + seeds - 1)
@@ -342,10 +349,11 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
     none; a damaged one is reported and moved to out/checkpoints_damaged);
     overwrite: delete out's checkpoints first (otherwise existing ones are refused).
     eval_fills: fills of the generalization test (0: none). figures: write Figure 3.
-    progress: the progress bar (tqdm). devices: how many devices the seeds are split over
-    (see seed_devices; default the most that divide seeds); the results equal the
-    one-device run's up to rounding. seed_chunk: seeds a device runs at a time (for more than
-    fit in its memory; see programs.seed_chunk); the results equal the unchunked run's likewise.
+    progress: the progress bar (tqdm). checkpoint_every: save every N-th iteration and the last
+    (a resume recomputes the rest alike; 1,024 seeds' state is about 0.8 GB). devices: how
+    many devices the seeds are split over (see seed_devices; default the most that divide
+    seeds); the results equal the one-device run's up to rounding. seed_chunk: seeds a device
+    runs at a time (for more than fit in its memory; see programs.seed_chunk); likewise.
     stop_on_nonfinite: stop with :class:`NonFiniteError` at the first iteration whose
     health check finds a non-finite quantity (gpsjax.health), without checkpointing it;
     False: record it and go on. log: where notes go (stderr). progress_fn(i, state,
@@ -353,6 +361,7 @@ def run_experiment(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig,
     """
     o = dict(iterations=iterations, seeds=seeds, seed=seed, out=out, resume=resume, overwrite=overwrite,
              eval_fills=eval_fills, progress=progress, figures=figures, max_to_keep=max_to_keep,
+             checkpoint_every=checkpoint_every,
              devices=devices, stop_on_nonfinite=stop_on_nonfinite, progress_fn=progress_fn,
              task_cfg=task_cfg, seed_chunk=seed_chunk)
     out, config, devices = _checked(rig_cfg, task_cfg, gps_cfg, o)
