@@ -2,7 +2,8 @@
 and MuJoCo but not typer's dependencies (pydantic). No figures, no generalization test, no
 compilation cache; prints the run's wall time and its compile and iteration times.
 
-    python experiments/run_many_seeds.py OUT [--seeds 1024] [--iterations 40] [--set KEY=VALUE ...]
+    python experiments/run_many_seeds.py OUT [--seeds 1024] [--iterations 40] [--checkpoint-every 1]
+                                         [--set KEY=VALUE ...]
 """
 
 import argparse
@@ -22,11 +23,12 @@ def main():
     p.add_argument("out")
     p.add_argument("--seeds", type=int, default=1024)
     p.add_argument("--iterations", type=int, default=40)
+    p.add_argument("--checkpoint-every", type=int, default=1, help="as pour.py's")
     p.add_argument("--set", action="append", default=[], help="as pour.py's --set, after --many-seeds'")
     a = p.parse_args()
     rig, task, gps = apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), list(MANY_SEEDS) + a.set)
     res = run_experiment(rig, task, gps, iterations=a.iterations, seeds=a.seeds, out=a.out, eval_fills=0,
-                         progress=False, figures=False)
+                         progress=False, figures=False, checkpoint_every=a.checkpoint_every)
     print(f"wall in all {time.perf_counter() - t0:.1f} s; timing {json.dumps(res['timing'])}")
 
 
