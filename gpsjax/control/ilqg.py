@@ -26,9 +26,9 @@ Regularization is Levenberg-Marquardt on Quu: if any Cholesky factor of
 Quu + reg I is not finite, reg grows (x reg_factor, at least reg_min) and the
 whole pass is redone inside the compiled program, at most ``max_tries`` passes
 in all (the retries' regs are known in advance, so they run side by side, and
-batched only on the lanes that need them: gpsjax.control.lanes). If every try fails,
-the gains are zero, Q_uu is the identity and ``ok`` is False: the caller gets
-no NaN.
+batched only on the lanes that need them: gpsjax.control.lanes). If every try
+fails, the gains are zero, Q_uu is the identity and ``ok`` is False: the caller
+gets no NaN.
 """
 
 from __future__ import annotations
@@ -45,8 +45,8 @@ from gpsjax.config import check_ints, check_numbers
 from gpsjax.control import linalg
 from gpsjax.control.controller import LinearGaussianController, Trajectory, controller_from_precision
 from gpsjax.control.cost import Cost, QuadraticCost, policy_deviation_cost, quadratize, total_cost
-from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
 from gpsjax.control.lanes import only_where
+from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
 
 Step = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
@@ -196,7 +196,8 @@ def _retries(dynamics: LinearGaussianDynamics, qc: QuadraticCost, reg0, config: 
     Try i >= 1 uses reg_i = min(max(reg_{i-1} reg_factor, reg_min), reg_max); the tries end at
     the first that succeeds, at a failure at reg_max, or at max_tries. The regs do not depend on
     the passes, so all max_tries - 1 of them run at once (vmapped) and the first that ends the
-    tries is taken: what a loop of tries would return, in one pass's depth."""
+    tries is taken: what a loop of tries would return, in one pass's depth (and max_tries - 1
+    passes' memory per lane retried)."""
     grow = lambda r, _: (jnp.minimum(jnp.maximum(r * config.reg_factor, config.reg_min), config.reg_max),) * 2
     _, regs = jax.lax.scan(grow, reg0, None, length=config.max_tries - 1)
     res = jax.vmap(lambda r: _backward_once(dynamics, qc, r))(regs)
@@ -226,8 +227,8 @@ def backward_pass(
 
     first = _backward_once(dynamics, qc, reg0)
     # a failed first try is retried only where it can be (reg below reg_max, tries left), and
-    # the retries run on those lanes alone (gpsjax.control.lanes): batched, a loop of them ran every
-    # lane through all max_tries passes whenever one lane of the batch failed them all
+    # the retries run on those lanes alone (gpsjax.control.lanes): batched, a loop of them ran
+    # every lane through all max_tries passes whenever one lane of the batch failed them all
     res, tries = first, jnp.ones((), jnp.int32)
     if config.max_tries > 1:
         res, tries = only_where((~first.ok) & (reg0 < config.reg_max), lambda a: _retries(*a, config),
