@@ -147,7 +147,8 @@ def main(
         res = run_experiment(rig_cfg, task_cfg, gps_cfg, iterations=iterations, seeds=seeds, seed=seed,
                              out=out, resume=resume, overwrite=overwrite, eval_fills=eval_fills,
                              progress=progress, figures=figures, max_to_keep=max_to_keep,
-                             checkpoint_every=checkpoint_every, devices=devices, stop_on_nonfinite=not keep_going, seed_chunk=seed_chunk)
+                             checkpoint_every=checkpoint_every, devices=devices,
+                             stop_on_nonfinite=not keep_going, seed_chunk=seed_chunk)
     except ValueError as e:
         raise _bad(e) from None
     except NonFiniteError as e:

@@ -184,9 +184,9 @@ class _Recorder:
     is checkpointed), checkpoint, write (results.json and errors.csv)."""
 
     def __init__(self, run: _Run, results: dict, mngr, seed: int, stop: bool, note: Callable,
-                 every: int = 1, last: int = 0, start: int = 0):
+                 every: int, final: int, start: int):
         self.run, self.results, self.mngr, self.seed, self.stop, self.note = run, results, mngr, seed, stop, note
-        self.every, self.last = every, last  # checkpoint iterations every, every-th and the last
+        self.every, self.final = every, final  # checkpointed: every every-th iteration and the final one
         self.latest = start or None  # the latest checkpointed iteration
         self.rows, self.timing = results["iterations"], results["timing"]
         # results.json is rewritten after every iteration, unless writing it costs more than
@@ -215,7 +215,7 @@ class _Recorder:
         raise NonFiniteError(msg, i, row["nonfinite"], row["nonfinite_seeds"], self.latest)
 
     def checkpoint(self, i, state, metrics, wall_s) -> None:
-        if i % self.every and i != self.last:
+        if i % self.every and i != self.final:
             return
         _save(self.mngr, i, state, {"rows": self.rows, "timing": self.timing})
         self.run.checkpointed, self.latest = True, i
