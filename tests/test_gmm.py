@@ -283,3 +283,32 @@ def test_convergence_test_stops_early_and_changes_nothing_beyond_tol(mixture_dat
     _, ll_cap, it_cap = run(200, 0.0)
     assert int(it_cap) == 200
     assert abs(float(ll_cap[-1]) - ll[-1]) < 1e-4
+
+
+def test_stacked_log_probs_equal_scipy_and_the_per_component_form(monkeypatch, mixture_data):
+    """component_log_probs' two forms (stacked: the GPU's, one matmul for all components;
+    per component: the CPU's) against SciPy's logpdf on random means and covariances, one of
+    them nearly singular (condition 1e8); and EM with the stacked form forced on this CPU
+    fits the mixture the per-component form fits."""
+    from gpsjax.dynamics import component_log_probs
+    from gpsjax.dynamics import gmm as gmm_module
+
+    rng = np.random.default_rng(31)
+    N, K, D = 200, 4, 7
+    x, means = rng.normal(size=(N, D)) * 3, rng.normal(size=(K, D))
+    A = rng.normal(size=(K, D, D))
+    covs = A @ np.swapaxes(A, 1, 2) / D + 1e-3 * np.eye(D)
+    u = rng.normal(size=D)
+    covs[1] = np.eye(D) * 1e-8 + np.outer(u, u) + 1e-2 * np.diag(rng.uniform(size=D))
+    ref = np.stack([multivariate_normal(means[k], covs[k]).logpdf(x) for k in range(K)], axis=1)
+    for stacked in (False, True):
+        got = np.asarray(jax.jit(lambda a, b, c: component_log_probs(a, b, c, stacked=stacked))(x, means, covs))
+        np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9 * np.max(np.abs(ref)))
+
+    data = mixture_data[0][:1000]
+    run = lambda: jax.jit(lambda d: fit_gmm(d, jax.random.key(4), 3, 20, 1e-6))(data)
+    per_component = run()
+    monkeypatch.setattr(gmm_module, "_stacked_default", lambda: True)
+    stacked = run()
+    for a, b in zip(jax.tree.leaves(per_component), jax.tree.leaves(stacked)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-9, atol=1e-9)

@@ -90,9 +90,31 @@ def gaussian_log_prob(data: jax.Array, mean: jax.Array, cov: jax.Array) -> jax.A
     return -0.5 * jnp.sum(y * y, axis=1) - jnp.sum(jnp.log(jnp.diagonal(L))) - 0.5 * D * _LOG_2PI
 
 
-def component_log_probs(data: jax.Array, means: jax.Array, covs: jax.Array) -> jax.Array:
-    """log N(data_i | means_k, covs_k). data: [N, D], means: [K, D], covs: [K, D, D] -> [N, K]."""
-    return jax.vmap(gaussian_log_prob, in_axes=(None, 0, 0), out_axes=1)(data, means, covs)
+def _stacked_default() -> bool:
+    """component_log_probs' form where none is asked for: stacked off the CPU."""
+    return jax.default_backend() != "cpu"
+
+
+def component_log_probs(data: jax.Array, means: jax.Array, covs: jax.Array, *,
+                        stacked: bool | None = None) -> jax.Array:
+    """log N(data_i | means_k, covs_k). data: [N, D], means: [K, D], covs: [K, D, D] -> [N, K].
+
+    stacked: whiten the data against all K inverse factors in one matmul, [N, D] @ [D, K D],
+    and shift by each mean's whitened image after (the GPU's choice: its per-component form
+    writes the [K, N, D] differences and their products, and memory is what EM waits on at
+    many seeds); False: one small matmul of the differences per component (the CPU's);
+    None: by the default backend. Both agree to rounding (tests/test_gmm.py)."""
+    if stacked is None:
+        stacked = _stacked_default()
+    if not stacked:
+        return jax.vmap(gaussian_log_prob, in_axes=(None, 0, 0), out_axes=1)(data, means, covs)
+    K, D = means.shape
+    L = jnp.linalg.cholesky(covs)
+    eye = jnp.broadcast_to(jnp.eye(D, dtype=covs.dtype), covs.shape)
+    A = jnp.swapaxes(solve_triangular(L, eye, lower=True), 1, 2)  # [K, D, D]: y_k = x @ A_k
+    y = jnp.einsum("nd,kde->nke", data, A) - jnp.einsum("kd,kde->ke", means, A)[None]
+    log_det = jnp.sum(jnp.log(jnp.diagonal(L, axis1=1, axis2=2)), axis=1)
+    return -0.5 * jnp.sum(y * y, axis=2) - log_det[None] - 0.5 * D * _LOG_2PI
 
 
 def weighted_mean_cov(data: jax.Array, weights: jax.Array) -> tuple[jax.Array, jax.Array]:
