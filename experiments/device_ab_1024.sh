@@ -9,7 +9,8 @@
 set -u
 old=${1:-.gpu/old}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=0.95
-M="--set gps.policy_fit.step_dtype=float32 --set gps.policy_fit.sample_dtype=float32 --set gps.eval_draws=2"
+# the many-seed settings as --set items, from their one place (pour.py --many-seeds's)
+M=$(PYTHONPATH=/tmp/site:$PWD python3 -c "from gpsjax.experiment.configs import MANY_SEEDS; print(' '.join('--set ' + s for s in MANY_SEEDS))") || exit 1
 nvidia-smi --query-gpu=name --format=csv
 for t in old new; do
   if [ $t = old ]; then P=/tmp/site:$PWD/$old; else P=/tmp/site:$PWD; fi
