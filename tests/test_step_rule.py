@@ -11,7 +11,12 @@ import pytest
 
 from gpsjax import gps
 from test_experiment import GPS
-from toy_rig import MAX_COMMAND, toy_gps
+from toy_rig import MAX_COMMAND, toy_programs
+
+# The KL rule's configuration of both KL tests below (one program, traced and compiled once):
+# under reject_worse, so that it also keeps or rejects its steps by their measured cost.
+KL = dataclasses.replace(GPS, step_rule="kl", inner_steps=1, lam=0.0, reject_worse=True,
+                         eta_min=1e-2, eta_max=1e6, kl_step=0.5)
 
 # ----------------------------------------------------------------------------- the KL step rule
 
@@ -36,18 +41,16 @@ def test_adjust_step_by_hand():
 
 
 def test_kl_rule_step_stays_within_its_bound():
-    """Two iterations of the KL rule on the tiny configuration (the toy rig: the rule does
+    """Three iterations of the KL rule on the tiny configuration (the toy rig: the rule does
     not see what the rig is): every condition's step is within kl_step * step_mult of
     pi_old (the bisection's 2 % on eta aside, from the feasible side), eta in [eta_min,
-    eta_max], and the iteration reports what it predicted."""
-    cfg = dataclasses.replace(GPS, step_rule="kl", inner_steps=1, lam=0.0, reject_worse=False,
-                              eta_min=1e-2, eta_max=1e6, kl_step=0.5)
-    fns = toy_gps(cfg)
-    step = jax.jit(fns.iteration)
-    s0 = jax.jit(fns.init)(jax.random.PRNGKey(0))
-    s1, m = step(s0)
-    s2, m2 = step(s1)
-    for mm, st in ((m, s0), (m2, s1)):
+    eta_max], the iteration reports what it predicted, and each iteration's step multipliers
+    are the last ones adjusted by what it predicted and measured."""
+    cfg = KL
+    progs = toy_programs(cfg)
+    st = progs.init(jax.random.PRNGKey(0))
+    for _ in range(3):
+        new, mm = progs.iteration(st)
         kl, eta = np.asarray(mm["kl"]), np.asarray(mm["eta"])
         bound = cfg.kl_step * np.asarray(st.step_mult)
         free = eta <= cfg.eta_min * (1 + 1e-12)  # the bound is not active
@@ -55,12 +58,11 @@ def test_kl_rule_step_stays_within_its_bound():
         assert np.all(kl[free] <= bound[free] + 1e-12)
         assert np.all((eta >= cfg.eta_min) & (eta <= cfg.eta_max))
         assert np.all(np.isfinite(np.asarray(mm["predicted_improvement"])))
-    assert np.all(np.asarray(m["actual_improvement"]) == 0.0)  # nothing to compare with yet
-    # the second iteration's step multipliers are the first's adjusted by what happened
-    want = gps.adjust_step(s1.step_mult, m2["predicted_improvement"], m2["actual_improvement"],
-                           cfg.step_mult_min, cfg.step_mult_max)
-    np.testing.assert_allclose(np.asarray(s2.step_mult), np.asarray(want), rtol=1e-12)
-    assert not np.allclose(np.asarray(s2.step_mult), np.asarray(s1.step_mult))  # it did adjust
+        want = gps.adjust_step(st.step_mult, mm["predicted_improvement"], mm["actual_improvement"],
+                               cfg.step_mult_min, cfg.step_mult_max)
+        np.testing.assert_allclose(np.asarray(new.step_mult), np.asarray(want), rtol=1e-12)
+        assert not np.allclose(np.asarray(new.step_mult), np.asarray(st.step_mult))  # it did adjust
+        st = new
 
 
 def test_accepts_by_hand():
@@ -95,13 +97,12 @@ def test_sample_held_adds_only_the_kept_policys_rollouts(rule):
     on_eval = rule != "legacy"
     cfg = dataclasses.replace(GPS, sample_held=True, compare_on_eval=rule == "legacy_on_eval")
     if rule == "kl_reject":
-        cfg = dataclasses.replace(cfg, step_rule="kl", inner_steps=1, lam=0.0, reject_worse=True,
-                                  eta_min=1e-2, eta_max=1e6)
-        assert gps.rolls_out_held(cfg)
+        cfg = KL
+        assert cfg.sample_held and not cfg.compare_on_eval and gps.rolls_out_held(cfg)
     S = cfg.samples_per_iteration
-    fns = toy_gps(cfg)
-    step = jax.jit(fns.iteration)
-    st = jax.jit(fns.init)(jax.random.PRNGKey(0))
+    progs = toy_programs(cfg)
+    step = progs.iteration
+    st = progs.init(jax.random.PRNGKey(0))
     seen = set()
     for i in range(3):
         if rule == "kl_reject" and i == 2:  # on this toy every KL step improves: a held policy
@@ -160,7 +161,7 @@ def test_fit_window_per_condition_is_each_conditions_own_fit():
     condition c with window w_c is the fit with w_c everywhere, and a window holds the newest
     w rollouts (recent_mask, by hand)."""
     cfg = dataclasses.replace(GPS, sample_held=True)
-    st = jax.jit(toy_gps(cfg).init)(jax.random.PRNGKey(0))  # the initial rollouts only
+    st = toy_programs(cfg).init(jax.random.PRNGKey(0))  # the initial rollouts only
     N = st.count.shape[0]
     windows = np.array([2, 4, 6] * N)[:N]
     key = jax.random.PRNGKey(3)
@@ -199,16 +200,16 @@ def test_state_trust_region_by_hand_and_it_binds():
             u @ u + t + 0.3 * np.sum((x - ref[t]) ** 2 * want[t]), rel=1e-12)
 
     cfg = dataclasses.replace(GPS, inner_steps=2)
-    fns = toy_gps(cfg)  # (init and the fit do not see state_trust)
-    st = jax.jit(fns.init)(jax.random.PRNGKey(0))
+    progs = toy_programs(cfg)  # (init and the fit do not see state_trust)
+    st = progs.init(jax.random.PRNGKey(0))
     st = st.replace(eta=jnp.full_like(st.eta, 30.0))
-    dyn, _, _ = jax.jit(fns.fit_dynamics)(st, jax.random.PRNGKey(1))
+    dyn, _, _ = progs.fit_dynamics(st, jax.random.PRNGKey(1))
     window = gps.newest_rollouts(st.X, st.count, cfg.fit_recent)
     inv = jax.vmap(state_inv_var)(window)
 
     def deviation(trust):  # the plans' mean squared deviation from the data's mean, in its units
-        inner = toy_gps(dataclasses.replace(cfg, state_trust=trust)).inner_loop
-        traj = jax.jit(inner)(st, dyn, jax.random.PRNGKey(2))[0]
+        inner = toy_programs(dataclasses.replace(cfg, state_trust=trust)).inner_loop
+        traj = inner(st, dyn, jax.random.PRNGKey(2))[0]
         return float(jnp.mean((traj.X - window.mean(1)) ** 2 * inv))
 
     d0, d10 = deviation(0.0), deviation(10.0)

@@ -8,6 +8,8 @@ is (the step rule, the sharding, the policy seam, the extension API) use it.
 
 from __future__ import annotations
 
+import functools
+import types
 from typing import NamedTuple
 
 import jax
@@ -58,3 +60,13 @@ def toy_gps(cfg, task=None):
 
     task = tiny_configs()[1] if task is None else task
     return make_gps(pouring_problem(task, cfg, toy_rollout, MAX_COMMAND), cfg)
+
+
+@functools.lru_cache(maxsize=None)
+def toy_programs(cfg, task=None):
+    """toy_gps(cfg, task)'s init, iteration, fit_dynamics and inner_loop under jax.jit, one set
+    per (cfg, task) in this process: the tests that share a configuration trace and compile
+    its programs once (a new jax.jit of the same function traces it again)."""
+    fns = toy_gps(cfg, task)
+    return types.SimpleNamespace(**{name: jax.jit(getattr(fns, name))
+                                    for name in ("init", "iteration", "fit_dynamics", "inner_loop")})
