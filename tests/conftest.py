@@ -65,11 +65,12 @@ def experiment_script(name: str):
 # that run the tiny MJX configuration's programs (tests/test_experiment.py's): one process
 # traces them once (build_programs caches them per process; the compilation cache shares
 # only the compiled programs, and each process traces them again, about 15 s for init,
-# iteration and evaluation on this 2-core machine). xdist hands the groups out sorted by
+# iteration and evaluation on this 2-core machine; test_stored.py's rerun check loads what that
+# process's build stored instead of tracing its own). xdist hands the groups out sorted by
 # their number of tests (its --loadscope-reorder), so this one, the largest, starts first.
 # (Forcing other orders made a clean clone's suite no faster, 2026-12-16.)
 SHARED_PROCESS = {"test_experiment.py": "tiny_mjx_run", "test_policy_io.py": "tiny_mjx_run",
-                  "test_sharding.py": "tiny_mjx_run"}
+                  "test_sharding.py": "tiny_mjx_run", "test_stored.py": "tiny_mjx_run"}
 
 
 def pytest_collection_modifyitems(config, items):

@@ -335,9 +335,10 @@ def _aggressive_controls(B, seed):
 
 def test_one_solver_iteration_solves_the_wrist_constraints():
     """The wrist's solver settings (1 CG iteration, 1 line-search step, the sparse mass
-    matrix) against MuJoCo's defaults (Newton, 100 / 50, dense for one dof) on 2,500 random
-    steps per lane, both joint limits hit; and against one Newton iteration with the dense
-    mass matrix (the settings before 2026-12-19)."""
+    matrix) against MuJoCo's defaults (Newton, 100 / 50, dense for one dof: the converged
+    reference) on 2,500 random steps per lane, both joint limits hit. (The settings before
+    2026-12-19, one Newton iteration with the dense mass matrix, agreed with both to 1e-9 rad
+    when they changed; that third program is no longer compiled here.)"""
     cfg = RIG.rig_cfg
     B = 32
     U, W = _aggressive_controls(B, 12)
@@ -345,8 +346,6 @@ def test_one_solver_iteration_solves_the_wrist_constraints():
     fast = wrist.mj_model(cfg)
     assert (fast.opt.iterations, fast.opt.ls_iterations) == (wrist.SOLVER_ITERATIONS, wrist.SOLVER_LS_ITERATIONS)
     assert fast.opt.jacobian == mujoco.mjtJacobian.mjJAC_SPARSE and fast.opt.solver == mujoco.mjtSolver.mjSOL_CG
-    before = wrist.mj_model(cfg)
-    before.opt.jacobian, before.opt.solver = mujoco.mjtJacobian.mjJAC_DENSE, mujoco.mjtSolver.mjSOL_NEWTON
     default = wrist.mj_model(cfg)
     default.opt.iterations, default.opt.ls_iterations = 100, 50
     default.opt.jacobian, default.opt.solver = mujoco.mjtJacobian.mjJAC_AUTO, mujoco.mjtSolver.mjSOL_NEWTON
@@ -365,7 +364,6 @@ def test_one_solver_iteration_solves_the_wrist_constraints():
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
     # they round apart where a limit binds (3e-10 rad here); in whole rollouts the grams
     # poured per step differ by 1e-11 g
-    np.testing.assert_allclose(a, traj(before), rtol=0, atol=1e-9)
 
 
 def test_fast_head_rollouts_equal_bisection_rollouts(monkeypatch):

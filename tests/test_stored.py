@@ -115,25 +115,32 @@ def test_the_key_follows_the_configs_and_the_code(monkeypatch):
     assert k != stored.program_key(RIG, TASK, GPS, 1, "iteration")
 
 
-def test_a_rerun_of_build_programs_traces_nothing_and_computes_the_same(tmp_path, monkeypatch):
-    programs._init_entry.cache_clear()
-    first = programs._build_programs.__wrapped__(RIG, TASK, GPS, 1, 1, tmp_path)
-    assert len(list(tmp_path.glob("*.pkl"))) == 2  # init and iteration
+def test_a_rerun_of_build_programs_traces_nothing_and_computes_the_same(monkeypatch):
+    """build_programs keeps its programs in the default store (conftest's cache folder): a new
+    build of the same configuration, with the process's caches cleared as in a new process,
+    loads them, traces nothing, and computes what the first build's programs do, bit for bit.
+    (This file runs in test_experiment's process, conftest.SHARED_PROCESS: the first build is
+    that file's, so the suite traces these programs once.)"""
+    store = stored.default_store()
+    first = ex.build_programs(RIG, TASK, GPS, 1)
+    for what in ("init", "iteration"):  # written by the first build
+        assert stored.load(store, stored.program_key(*programs._store_key(RIG, TASK, GPS, 1, what))) is not None
     keys = ex.seed_keys(5, 1)
     s1, m1 = first.iteration(first.init(keys))
-    # written now, on first use; 4 fills as test_experiment's runs (its compiled program)
-    ev1 = first.evaluate(4)[0]
+    ev1 = first.evaluate(4)[0]  # 4 fills, as test_experiment's runs (its compiled program)
 
     def no_trace(*a, **kw):
         raise AssertionError("traced again")
 
     programs._init_entry.cache_clear()
     monkeypatch.setattr(stored, "export_flat", no_trace)
-    again = programs._build_programs.__wrapped__(RIG, TASK, GPS, 1, 1, tmp_path)
-    s2, m2 = again.iteration(again.init(keys))
-    assert _same((s1, m1), (s2, m2))
-    assert jax.tree.map(lambda a: (a.shape, a.dtype), again.state_shape) == jax.tree.map(
-        lambda a: (a.shape, a.dtype), first.state_shape)
-    fills = jnp.asarray([210.0, 270.0, 330.0, 390.0])
-    assert _same(ev1(s1.params, fills, keys), again.evaluate(4)[0](s2.params, fills, keys))
-    programs._init_entry.cache_clear()
+    try:
+        again = programs._build_programs.__wrapped__(RIG, TASK, GPS, 1, 1, store)
+        s2, m2 = again.iteration(again.init(keys))
+        assert _same((s1, m1), (s2, m2))
+        assert jax.tree.map(lambda a: (a.shape, a.dtype), again.state_shape) == jax.tree.map(
+            lambda a: (a.shape, a.dtype), first.state_shape)
+        fills = jnp.asarray([210.0, 270.0, 330.0, 390.0])
+        assert _same(ev1(s1.params, fills, keys), again.evaluate(4)[0](s2.params, fills, keys))
+    finally:
+        programs._init_entry.cache_clear()
