@@ -74,10 +74,12 @@ def measure(tree: Path, kind: str, arg: int, repeats: int, timeout: float, chunk
     return json.loads(lines[-1])
 
 
-def pour_time(tree: Path, cache: Path | None, timeout: float) -> tuple[float, float]:
-    """(wall seconds, the mean of its iterations' wall_s in results.json) of `python
-    experiments/pour.py` with the defaults (as `make pour` runs it after the install), into a
-    fresh folder; with the compilation cache in `cache` (None: the code's default)."""
+def pour_time(tree: Path, cache: Path | None, timeout: float) -> tuple[float, float, np.ndarray]:
+    """(wall seconds, the mean of its iterations' wall_s in results.json, its final errors) of
+    `python experiments/pour.py` with the defaults (as `make pour` runs it after the install),
+    into a fresh folder; with the compilation cache in `cache` (None: the code's default). The
+    final errors (g): the last iteration's on the training fills, then the generalization
+    test's, flattened: what the old and the new code must agree on."""
     env = _env(tree)
     with tempfile.TemporaryDirectory() as out:
         cmd = [sys.executable, str(tree / "experiments" / "pour.py"), "--out", out, "--no-progress"]
@@ -88,9 +90,24 @@ def pour_time(tree: Path, cache: Path | None, timeout: float) -> tuple[float, fl
         wall = time.perf_counter() - t0
         if p.returncode:
             raise RuntimeError(f"pour.py on {tree} failed:\n{p.stderr[-4000:]}")
-        rows = json.loads((Path(out) / "results.json").read_text())["iterations"]
+        results = json.loads((Path(out) / "results.json").read_text())
+    rows = results["iterations"]
     walls = [r["wall_s"] for r in rows if r.get("wall_s") is not None]  # (older code: none)
-    return wall, float(np.mean(walls)) if walls else float("nan")
+    final = np.concatenate([np.ravel(rows[-1]["errors_g"]),
+                            np.ravel(results.get("generalization", {}).get("errors_g", []))])
+    return wall, float(np.mean(walls)) if walls else float("nan"), final
+
+
+def results_note(cold, warm: list, old_cold, old_warm: list) -> str:
+    """What the pours' final errors say: the largest |difference| of every run from the new
+    code's cold one (the same numbers, or by how much they moved)."""
+    ref = cold[2]
+    diff = lambda runs: max(float(np.max(np.abs(r[2] - ref))) if r[2].shape == ref.shape else float("inf")
+                            for r in runs)
+    note = f"The pours' final errors ({ref.size} numbers): new warm against new cold, max |diff| {diff(warm):.3g} g"
+    if old_cold is not None:
+        note += f"; old against new, max |diff| {diff([old_cold, *old_warm]):.3g} g"
+    return note + ". "
 
 
 def row(name: str, old: dict | None, new: dict) -> dict:
@@ -212,7 +229,7 @@ def compare(a, trees: dict) -> None:
         has_old = "old" in trees
         cold = pour_time(ROOT, cache, a.timeout)
         old_cold = pour_time(trees["old"], old_cache, a.timeout) if has_old else None
-        print("pour cold: new", cold, "old", old_cold, flush=True)
+        print("pour cold: new", cold[:2], "old", old_cold and old_cold[:2], flush=True)
         # warm runs alternate old and new, so that the machine's drift (25 % within an hour
         # here) falls on both alike; each side's median
         warm, old_warm = [], []
@@ -220,7 +237,7 @@ def compare(a, trees: dict) -> None:
             if has_old:
                 old_warm.append(pour_time(trees["old"], old_cache, a.timeout) if old_cache else old_cold)
             warm.append(pour_time(ROOT, cache, a.timeout))
-            print("pour warm: new", warm[-1], "old", old_warm[-1] if old_warm else None, flush=True)
+            print("pour warm: new", warm[-1][:2], "old", old_warm[-1][:2] if old_warm else None, flush=True)
         med = lambda runs, k: float(np.median([r[k] for r in runs])) if runs else None
         spread = lambda runs, k: f"{min(r[k] for r in runs):.2f}-{max(r[k] for r in runs):.2f} s"
         n = a.pour_rounds
@@ -237,6 +254,8 @@ def compare(a, trees: dict) -> None:
                     + (f", old {spread(old_warm, k)}" if old_warm else "") if n > 1 else "second run")
             rows.append({"measurement": f"the same, warm compilation cache ({runs})", "new_run_s": w,
                          "old_run_s": ow, "speedup": ratio(ow, w)})
+
+        a.note = results_note(cold, warm, old_cold, old_warm) + a.note
 
     sys.path.insert(0, str(HERE))
     import jax

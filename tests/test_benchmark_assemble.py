@@ -84,3 +84,19 @@ def test_bench_rig_reads_unroll_pairs_and_names_a_bad_one(monkeypatch):
     for bad in ["5", "0x1", "5x1x2", "ax1", "1x1,"]:
         with pytest.raises(ValueError, match="--unroll entry"):
             br.parse_unrolls(bad)
+
+
+def test_bench_speeds_results_note_names_the_largest_difference():
+    """bench_speed's comparison of the pours' final errors: the largest |difference| from the
+    new code's cold run, for the new warm runs and the old ones apart; a run of another shape
+    (a different number of fills) is infinitely far."""
+    import numpy as np
+    from conftest import experiment_script
+
+    note = experiment_script("bench_speed").results_note
+    cold = (1.0, 0.1, np.array([1.0, -2.0, 3.0]))
+    same, moved = (2.0, 0.1, cold[2].copy()), (3.0, 0.1, cold[2] + [0.0, 0.25, -0.5])
+    assert note(cold, [same], None, []) == ("The pours' final errors (3 numbers): new warm against new "
+                                            "cold, max |diff| 0 g. ")
+    assert note(cold, [same], moved, [same]).endswith("old against new, max |diff| 0.5 g. ")
+    assert "max |diff| inf g" in note(cold, [(2.0, 0.1, np.zeros(2))], None, [])
