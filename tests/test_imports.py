@@ -135,14 +135,16 @@ def test_no_file_or_function_in_the_package_is_too_long():
     assert bad == []
 
 
-@pytest.mark.parametrize("package", CLI_PACKAGES[:2])
-def test_importing_the_library_loads_no_cli_package(package):
+def test_importing_the_library_loads_no_cli_package():
+    """Every library module imported in a fresh interpreter (one, for both packages: each
+    start imports JAX and MuJoCo) loads neither of the CLI's first two packages."""
     names = [n for n in MODULES if n not in CLI_MODULES]
+    packages = CLI_PACKAGES[:2]
     code = ("import sys\n" + "".join(f"import {n}\n" for n in names)
-            + f"print({package!r} in sys.modules)")
+            + f"print({{p: p in sys.modules for p in {packages!r}}})")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=PKG.parent, check=True)
-    assert out.stdout.strip().splitlines()[-1] == "False"
+    assert out.stdout.strip().splitlines()[-1] == repr({p: False for p in packages})
 
 
 def test_the_gpu_flags_are_added_unless_the_user_chose():
