@@ -71,7 +71,8 @@ def _leaves(entry: Entry, args: tuple) -> list:
 
 def call(entry: Entry, *args):
     """The entry's program on args inside a trace (jit, shard_map: each device calls it on its
-    own part), as the traced function would be called -> its pytree result."""
+    own part), as the traced function would be called -> its pytree result. (Not under vmap:
+    JAX has no batching rule for an exported program.)"""
     return jax.tree.unflatten(entry.out_tree, entry.exported.call(*_leaves(entry, args)))
 
 
