@@ -67,15 +67,15 @@ def experiment_script(name: str):
 # only the compiled programs, and each process traces them again, about 15 s for init,
 # iteration and evaluation on this 2-core machine). The group's files run in collection
 # order, test_experiment.py first, so its one-seed programs are built before the others need
-# them: test_host's fused program is the same process's, and the sharding child's devices (each
-# runs the one-seed programs) and test_stored's rerun check load them from the store
-# (gpsjax.experiment.stored) and the compilation cache instead of tracing and compiling their
-# own. (The notebooks' kernels load them too when test_experiment's process got there first;
-# keeping test_notebooks.py in this group as well made them no faster, 2026-12-22.) xdist hands
+# them: the sharding child's devices (each runs the one-seed programs) and test_stored's rerun
+# check load them from the store (gpsjax.experiment.stored) and the compilation cache instead
+# of tracing and compiling their own. (test_host.py and test_notebooks.py load them too when
+# test_experiment's process got there first; in this group as well, the suite on fresh clones
+# was no faster, 2026-12-22.) xdist hands
 # the groups out sorted by their number of tests (its --loadscope-reorder), so this one, the
 # largest, starts first. (Forcing other orders made a clean clone's suite no faster, 2026-12-16.)
 SHARED_PROCESS = {name: "tiny_mjx_run" for name in (
-    "test_experiment.py", "test_host.py", "test_policy_io.py", "test_sharding.py", "test_stored.py")}
+    "test_experiment.py", "test_policy_io.py", "test_sharding.py", "test_stored.py")}
 
 
 def pytest_collection_modifyitems(config, items):
