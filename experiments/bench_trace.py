@@ -62,18 +62,15 @@ def _worker(repeats: int) -> dict:
             times.append(time.perf_counter() - t0)
         out[f"rollout_vmap{levels}_s"] = statistics.median(times)
 
-    from gpsjax.gps import make_gps
-    from gpsjax.tasks.pouring import make_pouring
+    from gpsjax.experiment import programs
 
     rows = {"init_trace_s": [], "iteration_trace_s": [], "iteration_lower_s": []}
-    keys = jax.random.split(jax.random.PRNGKey(0), 1)
     for _ in range(repeats):
-        t0 = time.perf_counter()  # (public functions: the same calls in old trees and new)
-        gps = make_gps(make_pouring(RigConfig(), TaskConfig(), GPSConfig()).problem, GPSConfig())
-        vinit = jax.jit(jax.vmap(lambda key: gps.init(key))).trace(keys)
-        state = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), vinit.out_info)
+        programs._gps_functions.cache_clear()
+        t0 = time.perf_counter()
+        _, _, viter, _, _, state = programs._gps_functions(RigConfig(), TaskConfig(), GPSConfig(), 1, 1)
         t1 = time.perf_counter()
-        traced = jax.jit(jax.vmap(gps.iteration)).trace(state)
+        traced = viter.trace(state)
         t2 = time.perf_counter()
         traced.lower()
         t3 = time.perf_counter()

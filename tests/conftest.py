@@ -65,17 +65,12 @@ def experiment_script(name: str):
 # that run the tiny MJX configuration's programs (tests/test_experiment.py's): one process
 # traces them once (build_programs caches them per process; the compilation cache shares
 # only the compiled programs, and each process traces them again, about 15 s for init,
-# iteration and evaluation on this 2-core machine). The group's files run in collection
-# order, test_experiment.py first, so its one-seed programs are built before the others need
-# them: the sharding child's devices (each runs the one-seed programs) and test_stored's rerun
-# check load them from the store (gpsjax.experiment.stored) and the compilation cache instead
-# of tracing and compiling their own. (test_host.py and test_notebooks.py load them too when
-# test_experiment's process got there first; in this group as well, the suite on fresh clones
-# was no faster, 2026-12-22.) xdist hands
-# the groups out sorted by their number of tests (its --loadscope-reorder), so this one, the
-# largest, starts first. (Forcing other orders made a clean clone's suite no faster, 2026-12-16.)
-SHARED_PROCESS = {name: "tiny_mjx_run" for name in (
-    "test_experiment.py", "test_policy_io.py", "test_sharding.py", "test_stored.py")}
+# iteration and evaluation on this 2-core machine; test_stored.py's rerun check loads what that
+# process's build stored instead of tracing its own). xdist hands the groups out sorted by
+# their number of tests (its --loadscope-reorder), so this one, the largest, starts first.
+# (Forcing other orders made a clean clone's suite no faster, 2026-12-16.)
+SHARED_PROCESS = {"test_experiment.py": "tiny_mjx_run", "test_policy_io.py": "tiny_mjx_run",
+                  "test_sharding.py": "tiny_mjx_run", "test_stored.py": "tiny_mjx_run"}
 
 
 def pytest_collection_modifyitems(config, items):

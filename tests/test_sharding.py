@@ -8,9 +8,8 @@ The 8-seed GPS run uses the stand-in rig of tests/toy_rig.py (a few lines of jnp
 behind the same rollout_fn protocol), the sharding does not see what the rig is. The experiment
 runner's check runs the MJX rig on the tiny configuration of test_experiment: 2 seeds on 2 of
 the child's devices against the same run on this process's one device, which is
-test_experiment's two_seeds run (the same programs: the suite compiles them once). Each of the
-child's devices runs the one-seed programs that test_experiment's process kept in the store, so
-the child traces none of them. experiments/bench_sharding.py times the real rig sharded.
+test_experiment's two_seeds run (the same programs: the suite compiles them once, and the
+child compiles only its own). experiments/bench_sharding.py times the real rig sharded.
 """
 
 from __future__ import annotations
@@ -35,9 +34,8 @@ from toy_rig import toy_gps
 REPO = Path(__file__).resolve().parent.parent
 NUM_DEVICES, NUM_SEEDS, ITERS = 4, 8, 2
 # The experiment runner's check: 2 seeds (test_experiment's two_seeds run, whose programs the
-# parent reuses) on 2 of the child's devices. Each device runs the one-seed programs (kept in
-# the store by test_experiment's process, which evaluates its one-seed run on 4 fills too).
-EXP_SEEDS, EXP_DEVICES, EVAL_FILLS = 2, 2, [250.0, 290.0, 330.0, 370.0]
+# parent reuses) on 2 of the child's devices.
+EXP_SEEDS, EXP_DEVICES, EVAL_FILLS = 2, 2, [250.0, 350.0]
 EXP_RUN = dict(seeds=EXP_SEEDS, seed=0, eval_fills=0, progress=False, figures=False)  # as two_seeds
 # Sharded and unsharded programs differ in XLA's fusion and loop order for a batch of
 # S / D vs S, so the rounding differs; the ill-conditioned NIW intercept f amplifies it
@@ -157,23 +155,12 @@ def experiment_child(resume_dir: Path) -> dict:
     from gpsjax import experiment as ex
     from test_experiment import GPS, RIG, TASK
 
-    from gpsjax.experiment import programs, stored
-
     out = Path(tempfile.mkdtemp())
-    runs = {"split": ex.run_experiment(RIG, TASK, GPS, out=out / "split", iterations=2, devices=EXP_DEVICES,
-                                       **dict(EXP_RUN, eval_fills=len(EVAL_FILLS)))}
-    # what the devices run: the one-device programs of one seed, in the store (from this run,
-    # or test_experiment's); a new process building them over the devices traces nothing
-    per_device = {what: stored.load(stored.default_store(), stored.program_key(
-        *programs._store_key(RIG, TASK, GPS, EXP_SEEDS // EXP_DEVICES, what))) is not None
-        for what in ("init", "iteration")}
-    traces, export_flat = [], stored.export_flat
-    stored.export_flat = lambda *a: traces.append(a) or export_flat(*a)
-    programs._build_programs.cache_clear()
-    runs["resumed"] = ex.run_experiment(RIG, TASK, GPS, out=resume_dir, iterations=2,
-                                        devices=EXP_DEVICES, resume=True, **EXP_RUN)
+    runs = {"split": ex.run_experiment(RIG, TASK, GPS, out=out / "split", iterations=2,
+                                       devices=EXP_DEVICES, **EXP_RUN),
+            "resumed": ex.run_experiment(RIG, TASK, GPS, out=resume_dir, iterations=2,
+                                         devices=EXP_DEVICES, resume=True, **EXP_RUN)}
     state, state1, metrics, errors = first_iteration_evaluated(EXP_DEVICES)
-    stored.export_flat = export_flat
     try:
         ex.run_experiment(RIG, TASK, GPS, out=out / "bad", iterations=1, devices=3, **EXP_RUN)
         bad = None
@@ -186,13 +173,12 @@ def experiment_child(resume_dir: Path) -> dict:
         "evaluation": np.asarray(sh.gather(errors)).tolist(),
         "state_layout": layouts((state, state1, metrics, errors)),
         "three_devices": bad, "bad_dir_exists": (out / "bad").exists(),
-        "per_device_stored": per_device, "traced_again": len(traces),
     }
 
 
 def first_iteration_evaluated(devices: int):
     """The runner's programs for EXP_SEEDS seeds on `devices` devices: (init state, state and
-    metrics after one iteration, that policy's errors on EVAL_FILLS [EXP_SEEDS, E])."""
+    metrics after one iteration, that policy's errors on EVAL_FILLS [EXP_SEEDS, 2])."""
     from gpsjax import experiment as ex
     from test_experiment import GPS, RIG, TASK
 
@@ -204,21 +190,6 @@ def first_iteration_evaluated(devices: int):
     return state, state1, metrics, evaluate(state1.params, jnp.asarray(EVAL_FILLS), keys)
 
 
-def seed_by_seed_evaluation():
-    """The first iteration's policies (EXP_SEEDS seeds on one device) evaluated on EVAL_FILLS
-    one seed at a time by the one-seed programs (test_experiment's): [EXP_SEEDS, E]."""
-    from gpsjax import experiment as ex
-    from test_experiment import GPS, RIG, TASK
-
-    progs = ex.build_programs(RIG, TASK, GPS, EXP_SEEDS)
-    keys = ex.seed_keys(0, EXP_SEEDS)
-    state1, _ = progs.iteration(progs.init(keys))
-    evaluate, _ = ex.build_programs(RIG, TASK, GPS, 1).evaluate(len(EVAL_FILLS))
-    seed = lambda tree, i: jax.tree.map(lambda a: a[i:i + 1], tree)
-    return np.concatenate([np.asarray(evaluate(seed(state1.params, i), jnp.asarray(EVAL_FILLS), keys[i:i + 1]))
-                           for i in range(EXP_SEEDS)])
-
-
 def one_device_runs(out: Path) -> dict:
     """This process's one device: test_experiment's two_seeds run (the same programs, so the
     suite compiles them once), a 1-iteration run checkpointed into out / "resumed" for the
@@ -228,7 +199,7 @@ def one_device_runs(out: Path) -> dict:
 
     full = ex.run_experiment(RIG, TASK, GPS, out=out / "one", iterations=2, **EXP_RUN)
     first = ex.run_experiment(RIG, TASK, GPS, out=out / "resumed", iterations=1, **EXP_RUN)
-    errors = seed_by_seed_evaluation()
+    errors = first_iteration_evaluated(1)[-1]
     return {"errors_g": ex.errors_array(full), "first_row": first["iterations"][0],
             "evaluation": np.asarray(errors), "resume_dir": out / "resumed"}
 
@@ -322,15 +293,6 @@ def test_experiment_seeds_split_over_devices_match_one_device(report, one_device
     assert any(p.startswith("[3]") for p in layout) and any("errors_g" in p for p in layout)
     for path, (ndev, spec, rows) in layout.items():
         assert (ndev, spec, rows) == (EXP_DEVICES, str(sh.P(sh.SEEDS)), [1]), path
-
-
-def test_devices_run_the_stored_one_seed_programs(report):
-    """Over 2 devices each runs the one-device programs of its one seed, kept in the store: a
-    rebuild (the resumed run, the evaluation of 4 fills, which test_experiment's one-seed run
-    evaluates too, or this run on its own) traces nothing."""
-    r = report["experiment"]
-    assert r["per_device_stored"] == {"init": True, "iteration": True}
-    assert r["traced_again"] == 0
 
 
 def test_experiment_devices_must_divide_seeds(report):

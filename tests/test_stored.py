@@ -68,13 +68,6 @@ def test_a_loaded_program_equals_the_traced_function(tmp_path):
         lambda a: a.shape, (out, node))
     with pytest.raises(TypeError, match="structure"):
         prog(args[0], {"x": args[1]})
-    # called inside a trace (as each device calls it in a shard_map, programs._on_mesh): the
-    # traced function's result, structure included
-    entry = stored.load(tmp_path, "k")
-    within = jax.jit(lambda *a: stored.call(entry, *a))(*args)
-    assert _same(within, prog(*args)) and within[1].name == "node'"
-    with pytest.raises(TypeError, match="structure"):
-        stored.call(entry, args[0], {"x": args[1]})
 
 
 def test_stored_traces_once_and_again_for_a_damaged_entry(tmp_path):

@@ -32,12 +32,10 @@ class Programs:
     GPSState's ShapeDtypeStructs, with their shardings (to restore checkpoints);
     compile_s: init + iteration (wall seconds; they compile side by side). mesh: the
     seeds' `gpsjax.sharding` mesh, or None on one device; call :meth:`place` on inputs
-    made outside these programs (keys). The programs are kept in `store`
-    (`stored.default_store()`; None: not kept) under their `key` (the configs, the seed count
-    of one device and the chunk), so a rerun neither traces nor lowers them: on one device
-    `stored.Flat` programs, over a mesh each device calling the one-device program of its
-    own seeds (`_on_mesh`). chunk: the seeds run at a time (`seed_chunk`; None: all), the
-    evaluation's too.
+    made outside these programs (keys). On one device the programs are `stored.Flat`
+    programs, kept in `store` (`stored.default_store()`; None: not kept) under their `key`
+    (the configs, the seed count and the chunk), so a rerun neither traces nor lowers them.
+    chunk: the seeds run at a time (`seed_chunk`; None: all), the evaluation's too on one device.
     """
 
     init: Any
@@ -59,17 +57,19 @@ class Programs:
         """-> (compiled evaluation for E fills, its compile time (0 when cached))."""
         if E in self._evaluate:
             return self._evaluate[E], 0.0
-        t0 = time.perf_counter()
-        local = _per_device(self.state_shape, self.mesh)  # (all of it on one device)
-        fills = jax.ShapeDtypeStruct((E,), jnp.float64)
-        entry = stored.traced(self.store, (self.key, "evaluate", E), _evaluation(self.evaluate_fn, self.chunk),
-                              local.params, fills, local.key)
+        K = jax.tree.leaves(self.state_shape)[0].shape[0]
+        key = self.state_shape.key
+        fn = _evaluation(self.evaluate_fn, self.chunk if self.mesh is None else None)
+        args = (self.state_shape.params, jax.ShapeDtypeStruct((E,), jnp.float64),
+                _sds((K,) + key.shape[1:], key.dtype, self.mesh))
         if self.mesh is None:
+            t0 = time.perf_counter()
+            entry = stored.traced(self.store, (self.key, "evaluate", E), fn, *args)
             c, t = stored.Flat(entry), time.perf_counter() - t0
         else:  # the fills whole on every device, params, keys and errors split by seed
-            jitted = _on_mesh(entry, self.mesh, (sh.P(sh.SEEDS), sh.P(), sh.P(sh.SEEDS)))
-            c, t = _compiled(jitted, self.state_shape.params, fills, self.state_shape.key)
-            t = time.perf_counter() - t0
+            split, whole = sh.seeds_sharding(self.mesh), sh.NamedSharding(self.mesh, sh.P())
+            jitted = jax.jit(fn, in_shardings=(split, whole, split), out_shardings=split)
+            c, t = _compiled(jitted, *args)
         self._evaluate[E] = c
         return c, t
 
@@ -81,28 +81,6 @@ def _evaluation(evaluate_fn, chunk):
         return jax.vmap(evaluate_fn, in_axes=(0, None, 0))
     return lambda params, fills, keys: sh.over_seeds(lambda pk: evaluate_fn(pk[0], fills, pk[1]),
                                                      chunk)((params, keys))
-
-
-def _on_mesh(entry: stored.Entry, mesh, in_specs):
-    """jit(shard_map) of the entry's one-device program: each device calls it on its own
-    seeds (their leading axis split over the mesh's "seeds" axis by in_specs, every output
-    split so). The traced program is the one-device one of seeds / devices seeds, kept in
-    the store, so a run over devices traces no more than one on a single device."""
-    body = jax.shard_map(lambda *args: stored.call(entry, *args), mesh=mesh, in_specs=in_specs,
-                         out_specs=sh.P(sh.SEEDS), check_vma=False)  # (as gpsjax.sharding's)
-    return jax.jit(body)
-
-
-def _per_device(shape, mesh):
-    """ShapeDtypeStructs of one device's part of a [K, ...] pytree split over the mesh's
-    seeds (unsharded), or the whole of it when mesh is None."""
-    D = 1 if mesh is None else mesh.size
-    return jax.tree.map(lambda a: jax.ShapeDtypeStruct((a.shape[0] // D,) + a.shape[1:], a.dtype), shape)
-
-
-def _on_devices(shape, mesh):
-    """The [K / D, ...] ShapeDtypeStructs of one device as the [K, ...] ones split over the mesh."""
-    return jax.tree.map(lambda a: _sds((a.shape[0] * mesh.size,) + a.shape[1:], a.dtype, mesh), shape)
 
 
 def _sds(shape, dtype, mesh):
@@ -197,6 +175,28 @@ def _init_entry(rig_cfg, task_cfg, gps_cfg, seeds: int, store, chunk=None) -> st
                          sh.over_seeds(lambda key: gps.init(key), chunk), _keys_shape(seeds))
 
 
+@functools.lru_cache(maxsize=8)
+def _gps_functions(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, chunk=None):
+    """(mesh, traced vmapped init, jitted vmapped iteration, evaluate, keys' and state's
+    ShapeDtypeStructs): nothing compiled."""
+    mesh = sh.seed_mesh(jax.devices()[:devices]) if devices > 1 else None
+    gps = _gps(rig_cfg, task_cfg, gps_cfg)
+    iteration, evaluate = gps.iteration, gps.evaluate
+    keys = _keys_shape(seeds, mesh)
+
+    def gps_init(key):  # the key only: lam and eta start at their config values
+        return gps.init(key)
+
+    if mesh is None:
+        vinit, viter = jax.jit(sh.over_seeds(gps_init, chunk)), jax.jit(sh.over_seeds(iteration, chunk))
+    else:  # shard_map: every device runs the vmapped program on its own seeds
+        vinit = sh.sharded_init(gps_init, mesh, chunk=chunk).jitted
+        viter = sh.sharded_iteration(iteration, mesh, chunk=chunk).jitted
+    vinit = vinit.trace(keys)  # traced once: its output is the state's shape, its .lower() the program
+    state_shape = jax.tree.map(lambda a: _sds(a.shape, a.dtype, mesh), vinit.out_info)
+    return mesh, vinit, viter, evaluate, keys, state_shape
+
+
 def state_shape(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, seeds: int,
                 devices: Optional[int] = None, chunk: Optional[int] = None):
     """The GPSState's ShapeDtypeStructs (with their shardings) of a run, without compiling:
@@ -204,10 +204,9 @@ def state_shape(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, se
     the one traced)."""
     devices = seed_devices(seeds, devices)
     chunk = seed_chunk(int(seeds), devices, chunk)
-    init = _init_entry(rig_cfg, task_cfg, gps_cfg, int(seeds) // devices, stored.default_store(), chunk)
     if devices == 1:
-        return stored.out_shape(init)
-    return _on_devices(stored.out_shape(init), sh.seed_mesh(jax.devices()[:devices]))
+        return stored.out_shape(_init_entry(rig_cfg, task_cfg, gps_cfg, int(seeds), stored.default_store(), chunk))
+    return _gps_functions(rig_cfg, task_cfg, gps_cfg, int(seeds), devices, chunk)[-1]
 
 
 class _Background:
@@ -239,7 +238,7 @@ class _Background:
 @functools.lru_cache(maxsize=8)
 def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, store, chunk=None) -> Programs:
     if devices > 1:
-        return _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds, devices, store, chunk)
+        return _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds, devices, chunk)
     t0 = time.perf_counter()
     gps = _gps(rig_cfg, task_cfg, gps_cfg)
     init = _init_entry(rig_cfg, task_cfg, gps_cfg, seeds, store, chunk)
@@ -255,21 +254,15 @@ def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, store,
                     store=store, chunk=chunk)
 
 
-def _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, store, chunk=None) -> Programs:
-    """Over a mesh of devices: each device runs the one-device programs of its seeds / devices
-    seeds (from the store, or traced and kept there: the same entries as a one-device run of
-    that many seeds), inside a shard_map (`_on_mesh`)."""
+def _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, chunk=None) -> Programs:
+    """Over a mesh of devices: traced and lowered every run (not stored)."""
+    mesh, vinit, viter, evaluate, keys, state_shape = _gps_functions(rig_cfg, task_cfg, gps_cfg,
+                                                                     seeds, devices, chunk)
+    # the iteration is traced, lowered and compiled on a thread while init compiles here:
+    # the run's first compile takes about the longer of the two instead of their sum
+    iteration = _Background(_compiled, viter, state_shape)
     t0 = time.perf_counter()
-    mesh, per = sh.seed_mesh(jax.devices()[:devices]), seeds // devices
-    gps = _gps(rig_cfg, task_cfg, gps_cfg)
-    init = _init_entry(rig_cfg, task_cfg, gps_cfg, per, store, chunk)
-    local = stored.out_shape(init)
-    state_shape = _on_devices(local, mesh)
-    # the iteration is traced (or loaded) and compiled on a thread while init compiles here
-    iteration = _Background(lambda: _compiled(_on_mesh(stored.traced(
-        store, _store_key(rig_cfg, task_cfg, gps_cfg, per, "iteration", chunk),
-        sh.over_seeds(gps.iteration, chunk), local), mesh, (sh.P(sh.SEEDS),)), state_shape)[0])
-    init_c, _ = _compiled(_on_mesh(init, mesh, (sh.P(sh.SEEDS),)), _keys_shape(seeds, mesh))
-    return Programs(init=init_c, iteration=iteration.result(), evaluate_fn=gps.evaluate,
-                    state_shape=state_shape, compile_s=time.perf_counter() - t0, mesh=mesh,
-                    key=(rig_cfg, task_cfg, gps_cfg, per) + _chunk_tag(chunk), store=store, chunk=chunk)
+    init_c = vinit.lower().compile()
+    iter_c, _ = iteration.result()
+    return Programs(init=init_c, iteration=iter_c, evaluate_fn=evaluate, state_shape=state_shape,
+                    compile_s=time.perf_counter() - t0, mesh=mesh)

@@ -58,22 +58,10 @@ class Flat:
         self.compiled = jax.jit(entry.exported.call).lower(*sds).compile()
 
     def __call__(self, *args):
-        return jax.tree.unflatten(self.entry.out_tree, self.compiled(*_leaves(self.entry, args)))
-
-
-def _leaves(entry: Entry, args: tuple) -> list:
-    """args' leaves, in the entry's order; TypeError if their structure is not the entry's."""
-    leaves, tree = jax.tree.flatten(args)
-    if tree != entry.in_tree:
-        raise TypeError(f"arguments of structure {tree}; this program takes {entry.in_tree}")
-    return leaves
-
-
-def call(entry: Entry, *args):
-    """The entry's program on args inside a trace (jit, shard_map: each device calls it on its
-    own part), as the traced function would be called -> its pytree result. (Not under vmap:
-    JAX has no batching rule for an exported program.)"""
-    return jax.tree.unflatten(entry.out_tree, entry.exported.call(*_leaves(entry, args)))
+        leaves, tree = jax.tree.flatten(args)
+        if tree != self.entry.in_tree:
+            raise TypeError(f"arguments of structure {tree}; this program takes {self.entry.in_tree}")
+        return jax.tree.unflatten(self.entry.out_tree, self.compiled(*leaves))
 
 
 def out_shape(entry: Entry):
