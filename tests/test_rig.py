@@ -182,16 +182,25 @@ def test_mjx_step_matches_mujoco():
     assert float(dx.qvel[0]) == pytest.approx(d.qvel[0], abs=1e-5)
 
 
-def test_jit_equals_eager():
+def test_jit_equals_eager(monkeypatch):
     # two control steps of one physics substep each; eager runs every op of a substep one
     # by one, so take 250x fewer than the default (the same code: only the loop counts
-    # change); two, so that the second reads the delay line the first wrote
+    # change); two, so that the second reads the delay line the first wrote. The rig's own
+    # code runs op by op; MuJoCo's mjx.step (MJX's, not this package's) runs as one compiled
+    # program: op by op it was about 2/3 of the test's 600 small compiles.
     rig = make_rig(dataclasses.replace(RIG.rig_cfg, physics_dt=0.05),
                    dataclasses.replace(RIG.task_cfg, horizon=2, rate_hz=20.0))
     key = jax.random.PRNGKey(5)
     U = jnp.array([[0.9], [0.7]])
     f = lambda: rollout(rig, open_loop, U, 390.0, key)
     jitted = jax.jit(f)()
+    mjx_step = jax.jit(mjx.step)
+
+    def compiled_step(model, data):
+        with jax.disable_jit(False):
+            return mjx_step(model, data)
+
+    monkeypatch.setattr(mjx, "step", compiled_step)
     with jax.disable_jit():
         eager = f()
     for a, b in zip(jax.tree.leaves(jitted), jax.tree.leaves(eager)):
