@@ -3,6 +3,8 @@ on the same fills and the same delay draws in one program (experiments/evaluate.
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from typing import Sequence
 
 import jax
@@ -86,7 +88,9 @@ def rollout_controllers(rig: Rig, ctrls: Sequence, fills, keys) -> Rollout:
 
     fills: [N] grams; keys: [D, N, 2] (:func:`draw_keys`; controller c's rollout
     (d, i) uses keys[d, i], the same for every c) -> Rollout with leading axes
-    [C, D, N] (C = len(ctrls)). Compiled once per call.
+    [C, D, N] (C = len(ctrls)). The program is traced once per process for a rig and the
+    controllers' kinds (:func:`_program`): a second call with other weights, keys or fills
+    of the same shapes runs it again.
     """
     fills = jnp.asarray(fills, jnp.float64)
     keys = jnp.asarray(keys)
@@ -98,7 +102,16 @@ def rollout_controllers(rig: Rig, ctrls: Sequence, fills, keys) -> Rollout:
     ctrls = tuple(ctrls)
     leaves, treedef = jax.tree.flatten(ctrls)
     is_array = [isinstance(leaf, (jax.Array, np.ndarray)) for leaf in leaves]
+    arrays = [leaf for leaf, a in zip(leaves, is_array) if a]
+    statics = tuple(None if a else leaf for leaf, a in zip(leaves, is_array))
+    program = _program((_rig_key(rig), repr(treedef), statics),
+                       lambda: _controllers_program(rig, treedef, leaves, is_array))
+    return program(arrays, jnp.arange(len(ctrls)), fills, keys)
 
+
+def _controllers_program(rig: Rig, treedef, leaves, is_array):
+    """rollout_controllers' program, unjitted: (arrays, index [C], fills [N], keys [D, N, 2])
+    -> Rollout [C, D, N]."""
     def run(arrays, index, fills, keys):
         it = iter(arrays)
         cs = jax.tree.unflatten(treedef, [next(it) if a else leaf for leaf, a in zip(leaves, is_array)])
@@ -111,8 +124,41 @@ def rollout_controllers(rig: Rig, ctrls: Sequence, fills, keys) -> Rollout:
         per_draw = jax.vmap(per_fill, in_axes=(None, None, 0))  # [D, N]
         return jax.vmap(per_draw, in_axes=(0, None, None))(index, fills, keys)  # [C, D, N]
 
-    arrays = [leaf for leaf, a in zip(leaves, is_array) if a]
-    return jax.jit(run)(arrays, jnp.arange(len(ctrls)), fills, keys)
+    return run
+
+
+# This process's jitted evaluation programs, the newest last. A new jax.jit of a closure traces
+# the rig again (5-10 s on the 2-core CPU) even where its compiled program is in the persistent
+# cache; jax.jit's own cache cannot hold them, as a Rig (its MJX model) is no hashable static.
+_PROGRAMS: OrderedDict = OrderedDict()
+MAX_PROGRAMS = 8
+
+
+def _rig_key(rig: Rig) -> tuple:
+    """What a rig's programs depend on: its configs, its unroll and a digest of its model's
+    arrays (so a rig whose model was changed after make_rig is another rig)."""
+    digest = hashlib.sha256()
+    for leaf in jax.tree.leaves(rig.model):
+        a = np.asarray(leaf)
+        digest.update(f"{a.dtype}{a.shape}".encode())
+        digest.update(a.tobytes())
+    return rig.rig_cfg, rig.task_cfg, rig.unroll, digest.hexdigest()
+
+
+def _program(key: tuple, make):
+    """jax.jit(make()), kept under key (at most MAX_PROGRAMS; a key with an unhashable part,
+    such as a controller with a list field, is not kept)."""
+    try:
+        hash(key)
+    except TypeError:
+        return jax.jit(make())
+    if key in _PROGRAMS:
+        _PROGRAMS.move_to_end(key)
+    else:
+        _PROGRAMS[key] = jax.jit(make())
+        while len(_PROGRAMS) > MAX_PROGRAMS:
+            _PROGRAMS.popitem(last=False)
+    return _PROGRAMS[key]
 
 
 def error_stats(errors, tolerance: float = 10.0) -> dict:

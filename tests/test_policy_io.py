@@ -7,6 +7,7 @@ of the same shape as the evaluate.py call below, so the file compiles few progra
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -31,7 +32,7 @@ import notebook_utils as nbu
 from conftest import experiment_script, xla_flags_with_devices
 from gpsjax.policy import init_policy, policy_apply
 from gpsjax.policy import numpy_policy
-from gpsjax.rig.rig import make_rig
+from gpsjax.rig.rig import make_rig, rollout
 from gpsjax.trained import IncompatibleCheckpoint, TrainedPolicy, load_policy, restore_state
 
 REPO = Path(__file__).resolve().parents[1]
@@ -68,12 +69,17 @@ def recorded(run):
     N = TASK.num_conditions
     gen = results["generalization"]
     fills = np.concatenate([TASK.fills, gen["fills_g"]])
-    ekey = jax.random.fold_in(jax.random.PRNGKey(ex.EVAL_KEY_SEED), 0)
-    draw0 = jnp.concatenate([_iteration_keys(out, ITERATIONS, N), jax.random.split(ekey, EVAL)])
-    keys = jnp.stack([draw0, ev.draw_keys(99, 1, len(fills))[0]])
     ctrls = [policy, *ev.baseline_controllers(policy.rig_cfg, policy.task_cfg).values()]
-    r = ev.rollout_controllers(make_rig(policy.rig_cfg, policy.task_cfg), ctrls, fills, keys)
+    r = ev.rollout_controllers(make_rig(policy.rig_cfg, policy.task_cfg), ctrls, fills, _recorded_keys(out))
     return policy, fills, jax.tree.map(np.asarray, r)
+
+
+def _recorded_keys(out):
+    """`recorded`'s rig keys [2, N + EVAL, 2]: draw 0 the run's (the last iteration's
+    evaluation, then the generalization test's), draw 1 other keys."""
+    ekey = jax.random.fold_in(jax.random.PRNGKey(ex.EVAL_KEY_SEED), 0)
+    draw0 = jnp.concatenate([_iteration_keys(out, ITERATIONS, TASK.num_conditions), jax.random.split(ekey, EVAL)])
+    return jnp.stack([draw0, ev.draw_keys(99, 1, draw0.shape[0])[0]])
 
 
 # ----------------------------------------------------------------------------- load_policy
@@ -130,6 +136,27 @@ def test_select_policy_runs_the_chosen_controller(recorded):
         np.testing.assert_array_equal(u, want_u)
         for a, b in zip(jax.tree.leaves(carry[i]), jax.tree.leaves(want_carry)):
             np.testing.assert_array_equal(a, b)
+
+
+def test_rollout_controllers_traces_once_for_a_rig_and_its_controllers(run, recorded, monkeypatch):
+    """rollout_controllers keeps its program for the rig (its configs and model) and the
+    controllers' kinds: on a new make_rig of the same configs, with other weights, it traces
+    nothing, the policy's rollouts follow its new weights and the baselines' are the same
+    numbers. A rig whose model differs is another program's."""
+    policy, fills, r = recorded
+    traced = []
+    monkeypatch.setattr(ev, "rollout", lambda *a: traced.append(a) or rollout(*a))
+    halved = dataclasses.replace(policy, params=policy.params.replace(
+        net=jax.tree.map(lambda a: 0.5 * a, policy.params.net)))
+    ctrls = [halved, *ev.baseline_controllers(policy.rig_cfg, policy.task_cfg).values()]
+    rig = make_rig(policy.rig_cfg, policy.task_cfg)
+    again = jax.tree.map(np.asarray, ev.rollout_controllers(rig, ctrls, fills, _recorded_keys(run[0])))
+    assert not traced
+    np.testing.assert_array_equal(again.error[1:], r.error[1:])
+    assert np.max(np.abs(again.U[0] - r.U[0])) > 1e-3
+    heavier = rig.replace(model=jax.tree.map(lambda a: a * 1.01 if jnp.issubdtype(a.dtype, jnp.floating) else a,
+                                             rig.model))
+    assert ev._rig_key(heavier) != ev._rig_key(rig) == ev._rig_key(make_rig(policy.rig_cfg, policy.task_cfg))
 
 
 def test_act_keeps_its_history_like_the_rig_policy(recorded):
