@@ -22,9 +22,10 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-ORDER = ["speed", "trace", "rig", "dynamics", "ilqg", "policy", "gps", "sharding", "notebooks"]
+ORDER = ["speed", "trace", "rig", "dynamics", "ilqg", "policy", "gps", "sharding", "notebooks", "suite"]
 TITLES = {"speed": "Old code against new", "trace": "Tracing","rig": "Rig", "dynamics": "Dynamics fit", "ilqg": "iLQG", "policy": "Policy fit",
-          "gps": "GPS iteration", "sharding": "Sharding over devices", "notebooks": "Notebooks"}
+          "gps": "GPS iteration", "sharding": "Sharding over devices", "notebooks": "Notebooks",
+          "suite": "Test suite"}
 
 
 NOTES = ROOT / "benchmarks" / "notes"

@@ -100,3 +100,35 @@ def test_bench_speeds_results_note_names_the_largest_difference():
                                             "cold, max |diff| 0 g. ")
     assert note(cold, [same], moved, [same]).endswith("old against new, max |diff| 0.5 g. ")
     assert "max |diff| inf g" in note(cold, [(2.0, 0.1, np.zeros(2))], None, [])
+
+
+def test_suite_profile_rows_and_their_sums_by_file(tmp_path):
+    """experiments/suite_profile.py records a test's wall time and its process's JAX compiles
+    (one jitted function compiled in the second test only); bench_suite sums the rows by file
+    and averages runs, a file missing from a run counting 0 there."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    (tmp_path / "test_toy.py").write_text(
+        "import time, jax, jax.numpy as jnp\n"
+        "def test_sleeps():\n    time.sleep(0.3)\n"
+        "def test_compiles():\n    jax.jit(lambda x: jnp.sin(x) * 3)(jnp.arange(7.0)).block_until_ready()\n")
+    here = Path(__file__).resolve().parent.parent / "experiments"
+    env = dict(os.environ, GPSJAX_SUITE_PROFILE=str(tmp_path), JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([str(here), os.environ.get("PYTHONPATH", "")]))
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "suite_profile", "-p", "no:cacheprovider",
+                        str(tmp_path / "test_toy.py")], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert p.returncode == 0, p.stdout + p.stderr
+    rows = [json.loads(line) for line in (tmp_path / "main.jsonl").read_text().splitlines()]
+    assert [r["test"] for r in rows] == ["test_toy.py::test_sleeps", "test_toy.py::test_compiles"]
+    assert rows[0]["wall_s"] >= 0.3 and "compile_s" not in rows[0]
+    assert rows[1]["compiles"] >= 1 and rows[1]["compile_s"] > 0 and rows[1]["lower_s"] > 0
+    bs = experiment_script("bench_suite")
+    one = [{"test": "a.py::x", "wall_s": 2.0, "compile_s": 1.0}, {"test": "a.py::y", "wall_s": 3.0},
+           {"test": "b.py::z", "wall_s": 1.0, "trace_s": 0.5}]
+    assert bs.by_file(one)["a.py"] == {"wall_s": 5.0, "trace_s": 0.0, "lower_s": 0.0, "compile_s": 1.0,
+                                       "cache_load_s": 0.0, "compiles": 0.0}
+    mean = bs.mean_by_file([{"tests": one}, {"tests": [{"test": "a.py::x", "wall_s": 1.0}]}])
+    assert mean["a.py"]["wall_s"] == 3.0 and mean["b.py"]["wall_s"] == 0.5 and mean["b.py"]["trace_s"] == 0.25
