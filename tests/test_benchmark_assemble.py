@@ -116,7 +116,8 @@ def test_suite_profile_rows_and_their_sums_by_file(tmp_path):
         "def test_sleeps():\n    time.sleep(0.3)\n"
         "def test_compiles():\n    jax.jit(lambda x: jnp.sin(x) * 3)(jnp.arange(7.0)).block_until_ready()\n")
     here = Path(__file__).resolve().parent.parent / "experiments"
-    env = dict(os.environ, GPSJAX_SUITE_PROFILE=str(tmp_path), JAX_PLATFORMS="cpu",
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}  # (not this worker's)
+    env.update(GPSJAX_SUITE_PROFILE=str(tmp_path), JAX_PLATFORMS="cpu",
                PYTHONPATH=os.pathsep.join([str(here), os.environ.get("PYTHONPATH", "")]))
     p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "suite_profile", "-p", "no:cacheprovider",
                         str(tmp_path / "test_toy.py")], cwd=tmp_path, env=env, capture_output=True, text=True)
