@@ -159,6 +159,19 @@ def test_rollout_controllers_traces_once_for_a_rig_and_its_controllers(run, reco
     assert ev._rig_key(heavier) != ev._rig_key(rig) == ev._rig_key(make_rig(policy.rig_cfg, policy.task_cfg))
 
 
+def test_kept_programs_are_the_newest_and_an_unhashable_key_is_not_kept(monkeypatch):
+    monkeypatch.setattr(ev, "_PROGRAMS", type(ev._PROGRAMS)())
+    made = []
+    make = lambda: made.append(1) or (lambda x, n=len(made): x + n)  # the n-th program made adds n
+    first = ev._program(("a",), make)
+    assert ev._program(("a",), make) is first and len(made) == 1
+    for k in range(ev.MAX_PROGRAMS):
+        ev._program(("b", k), make)
+    assert ("a",) not in ev._PROGRAMS and len(ev._PROGRAMS) == ev.MAX_PROGRAMS  # the oldest went
+    assert ev._program(("c", [1]), make) is not ev._program(("c", [1]), make)
+    assert ("c", [1]) not in list(ev._PROGRAMS) and float(first(1.0)) == 2.0
+
+
 def test_act_keeps_its_history_like_the_rig_policy(recorded):
     """act() on the raw observations of a rollout gives that rollout's commands."""
     policy, _, r = recorded
