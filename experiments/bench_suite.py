@@ -76,8 +76,7 @@ def run_suite(tree: Path, workers: int, timeout: float, tests: list[str]) -> dic
     if p.returncode:  # what failed, with pytest's report of it
         print(f"the suite failed in {tree}:\n{p.stdout[-6000:]}\n{p.stderr[-2000:]}", file=sys.stderr, flush=True)
     return {"wall_s": wall, "cpu_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
-            "returncode": p.returncode, "summary": summary[-1] if summary else p.stdout[-300:],
-            "failed": [ln for ln in p.stdout.splitlines() if ln.startswith("FAILED")], "tests": rows}
+            "returncode": p.returncode, "summary": summary[-1] if summary else p.stdout[-300:], "tests": rows}
 
 
 def by_file(rows: list[dict]) -> dict:

@@ -66,7 +66,6 @@ def recorded(run):
     iteration's evaluation) + the 4 generalization fills (its keys): draw 0; draw 1 other keys."""
     out, results = run
     policy = load_policy(out)
-    N = TASK.num_conditions
     gen = results["generalization"]
     fills = np.concatenate([TASK.fills, gen["fills_g"]])
     ctrls = [policy, *ev.baseline_controllers(policy.rig_cfg, policy.task_cfg).values()]

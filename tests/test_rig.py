@@ -187,7 +187,7 @@ def test_jit_equals_eager(monkeypatch):
     # by one, so take 250x fewer than the default (the same code: only the loop counts
     # change); two, so that the second reads the delay line the first wrote. The rig's own
     # code runs op by op; MuJoCo's mjx.step (MJX's, not this package's) runs as one compiled
-    # program: op by op it was about 2/3 of the test's 600 small compiles.
+    # program: op by op it took the test from 187 compiles to 677.
     rig = make_rig(dataclasses.replace(RIG.rig_cfg, physics_dt=0.05),
                    dataclasses.replace(RIG.task_cfg, horizon=2, rate_hz=20.0))
     key = jax.random.PRNGKey(5)
