@@ -14,7 +14,8 @@ child's it waited for (user + system).
 
 Prints and writes benchmarks/suite.{json,md} (a row per run) and benchmarks/suite_files.{json,md}
 (a row per test file: the mean over the rounds of its wall time and its in-process trace,
-lowering and compile seconds).
+lowering and compile seconds); with --tests-json FILE also every run's rows by test (the
+plugin's, with the names of the compiles over a second).
 """
 
 from __future__ import annotations
@@ -105,6 +106,7 @@ def main(argv=None) -> None:
     p.add_argument("--timeout", type=float, default=3600.0, help="seconds a run may take")
     p.add_argument("--tests", default="tests", help="what pytest runs, space-separated (default: the suite)")
     p.add_argument("--name", default="suite", help="benchmarks/<name>.{json,md}")
+    p.add_argument("--tests-json", type=Path, help="also write every run's rows by test here")
     a = p.parse_args(argv)
     if a.rounds < 1 or a.workers < 1:
         p.error(f"--rounds {a.rounds} and --workers {a.workers} must be at least 1")
@@ -123,6 +125,8 @@ def main(argv=None) -> None:
                 runs[name].append(r)
                 print(f"round {k + 1} {name}: {r['wall_s']:.0f} s wall, {r['cpu_s']:.0f} CPU-s, {r['summary']}",
                       flush=True)
+        if a.tests_json:
+            a.tests_json.write_text(json.dumps({name: [r["tests"] for r in rs] for name, rs in runs.items()}))
         report(a, runs)
     finally:
         if "old" in trees:

@@ -5,7 +5,8 @@
 Each line of DIR/<worker>.jsonl: {"test": nodeid, "wall_s": setup + call + teardown, and the
 seconds JAX's monitoring events reported while the test ran in this process: "trace_s",
 "lower_s", "compile_s" (XLA's compiles), "cache_load_s" (programs read from the persistent
-compilation cache), "compiles" (their count)}. Work in the test's subprocesses (CLI children,
+compilation cache), "compiles" (their count), "slow_compiles" ([function name, seconds] of
+each XLA compile over GPSJAX_SUITE_SLOW_S seconds, default 1)}. Work in the test's subprocesses (CLI children,
 notebook kernels, the sharding child) counts in its wall time only.
 """
 
@@ -22,6 +23,7 @@ EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
           "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
           "/jax/core/compile/backend_compile_duration": "compile_s",
           "/jax/compilation_cache/cache_retrieval_time_sec": "cache_load_s"}
+SLOW_S = float(os.environ.get("GPSJAX_SUITE_SLOW_S", "1"))  # a compile named in its test's row
 _now: dict = {}
 
 
@@ -31,6 +33,8 @@ def _listener(event: str, duration: float, **kwargs) -> None:
         _now[name] = _now.get(name, 0.0) + duration
         if name == "compile_s":
             _now["compiles"] = _now.get("compiles", 0) + 1
+            if duration > SLOW_S:
+                _now.setdefault("slow_compiles", []).append([str(kwargs.get("fun_name", "?")), duration])
 
 
 def _path() -> Path:

@@ -117,7 +117,7 @@ def test_suite_profile_rows_and_their_sums_by_file(tmp_path):
         "def test_compiles():\n    jax.jit(lambda x: jnp.sin(x) * 3)(jnp.arange(7.0)).block_until_ready()\n")
     here = Path(__file__).resolve().parent.parent / "experiments"
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}  # (not this worker's)
-    env.update(GPSJAX_SUITE_PROFILE=str(tmp_path), JAX_PLATFORMS="cpu",
+    env.update(GPSJAX_SUITE_PROFILE=str(tmp_path), JAX_PLATFORMS="cpu", GPSJAX_SUITE_SLOW_S="0",
                PYTHONPATH=os.pathsep.join([str(here), os.environ.get("PYTHONPATH", "")]))
     p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "suite_profile", "-p", "no:cacheprovider",
                         str(tmp_path / "test_toy.py")], cwd=tmp_path, env=env, capture_output=True, text=True)
@@ -126,6 +126,9 @@ def test_suite_profile_rows_and_their_sums_by_file(tmp_path):
     assert [r["test"] for r in rows] == ["test_toy.py::test_sleeps", "test_toy.py::test_compiles"]
     assert rows[0]["wall_s"] >= 0.3 and "compile_s" not in rows[0]
     assert rows[1]["compiles"] >= 1 and rows[1]["compile_s"] > 0 and rows[1]["lower_s"] > 0
+    # every compile named (the threshold 0 here): the jitted lambda's among them
+    assert len(rows[1]["slow_compiles"]) == rows[1]["compiles"]
+    assert any("lambda" in name and secs > 0 for name, secs in rows[1]["slow_compiles"]), rows[1]
     bs = experiment_script("bench_suite")
     one = [{"test": "a.py::x", "wall_s": 2.0, "compile_s": 1.0}, {"test": "a.py::y", "wall_s": 3.0},
            {"test": "b.py::z", "wall_s": 1.0, "trace_s": 0.5}]

@@ -3,7 +3,6 @@ MuJoCo in a fresh process per GL backend (the animation's and the notebooks' pic
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import subprocess
@@ -15,14 +14,14 @@ import numpy as np
 from gpsjax.config import RigConfig
 
 
+# The child imports MuJoCo alone, not gpsjax (whose import starts JAX and MJX: 2.5 s of a
+# 3 s child on two cores, once per backend tried): the parent sends the model's MJCF.
 _RENDER_SCRIPT = r"""
 import json, sys
 import numpy as np
 import mujoco
-from gpsjax.config import RigConfig
-from gpsjax.rig import wrist
 args = json.loads(sys.argv[1])
-model = wrist.mj_model(RigConfig(**args["rig"]))
+model = mujoco.MjModel.from_xml_string(args["mjcf"])
 data = mujoco.MjData(model)
 cam = mujoco.MjvCamera()
 cam.lookat[:] = args["lookat"]
@@ -60,10 +59,12 @@ def render_rig(rig_cfg: RigConfig, angles, *, width: int = 320, height: int = 24
     if not angles or width < 1 or height < 1:
         raise ValueError(f"render_rig wants angles and a positive size; got {len(angles)} angles, "
                          f"{width}x{height}")
+    from gpsjax.rig.wrist import mjcf
+
     failures = []
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "frames.npy")
-        args = {"rig": dataclasses.asdict(rig_cfg), "angles": angles, "width": width,
+        args = {"mjcf": mjcf(rig_cfg), "angles": angles, "width": width,
                 "height": height, "out": out, "lookat": [0.05, 0.0, 0.26], "distance": 0.7,
                 "azimuth": 90.0, "elevation": -15.0}
         for backend in backends:
