@@ -1,18 +1,19 @@
 """Tracing time, old code against new: what a process spends before XLA sees a program.
 
-    python experiments/bench_trace.py --baseline-commit 269a9e7 [--repeats 3]
+    python experiments/bench_trace.py --baseline-commit 269a9e7 [--repeats 3] [--rounds 1] [--name trace]
 
 The persistent compilation cache stores compiled programs, not traces: every process (a
 second `make pour`, each test worker, the CLI children of the tests, a notebook kernel)
 traces and lowers its programs again. Measured in a fresh subprocess per tree (PYTHONPATH
-set to that tree, as bench_speed.py does), each number the median of --repeats:
+set to that tree, as bench_speed.py does), each number the median of --repeats, and of
+--rounds such subprocesses a tree, the trees' order alternating round by round:
 
 - a rollout of the default rig (10 lanes, a linear policy) under 1, 2 and 3 levels of
   jax.vmap (`jax.make_jaxpr`): the rig is most of every program's trace;
 - the default configuration's GPS init (1 seed, vmapped) and iteration: `jax.jit(...).trace`
   and `.lower()`, as gpsjax.experiment.programs does before compiling.
 
-Writes benchmarks/trace.{json,md}.
+Writes benchmarks/<name>.{json,md} (default trace).
 """
 
 from __future__ import annotations
@@ -96,10 +97,12 @@ def main():
     p.add_argument("--baseline", type=Path, help="the old code's tree (none: new only)")
     p.add_argument("--baseline-commit", help="or a commit of this repository (a temporary worktree)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--rounds", type=int, default=1, help="subprocesses a tree, alternating old and new")
+    p.add_argument("--name", default="trace", help="benchmarks/<name>.{json,md}")
     p.add_argument("--note", default="")
     a = p.parse_args()
-    if a.repeats < 1:
-        p.error(f"--repeats {a.repeats}: must be >= 1")
+    if a.repeats < 1 or a.rounds < 1:
+        p.error(f"--repeats {a.repeats} and --rounds {a.rounds}: must be >= 1")
     trees = {"new": HERE.parent}
     tmp = None
     if a.baseline_commit:
@@ -110,14 +113,16 @@ def main():
     elif a.baseline:
         trees["old"] = a.baseline
     try:
-        got = {}
-        for name, tree in trees.items():
-            cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(a.repeats)]
-            r = subprocess.run(cmd, env=_env(tree), capture_output=True, text=True, timeout=1800)
-            lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
-            if r.returncode or not lines:
-                raise SystemExit(f"the worker on {tree} failed:\n{r.stderr[-4000:]}")
-            got[name] = json.loads(lines[-1])
+        runs = {name: [] for name in trees}
+        for k in range(a.rounds):
+            for name in (list(trees) if k % 2 == 0 else list(trees)[::-1]):
+                cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(a.repeats)]
+                r = subprocess.run(cmd, env=_env(trees[name]), capture_output=True, text=True, timeout=1800)
+                lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+                if r.returncode or not lines:
+                    raise SystemExit(f"the worker on {trees[name]} failed:\n{r.stderr[-4000:]}")
+                runs[name].append(json.loads(lines[-1]))
+        got = {name: {key: statistics.median(r[key] for r in rs) for key in LABELS} for name, rs in runs.items()}
     finally:
         if tmp:
             subprocess.run(["git", "-C", str(HERE.parent), "worktree", "remove", "--force", tmp],
@@ -130,9 +135,9 @@ def main():
         rows.append(row)
     cols = ["measurement"] + (["old_s"] if "old" in got else []) + ["new_s"] + (["ratio"] if "old" in got else [])
     old = a.baseline_commit or (str(a.baseline) if a.baseline else None)
-    note = (f"old = {old}, new = this tree; the median of {a.repeats}, each tree in a fresh "
-            f"subprocess. {a.note}").strip()
-    print(write("trace", rows, cols, "Tracing time: old code against new", note=note))
+    note = (f"old = {old}, new = this tree; the median of {a.repeats} in a fresh subprocess, and of "
+            f"{a.rounds} such subprocesses a tree (alternating). {a.note}").strip()
+    print(write(a.name, rows, cols, "Tracing time: old code against new", note=note))
 
 
 if __name__ == "__main__":

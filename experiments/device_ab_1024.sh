@@ -5,12 +5,13 @@
 # then from this tree; the benchmark code is this tree's for both.
 # Usage (in the repository root, the wheels installed under /tmp/site):
 #   experiments/device_ab_1024.sh [OLD=.gpu/old]
-# (2026-12-22: 5c315fd against 400985e, benchmarks/gpu_2026-12-22_h100/ab_1024_many.txt)
+# (2026-12-22: 5c315fd against 400985e, benchmarks/gpu_2026-12-22_h100/ab_1024_many.txt;
+#  2026-12-24: 5ffd5bb against 9f9b8b4, benchmarks/gpu_2026-12-24_h100/ab_1024.txt)
 set -u
 old=${1:-.gpu/old}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=0.95
 # the many-seed settings as --set items, from their one place (pour.py --many-seeds's)
-M=$(PYTHONPATH=/tmp/site:$PWD python3 -c "from gpsjax.experiment.configs import MANY_SEEDS; print(' '.join('--set ' + s for s in MANY_SEEDS))") || exit 1
+M=$(PYTHONPATH=/tmp/site:$PWD python3 experiments/many_seeds_args.py 2>/dev/null | tail -1); [ -n "$M" ] || exit 1
 nvidia-smi --query-gpu=name --format=csv
 for t in old new; do
   if [ $t = old ]; then P=/tmp/site:$PWD/$old; else P=/tmp/site:$PWD; fi

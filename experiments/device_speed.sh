@@ -51,7 +51,7 @@ b() { local t=$1 d=$2; shift 2; step "$t" "$d" python3 experiments/bench_speed.p
 nvidia-smi --query-gpu=name,memory.total,memory.used --format=csv >> "$L" 2>&1
 # (8, then 7 and 6's many-seed rows: the most wanted since 2026-12-22)
 # the many-seed settings as --set items, from their one place (pour.py --many-seeds's)
-M=$(python3 -c "from gpsjax.experiment.configs import MANY_SEEDS; print(' '.join('--set ' + s for s in MANY_SEEDS))") || exit 1
+M=$(python3 experiments/many_seeds_args.py 2>/dev/null | tail -1); [ -n "$M" ] || exit 1
 for d in float32 float64; do
   XLA_FLAGS=--xla_gpu_enable_command_buffer= step 150 0 python3 experiments/bench_profile.py --seeds 1024 \
     --name gps_profile_many_rig$d $M --set rig.dtype=$d

@@ -312,3 +312,30 @@ def test_stacked_log_probs_equal_scipy_and_the_per_component_form(monkeypatch, m
     stacked = run()
     for a, b in zip(jax.tree.leaves(per_component), jax.tree.leaves(stacked)):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("tol", [1e-6, 0.0])  # the while loop, and the fori_loop of a fixed count
+def test_every_em_carry_starts_computed_from_the_data(mixture_data, tol):
+    """Each initial carry of EM's loop is computed from the data (zeros + 0 * f(data)), so that
+    under vmap every carry is batched from the start and the loop's batching rule needs no
+    extra rounds of its fixed point (its test reads the log-likelihoods: all carries end up
+    batched). Checked by following the jaxpr's data flow from the data to the loop's operands."""
+    import jax.extend.core
+
+    data = jnp.asarray(mixture_data[0][:60])
+    closed = jax.make_jaxpr(lambda x: fit_gmm(x, jax.random.key(0), 3, 5, 1e-6, tol=tol))(data)
+    depends, loops = set(closed.jaxpr.invars), []
+    for eqn in closed.jaxpr.eqns:
+        if eqn.primitive.name in ("while", "scan"):
+            loops.append(eqn)
+        if any(v in depends for v in eqn.invars if not isinstance(v, jax.extend.core.Literal)):
+            depends.update(eqn.outvars)
+    em = loops[-1]  # (k-means' loop first, then EM's)
+    if em.primitive.name == "while":
+        carries = em.invars[em.params["cond_nconsts"] + em.params["body_nconsts"]:]
+    else:
+        n = em.params["num_consts"]  # (past fori_loop's own counter, which nothing batches)
+        carries = em.invars[n + 1:n + em.params["num_carry"]]
+    assert len(carries) >= 6
+    free = [i for i, v in enumerate(carries) if isinstance(v, jax.extend.core.Literal) or v not in depends]
+    assert free == [], free

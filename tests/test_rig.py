@@ -265,26 +265,28 @@ def test_vmap_over_conditions_equals_loop():
             np.testing.assert_allclose(np.asarray(a)[i], np.asarray(b), atol=1e-9)
 
 
-def test_every_leaf_of_the_reset_state_depends_on_the_fill():
+def test_every_leaf_of_the_reset_state_depends_on_the_fill_and_the_key():
     """_per_lane: in the jaxpr of the per-lane reset every output but the key is computed
-    from the fill (so that vmap batches every carry of the rollout's loops from the start;
-    zeros_like(fill), a constant, once batched none). Checked by following the jaxpr's data
-    flow from its input."""
+    from the fill and from the key (so that vmap batches every carry of the rollout's loops
+    from the start, over conditions (fills) and over seeds (keys); zeros_like(fill), a
+    constant, once batched none). Checked by following the jaxpr's data flow from each input."""
     import jax.extend.core
     from gpsjax.rig.rig import _per_lane
     key = jax.random.PRNGKey(0)
-    closed = jax.make_jaxpr(lambda f: _per_lane(reset(RIG, f, key), f))(300.0)
-    depends = {closed.jaxpr.invars[0]}
-    for eqn in closed.jaxpr.eqns:
-        if any(v in depends for v in eqn.invars if not isinstance(v, jax.extend.core.Literal)):
-            depends.update(eqn.outvars)
+    closed = jax.make_jaxpr(lambda f, k: _per_lane(reset(RIG, f, key), f, k))(300.0, key)
     out = jax.tree_util.tree_leaves_with_path(jax.eval_shape(lambda f: reset(RIG, f, key), 300.0))
     assert len(out) == len(closed.jaxpr.outvars)
-    free = [jax.tree_util.keystr(path) for (path, leaf), v in zip(out, closed.jaxpr.outvars)
-            if v not in depends and not jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key)]
-    assert free == []
+    for source in closed.jaxpr.invars:
+        depends = {source}
+        for eqn in closed.jaxpr.eqns:
+            if any(v in depends for v in eqn.invars if not isinstance(v, jax.extend.core.Literal)):
+                depends.update(eqn.outvars)
+        free = [jax.tree_util.keystr(path) for (path, leaf), v in zip(out, closed.jaxpr.outvars)
+                if v not in depends and not jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key)]
+        assert free == [], source
     # and the values are reset's own
-    for a, b in zip(jax.tree.leaves(_per_lane(reset(RIG, 300.0, key), 300.0)), jax.tree.leaves(reset(RIG, 300.0, key))):
+    for a, b in zip(jax.tree.leaves(_per_lane(reset(RIG, 300.0, key), 300.0, key)),
+                    jax.tree.leaves(reset(RIG, 300.0, key))):
         a, b = (jax.random.key_data(a), jax.random.key_data(b)) if jnp.issubdtype(a.dtype, jax.dtypes.prng_key) else (a, b)
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 

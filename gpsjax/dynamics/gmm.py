@@ -380,8 +380,16 @@ def _em(u, z, w, r0, active, num_active, ridge, global_cov, num_iters: int, tol:
         rise = ll[jnp.maximum(k - 1, 0)] - ll[jnp.maximum(k - 2, 0)]
         return (k < num_iters) & ((k < 2) | (rise >= tol) | (rise < 0) | (tol <= 0))
 
-    carry = (r0, jnp.zeros((K,), dtype), jnp.zeros((K, D), dtype), jnp.zeros((K, D, D), dtype),
-             jnp.zeros((num_iters,), dtype), jnp.zeros((), jnp.int32))
+    # The zeros computed from r0, so that under vmap every carry is batched from the start:
+    # the loop's test reads the log-likelihoods, so all of them end up batched, and the
+    # while loop's batching rule finds that by a fixed point, batching the body once per
+    # round (in the tests' tiny GPS iteration, 0.56 s of its trace in this loop's batching
+    # rule, 0.15 s with these zeros; the compiled run time the same). isnan, not 0 * r0, so
+    # that a NaN in r0 (non-finite data) leaves the count at 0.
+    nan = jnp.isnan(r0[0, 0])
+    zf, zi = 0 * nan.astype(dtype), 0 * nan.astype(jnp.int32)
+    carry = (r0, jnp.zeros((K,), dtype) + zf, jnp.zeros((K, D), dtype) + zf, jnp.zeros((K, D, D), dtype) + zf,
+             jnp.zeros((num_iters,), dtype) + zf, jnp.zeros((), jnp.int32) + zi)
     if tol > 0:
         _, pi, means, covs, ll, iters = lax.while_loop(go, step, carry)
     else:  # a scan of known length: cheaper to compile and to differentiate

@@ -190,8 +190,9 @@ class Rollout(NamedTuple):
 Policy = Callable[[Any, jax.Array, jax.Array, jax.Array], tuple[Any, jax.Array]]
 
 
-def _per_lane(state: RigState, fill) -> RigState:
-    """state with every leaf made to depend on fill (+ 0 * fill: the same values).
+def _per_lane(tree, fill, key):
+    """tree with every leaf made to depend on fill and key (+ 0 * fill * key's first word:
+    the same values).
 
     Why: under vmap, a lax.scan finds which of its carries are batched by a fixed point,
     batching its body again each round, and its nested loops (the scale samples, the
@@ -201,11 +202,17 @@ def _per_lane(state: RigState, fill) -> RigState:
     The zero must be computed from fill: zeros_like(fill), the first form (2026-12-17), is a
     constant under vmap and batched nothing (tests/test_rig.py pins this). Tracing a 4-lane
     rollout under one vmap takes 1.4 s instead of 2.9 s, under two 1.8 s instead of 4.9 s
-    (BENCHMARKS.md, "Tracing the rig"). Without vmap it adds a few no-op additions.
+    (BENCHMARKS.md, "Tracing the rig"). And from the key: under GPS's vmap over seeds the
+    fills (the task's conditions) are the same on every seed and only the keys differ, so a
+    zero of the fill alone left that level's fixed point its extra rounds (the default GPS
+    init traced in 2.1-2.4 s instead of 3.0-3.5 s, its iteration in 3.9-4.8 s instead of
+    4.5-5.3 s; the same compiled run time, and make pour's results to the last digit:
+    BENCHMARKS.md, "Tracing"). Without vmap it adds a few no-op additions.
     """
-    zero = 0.0 * jnp.asarray(fill, jnp.float64)  # (zeros_like would be one constant, unbatched)
+    bits = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    zero = 0.0 * jnp.asarray(fill, jnp.float64) * jnp.ravel(bits)[0].astype(jnp.float64)
     lane = lambda x: x if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x + zero.astype(x.dtype)
-    return jax.tree.map(lane, state)
+    return jax.tree.map(lane, tree)
 
 
 def rollout(rig: Rig, policy: Policy, carry0, fill, key, reset_key=None) -> Rollout:
@@ -220,7 +227,7 @@ def rollout(rig: Rig, policy: Policy, carry0, fill, key, reset_key=None) -> Roll
     k_reset, k_policy = jax.random.split(key)
     if reset_key is not None:
         k_reset = reset_key
-    state0 = _per_lane(reset(rig, fill, k_reset), fill)
+    state0, carry0 = _per_lane((reset(rig, fill, k_reset), carry0), fill, key)
     lim = rig.rig_cfg.max_velocity
 
     def body(c, inp):
