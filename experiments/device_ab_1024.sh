@@ -6,7 +6,7 @@
 # Usage (in the repository root, the wheels installed under /tmp/site):
 #   experiments/device_ab_1024.sh [OLD=.gpu/old]
 # (2026-12-22: 5c315fd against 400985e, benchmarks/gpu_2026-12-22_h100/ab_1024_many.txt;
-#  2026-12-24: 5ffd5bb against 9f9b8b4, benchmarks/gpu_2026-12-24_h100/ab_1024.txt)
+#  2026-12-24: 5ffd5bb against a233cd0, benchmarks/gpu_2026-12-24_h100/ab_1024.txt)
 set -u
 old=${1:-.gpu/old}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_MEM_FRACTION=0.95
