@@ -118,7 +118,9 @@ def _controllers_program(rig: Rig, treedef, leaves, is_array):
 
         def one(c, fill, key):
             init, policy = select_policy(cs, c)
-            return rollout(rig, policy, init(), fill, key)
+            # fill + 0 * c: the same grams, made per controller, so that under the vmap over
+            # controllers the rig's loops start with every carry batched (see rig._per_lane)
+            return rollout(rig, policy, init(), fill + 0.0 * c, key)
 
         per_fill = jax.vmap(one, in_axes=(None, 0, 0))          # [N]
         per_draw = jax.vmap(per_fill, in_axes=(None, None, 0))  # [D, N]
