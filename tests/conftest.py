@@ -50,6 +50,18 @@ from gpsjax.experiment import cli as _cli  # noqa: E402
 _cli.default_cache_dir = lambda: Path(_CACHE)
 
 
+def jaxpr_dependents(jaxpr, sources) -> set:
+    """The variables of jaxpr (a jax.extend.core.Jaxpr) computed from any of sources (its
+    input variables), following its equations' data flow; sources included."""
+    import jax.extend.core
+
+    depends = set(sources)
+    for eqn in jaxpr.eqns:
+        if any(v in depends for v in eqn.invars if not isinstance(v, jax.extend.core.Literal)):
+            depends.update(eqn.outvars)
+    return depends
+
+
 def experiment_script(name: str):
     """experiments/<name>.py as a module (experiments/ is no package)."""
     import importlib.util

@@ -322,15 +322,12 @@ def test_every_em_carry_starts_computed_from_the_data(mixture_data, tol):
     batched). Checked by following the jaxpr's data flow from the data to the loop's operands."""
     import jax.extend.core
 
+    from conftest import jaxpr_dependents
+
     data = jnp.asarray(mixture_data[0][:60])
     closed = jax.make_jaxpr(lambda x: fit_gmm(x, jax.random.key(0), 3, 5, 1e-6, tol=tol))(data)
-    depends, loops = set(closed.jaxpr.invars), []
-    for eqn in closed.jaxpr.eqns:
-        if eqn.primitive.name in ("while", "scan"):
-            loops.append(eqn)
-        if any(v in depends for v in eqn.invars if not isinstance(v, jax.extend.core.Literal)):
-            depends.update(eqn.outvars)
-    em = loops[-1]  # (k-means' loop first, then EM's)
+    depends = jaxpr_dependents(closed.jaxpr, closed.jaxpr.invars)
+    em = [eqn for eqn in closed.jaxpr.eqns if eqn.primitive.name in ("while", "scan")][-1]  # (k-means' first)
     if em.primitive.name == "while":
         carries = em.invars[em.params["cond_nconsts"] + em.params["body_nconsts"]:]
     else:

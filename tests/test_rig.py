@@ -270,17 +270,14 @@ def test_every_leaf_of_the_reset_state_depends_on_the_fill_and_the_key():
     from the fill and from the key (so that vmap batches every carry of the rollout's loops
     from the start, over conditions (fills) and over seeds (keys); zeros_like(fill), a
     constant, once batched none). Checked by following the jaxpr's data flow from each input."""
-    import jax.extend.core
+    from conftest import jaxpr_dependents
     from gpsjax.rig.rig import _per_lane
     key = jax.random.PRNGKey(0)
     closed = jax.make_jaxpr(lambda f, k: _per_lane(reset(RIG, f, key), f, k))(300.0, key)
     out = jax.tree_util.tree_leaves_with_path(jax.eval_shape(lambda f: reset(RIG, f, key), 300.0))
     assert len(out) == len(closed.jaxpr.outvars)
     for source in closed.jaxpr.invars:
-        depends = {source}
-        for eqn in closed.jaxpr.eqns:
-            if any(v in depends for v in eqn.invars if not isinstance(v, jax.extend.core.Literal)):
-                depends.update(eqn.outvars)
+        depends = jaxpr_dependents(closed.jaxpr, [source])
         free = [jax.tree_util.keystr(path) for (path, leaf), v in zip(out, closed.jaxpr.outvars)
                 if v not in depends and not jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key)]
         assert free == [], source
