@@ -295,6 +295,8 @@ def test_kl_step_on_a_linear_quadratic_system():
         return actual, kl
 
     free, free_kl = improvement_and_kl(1e9)
-    tight, _ = improvement_and_kl(0.1 * free_kl)  # a tenth of the unconstrained step's KL
+    tight, tight_kl = improvement_and_kl(0.1 * free_kl)  # a tenth of the unconstrained step's KL
+    # the kept step is the chosen eta's, which spends the bound (eta_max's would stay at pi_old)
+    assert tight_kl > 0.5 * 0.1 * free_kl, (tight_kl, free_kl)
     assert lq["old_cost"] - free == pytest.approx(lq["optimum"], rel=1e-6)  # the LQ optimum
     assert 0.0 < tight < free  # a bounded step improves, less than the free one

@@ -128,8 +128,8 @@ def stage_costs(l: Cost, X: jax.Array, U: jax.Array) -> jax.Array:
     """[l(X_0, U_0, 0), ..., l(X_{T-1}, U_{T-1}, T-1), l(X_T, 0, T)]. X: [T+1, dx]; U: [T, du]
     -> [T+1]."""
     T, du = U.shape
-    running = jax.vmap(l)(X[:-1], U, jnp.arange(T))
-    return jnp.append(running, l(X[-1], jnp.zeros((du,), U.dtype), T))
+    # one vmap over the T + 1 rows (as quadratize's), so l is traced once, not twice
+    return jax.vmap(l)(X, jnp.concatenate([U, jnp.zeros((1, du), U.dtype)]), jnp.arange(T + 1))
 
 
 def total_cost(l: Cost, X: jax.Array, U: jax.Array) -> jax.Array:

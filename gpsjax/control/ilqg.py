@@ -356,7 +356,7 @@ def ilqg_step(
     new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, trajectory)
     alpha = jnp.where(ok, alpha, 0.0)
     model_new = forward_pass(dynamics, trajectory, bp.K, bp.k, alpha)
-    cost_before = total_cost(l_star, X, U)
+    cost_before = jnp.sum(qc.l[:-1]) + qc.l[-1]  # total_cost(l_star, X, U), from the expansion's values
     cost_after = jnp.where(ok, jnp.min(costs), cost_before)
     ctrl = controller_from_precision(new, bp.K, bp.Q_uu)
     info = dict(

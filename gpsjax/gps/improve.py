@@ -177,32 +177,39 @@ def _bounded_step(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, b
     pi_old is within bound (bisection in log eta; KL falls as eta grows); eta_max when
     none is.
 
-    One loop of B + 2 iLQG steps, B = _ETA_BISECTION_STEPS: the bisection's B midpoints,
-    then eta_min (whose KL decides whether the bound is active) and eta_max (the model's own
+    One loop of B + 3 iLQG steps, B = _ETA_BISECTION_STEPS: the bisection's B midpoints,
+    then eta_min (whose KL decides whether the bound is active), eta_max (the model's own
     forecast of staying with pi_old: the predicted improvement compares two forecasts of
-    one model); then the step at the chosen eta. The step is traced twice, in the loop's
-    body and for the chosen eta, not four times (its trace is most of the KL rule's compile)."""
+    one model) and last the step at the chosen eta, which the loop keeps. The step is traced
+    once, in the loop's body (its trace is most of the KL rule's compile)."""
     B = _ETA_BISECTION_STEPS
     kl = _kl_to(config, pi_old, tr)
     step = lambda eta: _ilqg(problem, config, pi_old, pi, d, tr, lam, eta)
     lo0 = jnp.log(config.eta_min)
 
     def body(i, c):
-        lo, hi, min_ok, stay_cost = c
+        lo, hi, min_ok, stay_cost, eta, kept = c
         mid = 0.5 * (lo + hi)
-        eta = jnp.where(i < B, jnp.exp(mid), jnp.where(i == B, jnp.exp(lo0), config.eta_max))
-        planned = step(eta)[0]
+        chosen = jnp.where(min_ok, config.eta_min, jnp.exp(hi))  # (at i = B + 2)
+        eta_i = jnp.where(i < B, jnp.exp(mid), jnp.where(i == B, jnp.exp(lo0),
+                                                          jnp.where(i == B + 1, config.eta_max, chosen)))
+        result = step(eta_i)
+        planned = result[0]
         k = kl(planned)
         over = k > bound
         lo, hi = jnp.where((i < B) & over, mid, lo), jnp.where((i < B) & ~over, mid, hi)
         min_ok = jnp.where(i == B, k <= bound, min_ok)
         stay_cost = jnp.where(i == B + 1, total_cost(problem.cost, planned.X, planned.U), stay_cost)
-        return lo, hi, min_ok, stay_cost
+        last = i == B + 2
+        kept = jax.tree.map(lambda a, b: jnp.where(last, a, b), result, kept)
+        return lo, hi, min_ok, stay_cost, jnp.where(last, eta_i, eta), kept
 
-    init = (lo0, jnp.log(config.eta_max), jnp.zeros((), bool), jnp.zeros((), tr.X.dtype))
-    _, hi, min_ok, stay_cost = jax.lax.fori_loop(0, B + 2, body, init)
-    eta = jnp.where(min_ok, config.eta_min, jnp.exp(hi))
-    tr, ctrl, info = step(eta)
+    # the carries start from the bound (0 * bound: batched like the body's outputs under vmap,
+    # so the loop is batched once, not found batched after a first pass)
+    zero = 0.0 * bound
+    zeros = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype) + zero.astype(a.dtype), jax.eval_shape(step, lo0))
+    init = (lo0 + zero, jnp.log(config.eta_max) + zero, zero > 0, zero.astype(tr.X.dtype), lo0 + zero, zeros)
+    _, _, _, stay_cost, eta, (tr, ctrl, info) = jax.lax.fori_loop(0, B + 3, body, init)
     return tr, ctrl, {**info, "eta": eta, "kl": kl(tr), "model_cost_old": stay_cost}
 
 
