@@ -63,15 +63,17 @@ def _worker(repeats: int) -> dict:
             times.append(time.perf_counter() - t0)
         out[f"rollout_vmap{levels}_s"] = statistics.median(times)
 
+    from gpsjax import sharding as sh
     from gpsjax.experiment import programs
 
     rows = {"init_trace_s": [], "iteration_trace_s": [], "iteration_lower_s": []}
     for _ in range(repeats):
-        programs._gps_functions.cache_clear()
-        t0 = time.perf_counter()
-        _, _, viter, _, _, state = programs._gps_functions(RigConfig(), TaskConfig(), GPSConfig(), 1, 1)
+        programs._gps.cache_clear()
+        t0 = time.perf_counter()  # the runner's one-seed programs (programs._init_entry's, ...)
+        gps = programs._gps(RigConfig(), TaskConfig(), GPSConfig())
+        state = jax.jit(sh.over_seeds(gps.init)).trace(programs._keys_shape(1)).out_info
         t1 = time.perf_counter()
-        traced = viter.trace(state)
+        traced = jax.jit(sh.over_seeds(gps.iteration)).trace(state)
         t2 = time.perf_counter()
         traced.lower()
         t3 = time.perf_counter()

@@ -145,11 +145,7 @@ def _shard(fn: Callable, mesh: Mesh, method: str, donate: bool, chunk: int | Non
     batched = over_seeds(fn, chunk)
     donate_argnums = (0,) if donate else ()
     if method == "shard_map":
-        # vmap's outputs all carry the [S] axis, so P(SEEDS) fits every leaf. check_vma off:
-        # MJX's solver has lax.cond branches with a constant output (invariant vs varying).
-        body = jax.shard_map(batched, mesh=mesh, in_specs=(P(SEEDS),), out_specs=P(SEEDS),
-                             check_vma=False)
-        jitted = jax.jit(body, donate_argnums=donate_argnums)
+        jitted = on_mesh(batched, mesh, donate=donate)
     else:
         s = NamedSharding(mesh, P(SEEDS))
         jitted = jax.jit(batched, in_shardings=(s,), out_shardings=s, donate_argnums=donate_argnums)
@@ -160,6 +156,18 @@ def _shard(fn: Callable, mesh: Mesh, method: str, donate: bool, chunk: int | Non
     call.jitted = jitted  # .lower(...) / .trace(...) for cost analysis
     call.mesh = mesh
     return call
+
+
+def on_mesh(batched: Callable, mesh: Mesh, *, in_specs=(P(SEEDS),), donate: bool = False):
+    """``jax.jit(shard_map(batched))``: batched, a function of pytrees of [S / D, ...] leaves
+    (one device's seeds) returning such leaves, run on every device of the mesh on its own
+    seeds; in_specs: one spec (or prefix tree) per argument (default: one argument, split by
+    seed). donate: the first argument's buffers (as sharded_iteration's)."""
+    _check_mesh(mesh)
+    # every output carries the [S] axis, so P(SEEDS) fits every leaf. check_vma off: MJX's
+    # solver has lax.cond branches with a constant output (invariant vs varying).
+    body = jax.shard_map(batched, mesh=mesh, in_specs=in_specs, out_specs=P(SEEDS), check_vma=False)
+    return jax.jit(body, donate_argnums=(0,) if donate else ())
 
 
 def sharded_init(init: Callable, mesh: Mesh, *, method: str = "shard_map",

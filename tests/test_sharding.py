@@ -8,8 +8,10 @@ The 8-seed GPS run uses the stand-in rig of tests/toy_rig.py (a few lines of jnp
 behind the same rollout_fn protocol), the sharding does not see what the rig is. The experiment
 runner's check runs the MJX rig on the tiny configuration of test_experiment: 2 seeds on 2 of
 the child's devices against the same run on this process's one device, which is
-test_experiment's two_seeds run (the same programs: the suite compiles them once, and the
-child compiles only its own). experiments/bench_sharding.py times the real rig sharded.
+test_experiment's two_seeds run (the same programs: the suite compiles them once). Each
+device runs the one-device program of its one seed, which this process keeps in the store
+(test_experiment's `full` run's programs), so the child traces no GPS program and compiles
+only its own. experiments/bench_sharding.py times the real rig sharded.
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ REPO = Path(__file__).resolve().parent.parent
 NUM_DEVICES, NUM_SEEDS, ITERS = 4, 8, 2
 # The experiment runner's check: 2 seeds (test_experiment's two_seeds run, whose programs the
 # parent reuses) on 2 of the child's devices.
-EXP_SEEDS, EXP_DEVICES, EVAL_FILLS = 2, 2, [250.0, 350.0]
+# (4 fills: the one-seed evaluation program of test_experiment's runs, E = 4, is each device's)
+EXP_SEEDS, EXP_DEVICES, EVAL_FILLS = 2, 2, [220.0, 250.0, 300.0, 350.0]
 EXP_RUN = dict(seeds=EXP_SEEDS, seed=0, eval_fills=0, progress=False, figures=False)  # as two_seeds
 # Sharded and unsharded programs differ in XLA's fusion and loop order for a batch of
 # S / D vs S, so the rounding differs; the ill-conditioned NIW intercept f amplifies it
@@ -153,8 +156,12 @@ def experiment_child(resume_dir: Path) -> dict:
     import tempfile
 
     from gpsjax import experiment as ex
+    from gpsjax.experiment import stored
     from test_experiment import GPS, RIG, TASK
 
+    traced = []  # the programs this process traces (none: each device's is in the store)
+    export_flat = stored.export_flat
+    stored.export_flat = lambda fn, *args: traced.append(str(jax.tree.leaves(args)[0].shape)) or export_flat(fn, *args)
     out = Path(tempfile.mkdtemp())
     runs = {"split": ex.run_experiment(RIG, TASK, GPS, out=out / "split", iterations=2,
                                        devices=EXP_DEVICES, **EXP_RUN),
@@ -172,7 +179,7 @@ def experiment_child(resume_dir: Path) -> dict:
         "resumed_rows": runs["resumed"]["iterations"],
         "evaluation": np.asarray(sh.gather(errors)).tolist(),
         "state_layout": layouts((state, state1, metrics, errors)),
-        "three_devices": bad, "bad_dir_exists": (out / "bad").exists(),
+        "three_devices": bad, "bad_dir_exists": (out / "bad").exists(), "traced": traced,
     }
 
 
@@ -197,6 +204,8 @@ def one_device_runs(out: Path) -> dict:
     from gpsjax import experiment as ex
     from test_experiment import GPS, RIG, TASK
 
+    one_seed = ex.build_programs(RIG, TASK, GPS, 1)  # each device's programs, in the store
+    one_seed.evaluate(len(EVAL_FILLS))
     full = ex.run_experiment(RIG, TASK, GPS, out=out / "one", iterations=2, **EXP_RUN)
     first = ex.run_experiment(RIG, TASK, GPS, out=out / "resumed", iterations=1, **EXP_RUN)
     errors = first_iteration_evaluated(1)[-1]
@@ -293,6 +302,12 @@ def test_experiment_seeds_split_over_devices_match_one_device(report, one_device
     assert any(p.startswith("[3]") for p in layout) and any("errors_g" in p for p in layout)
     for path, (ndev, spec, rows) in layout.items():
         assert (ndev, spec, rows) == (EXP_DEVICES, str(sh.P(sh.SEEDS)), [1]), path
+
+
+def test_experiment_over_devices_runs_the_stored_one_device_programs(report):
+    """Each device runs the one-device program of its seeds, which this process stored: the
+    child traced none (init, iteration, evaluation), it only compiled the mesh's program."""
+    assert report["experiment"]["traced"] == []
 
 
 def test_experiment_devices_must_divide_seeds(report):

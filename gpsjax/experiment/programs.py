@@ -32,10 +32,12 @@ class Programs:
     GPSState's ShapeDtypeStructs, with their shardings (to restore checkpoints);
     compile_s: init + iteration (wall seconds; they compile side by side). mesh: the
     seeds' `gpsjax.sharding` mesh, or None on one device; call :meth:`place` on inputs
-    made outside these programs (keys). On one device the programs are `stored.Flat`
-    programs, kept in `store` (`stored.default_store()`; None: not kept) under their `key`
-    (the configs, the seed count and the chunk), so a rerun neither traces nor lowers them.
-    chunk: the seeds run at a time (`seed_chunk`; None: all), the evaluation's too on one device.
+    made outside these programs (keys). Each device runs the one-device programs of its
+    seeds (`stored.Flat` programs on one device, their exported programs inside a shard_map
+    over the mesh), kept in `store` (`stored.default_store()`; None: not kept) under their
+    `key` (the configs, one device's seed count and the chunk), so a rerun traces none of
+    them. chunk: the seeds a device runs at a time (`seed_chunk`; None: all), also in the
+    evaluation.
     """
 
     init: Any
@@ -57,21 +59,21 @@ class Programs:
         """-> (compiled evaluation for E fills, its compile time (0 when cached))."""
         if E in self._evaluate:
             return self._evaluate[E], 0.0
-        K = jax.tree.leaves(self.state_shape)[0].shape[0]
-        key = self.state_shape.key
-        fn = _evaluation(self.evaluate_fn, self.chunk if self.mesh is None else None)
-        args = (self.state_shape.params, jax.ShapeDtypeStruct((E,), jnp.float64),
-                _sds((K,) + key.shape[1:], key.dtype, self.mesh))
+        t0 = time.perf_counter()
+        devices = 1 if self.mesh is None else self.mesh.size
+        fills = jax.ShapeDtypeStruct((E,), jnp.float64)
+        local = _local_shape((self.state_shape.params, self.state_shape.key), devices)
+        # one device's evaluation of its seeds (`key`: the configs, its seed count, the chunk)
+        entry = stored.traced(self.store, (self.key, "evaluate", E), _evaluation(self.evaluate_fn, self.chunk),
+                              local[0], fills, local[1])
         if self.mesh is None:
-            t0 = time.perf_counter()
-            entry = stored.traced(self.store, (self.key, "evaluate", E), fn, *args)
-            c, t = stored.Flat(entry), time.perf_counter() - t0
+            c = stored.Flat(entry)
         else:  # the fills whole on every device, params, keys and errors split by seed
-            split, whole = sh.seeds_sharding(self.mesh), sh.NamedSharding(self.mesh, sh.P())
-            jitted = jax.jit(fn, in_shardings=(split, whole, split), out_shardings=split)
-            c, t = _compiled(jitted, *args)
+            P = sh.P
+            c = sh.on_mesh(stored.function(entry), self.mesh, in_specs=(P(sh.SEEDS), P(), P(sh.SEEDS))).lower(
+                self.state_shape.params, fills, self.state_shape.key).compile()
         self._evaluate[E] = c
-        return c, t
+        return c, time.perf_counter() - t0
 
 
 def _evaluation(evaluate_fn, chunk):
@@ -88,11 +90,14 @@ def _sds(shape, dtype, mesh):
     return jax.ShapeDtypeStruct(shape, dtype, sharding=None if mesh is None else sh.seeds_sharding(mesh))
 
 
-def _compiled(jitted, *args):
-    """AOT-compile the jitted function for args (arrays or ShapeDtypeStructs) -> (compiled, seconds)."""
-    t0 = time.perf_counter()
-    c = jitted.lower(*args).compile()
-    return c, time.perf_counter() - t0
+def _local_shape(tree, devices: int):
+    """tree's ShapeDtypeStructs [S, ...] -> one device's [S / devices, ...] (no sharding)."""
+    return jax.tree.map(lambda a: jax.ShapeDtypeStruct((a.shape[0] // devices,) + a.shape[1:], a.dtype), tree)
+
+
+def _over_mesh(tree, mesh):
+    """One device's ShapeDtypeStructs [S / D, ...] -> the run's [S, ...], split over the mesh."""
+    return jax.tree.map(lambda a: _sds((a.shape[0] * mesh.size,) + a.shape[1:], a.dtype, mesh), tree)
 
 
 def seed_devices(seeds: int, devices: Optional[int] = None) -> int:
@@ -175,26 +180,12 @@ def _init_entry(rig_cfg, task_cfg, gps_cfg, seeds: int, store, chunk=None) -> st
                          sh.over_seeds(lambda key: gps.init(key), chunk), _keys_shape(seeds))
 
 
-@functools.lru_cache(maxsize=8)
-def _gps_functions(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, chunk=None):
-    """(mesh, traced vmapped init, jitted vmapped iteration, evaluate, keys' and state's
-    ShapeDtypeStructs): nothing compiled."""
-    mesh = sh.seed_mesh(jax.devices()[:devices]) if devices > 1 else None
+def _iteration_entry(rig_cfg, task_cfg, gps_cfg, seeds: int, store, state_shape, chunk=None) -> stored.Entry:
+    """The one-device iteration program over seeds (`chunk` at a time) from state_shape (its
+    init's result), from the store or traced anew."""
     gps = _gps(rig_cfg, task_cfg, gps_cfg)
-    iteration, evaluate = gps.iteration, gps.evaluate
-    keys = _keys_shape(seeds, mesh)
-
-    def gps_init(key):  # the key only: lam and eta start at their config values
-        return gps.init(key)
-
-    if mesh is None:
-        vinit, viter = jax.jit(sh.over_seeds(gps_init, chunk)), jax.jit(sh.over_seeds(iteration, chunk))
-    else:  # shard_map: every device runs the vmapped program on its own seeds
-        vinit = sh.sharded_init(gps_init, mesh, chunk=chunk).jitted
-        viter = sh.sharded_iteration(iteration, mesh, chunk=chunk).jitted
-    vinit = vinit.trace(keys)  # traced once: its output is the state's shape, its .lower() the program
-    state_shape = jax.tree.map(lambda a: _sds(a.shape, a.dtype, mesh), vinit.out_info)
-    return mesh, vinit, viter, evaluate, keys, state_shape
+    return stored.traced(store, _store_key(rig_cfg, task_cfg, gps_cfg, seeds, "iteration", chunk),
+                         sh.over_seeds(gps.iteration, chunk), state_shape)
 
 
 def state_shape(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, seeds: int,
@@ -204,9 +195,9 @@ def state_shape(rig_cfg: RigConfig, task_cfg: TaskConfig, gps_cfg: GPSConfig, se
     the one traced)."""
     devices = seed_devices(seeds, devices)
     chunk = seed_chunk(int(seeds), devices, chunk)
-    if devices == 1:
-        return stored.out_shape(_init_entry(rig_cfg, task_cfg, gps_cfg, int(seeds), stored.default_store(), chunk))
-    return _gps_functions(rig_cfg, task_cfg, gps_cfg, int(seeds), devices, chunk)[-1]
+    local = stored.out_shape(_init_entry(rig_cfg, task_cfg, gps_cfg, int(seeds) // devices,
+                                         stored.default_store(), chunk))
+    return local if devices == 1 else _over_mesh(local, sh.seed_mesh(jax.devices()[:devices]))
 
 
 class _Background:
@@ -237,32 +228,24 @@ class _Background:
 
 @functools.lru_cache(maxsize=8)
 def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, store, chunk=None) -> Programs:
-    if devices > 1:
-        return _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds, devices, chunk)
+    """On `devices` devices, each runs the one-device programs of its seeds // devices seeds
+    (stored.Flat on one device; over a mesh, their exported programs inside a shard_map),
+    so every device count keeps them in the store and a rerun traces none of them."""
     t0 = time.perf_counter()
     gps = _gps(rig_cfg, task_cfg, gps_cfg)
-    init = _init_entry(rig_cfg, task_cfg, gps_cfg, seeds, store, chunk)
-    state_shape = stored.out_shape(init)
+    per = seeds // devices
+    init = _init_entry(rig_cfg, task_cfg, gps_cfg, per, store, chunk)
+    local = stored.out_shape(init)
+    mesh = sh.seed_mesh(jax.devices()[:devices]) if devices > 1 else None
+    if mesh is None:
+        state_shape, compile_ = local, lambda entry, *args: stored.Flat(entry)
+    else:
+        state_shape = _over_mesh(local, mesh)
+        compile_ = lambda entry, *args: sh.on_mesh(stored.function(entry), mesh).lower(*args).compile()
     # the iteration is traced (or loaded) and compiled on a thread while init compiles here
-    iteration = _Background(lambda: stored.Flat(stored.traced(
-        store, _store_key(rig_cfg, task_cfg, gps_cfg, seeds, "iteration", chunk),
-        sh.over_seeds(gps.iteration, chunk), state_shape)))
-    init_c = stored.Flat(init)
+    iteration = _Background(lambda: compile_(
+        _iteration_entry(rig_cfg, task_cfg, gps_cfg, per, store, local, chunk), state_shape))
+    init_c = compile_(init, _keys_shape(seeds, mesh))
     return Programs(init=init_c, iteration=iteration.result(), evaluate_fn=gps.evaluate,
-                    state_shape=state_shape, compile_s=time.perf_counter() - t0,
-                    key=(rig_cfg, task_cfg, gps_cfg, seeds) + _chunk_tag(chunk),
-                    store=store, chunk=chunk)
-
-
-def _sharded_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, chunk=None) -> Programs:
-    """Over a mesh of devices: traced and lowered every run (not stored)."""
-    mesh, vinit, viter, evaluate, keys, state_shape = _gps_functions(rig_cfg, task_cfg, gps_cfg,
-                                                                     seeds, devices, chunk)
-    # the iteration is traced, lowered and compiled on a thread while init compiles here:
-    # the run's first compile takes about the longer of the two instead of their sum
-    iteration = _Background(_compiled, viter, state_shape)
-    t0 = time.perf_counter()
-    init_c = vinit.lower().compile()
-    iter_c, _ = iteration.result()
-    return Programs(init=init_c, iteration=iter_c, evaluate_fn=evaluate, state_shape=state_shape,
-                    compile_s=time.perf_counter() - t0, mesh=mesh)
+                    state_shape=state_shape, compile_s=time.perf_counter() - t0, mesh=mesh,
+                    key=(rig_cfg, task_cfg, gps_cfg, per) + _chunk_tag(chunk), store=store, chunk=chunk)

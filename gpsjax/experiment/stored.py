@@ -58,10 +58,25 @@ class Flat:
         self.compiled = jax.jit(entry.exported.call).lower(*sds).compile()
 
     def __call__(self, *args):
-        leaves, tree = jax.tree.flatten(args)
-        if tree != self.entry.in_tree:
-            raise TypeError(f"arguments of structure {tree}; this program takes {self.entry.in_tree}")
-        return jax.tree.unflatten(self.entry.out_tree, self.compiled(*leaves))
+        return jax.tree.unflatten(self.entry.out_tree, self.compiled(*_leaves(self.entry, args)))
+
+
+def _leaves(entry: Entry, args) -> list:
+    """args' leaves, checked against the structure the entry takes (TypeError naming both)."""
+    leaves, tree = jax.tree.flatten(args)
+    if tree != entry.in_tree:
+        raise TypeError(f"arguments of structure {tree}; this program takes {entry.in_tree}")
+    return leaves
+
+
+def function(entry: Entry) -> Callable:
+    """The entry as a function of its pytree arguments to call inside a traced program
+    (`exported.call`): e.g. one device's program inside a shard_map over devices."""
+
+    def call(*args):
+        return jax.tree.unflatten(entry.out_tree, entry.exported.call(*_leaves(entry, args)))
+
+    return call
 
 
 def out_shape(entry: Entry):
