@@ -185,7 +185,9 @@ def experiment_child(resume_dir: Path) -> dict:
 
 def first_iteration_evaluated(devices: int):
     """The runner's programs for EXP_SEEDS seeds on `devices` devices: (init state, state and
-    metrics after one iteration, that policy's errors on EVAL_FILLS [EXP_SEEDS, 2])."""
+    metrics after one iteration, that policy's errors on EVAL_FILLS [EXP_SEEDS, E]). On one
+    device the errors are the one-seed evaluation program's, seed by seed (the program each
+    device of the split run calls; no 2-seed evaluation compiled for the reference)."""
     from gpsjax import experiment as ex
     from test_experiment import GPS, RIG, TASK
 
@@ -193,8 +195,13 @@ def first_iteration_evaluated(devices: int):
     keys = progs.place(ex.seed_keys(0, EXP_SEEDS))
     state = progs.init(keys)
     state1, metrics = progs.iteration(state)
-    evaluate, _ = progs.evaluate(len(EVAL_FILLS))
-    return state, state1, metrics, evaluate(state1.params, jnp.asarray(EVAL_FILLS), keys)
+    fills = jnp.asarray(EVAL_FILLS)
+    if devices > 1:
+        return state, state1, metrics, progs.evaluate(len(EVAL_FILLS))[0](state1.params, fills, keys)
+    evaluate, _ = ex.build_programs(RIG, TASK, GPS, 1).evaluate(len(EVAL_FILLS))
+    seed = lambda tree, s: jax.tree.map(lambda a: a[s:s + 1], tree)
+    errors = [evaluate(seed(state1.params, s), fills, seed(keys, s)) for s in range(EXP_SEEDS)]
+    return state, state1, metrics, jnp.concatenate(errors)
 
 
 def one_device_runs(out: Path) -> dict:
@@ -204,8 +211,7 @@ def one_device_runs(out: Path) -> dict:
     from gpsjax import experiment as ex
     from test_experiment import GPS, RIG, TASK
 
-    one_seed = ex.build_programs(RIG, TASK, GPS, 1)  # each device's programs, in the store
-    one_seed.evaluate(len(EVAL_FILLS))
+    ex.build_programs(RIG, TASK, GPS, 1).evaluate(len(EVAL_FILLS))  # each device's, in the store
     full = ex.run_experiment(RIG, TASK, GPS, out=out / "one", iterations=2, **EXP_RUN)
     first = ex.run_experiment(RIG, TASK, GPS, out=out / "resumed", iterations=1, **EXP_RUN)
     errors = first_iteration_evaluated(1)[-1]
