@@ -118,13 +118,14 @@ def _controllers_program(rig: Rig, treedef, leaves, is_array):
 
         def one(c, fill, key):
             init, policy = select_policy(cs, c)
-            # fill + 0 * c: the same grams, made per controller, so that under the vmap over
-            # controllers the rig's loops start with every carry batched (see rig._per_lane)
-            return rollout(rig, policy, init(), fill + 0.0 * c, key)
+            return rollout(rig, policy, init(), fill, key)
 
-        per_fill = jax.vmap(one, in_axes=(None, 0, 0))          # [N]
-        per_draw = jax.vmap(per_fill, in_axes=(None, None, 0))  # [D, N]
-        return jax.vmap(per_draw, in_axes=(0, None, None))(index, fills, keys)  # [C, D, N]
+        # one vmap over the C D N lanes (the rig's loops batched once; under three nested
+        # vmaps each level batched them again: twice the trace)
+        C, (D, N) = index.shape[0], keys.shape[:2]
+        lanes = (jnp.repeat(index, D * N), jnp.tile(fills, C * D), jnp.tile(keys.reshape(D * N, -1), (C, 1)))
+        out = jax.vmap(one)(*lanes)  # [C D N, ...]
+        return jax.tree.map(lambda a: a.reshape((C, D, N) + a.shape[1:]), out)
 
     return run
 
