@@ -1,6 +1,6 @@
 """Tracing time, old code against new: what a process spends before XLA sees a program.
 
-    python experiments/bench_trace.py --baseline-commit 269a9e7 [--repeats 3] [--rounds 1] [--name trace]
+    python experiments/bench_trace.py --baseline-commit 269a9e7 [--repeats 3] [--rounds 1] [--compile] [--name trace]
 
 The persistent compilation cache stores compiled programs, not traces: every process (a
 second `make pour`, each test worker, the CLI children of the tests, a notebook kernel)
@@ -11,7 +11,10 @@ set to that tree, as bench_speed.py does), each number the median of --repeats, 
 - a rollout of the default rig (10 lanes, a linear policy) under 1, 2 and 3 levels of
   jax.vmap (`jax.make_jaxpr`): the rig is most of every program's trace;
 - the default configuration's GPS init (1 seed, vmapped) and iteration: `jax.jit(...).trace`
-  and `.lower()`, as gpsjax.experiment.programs does before compiling.
+  and `.lower()`, as gpsjax.experiment.programs does before compiling;
+- with --compile, the iteration of each step rule (the default "legacy" and "kl"): the lowered
+  program's StableHLO op count and XLA's compile of it with the compilation cache off, once a
+  subprocess.
 
 Writes benchmarks/<name>.{json,md} (default trace).
 """
@@ -33,7 +36,7 @@ from bench_common import write  # noqa: E402
 from bench_speed import _env  # noqa: E402
 
 
-def _worker(repeats: int) -> dict:
+def _worker(repeats: int, compile_: bool = False) -> dict:
     """In the subprocess: the trace times of the gpsjax on PYTHONPATH."""
     import jax
     import jax.numpy as jnp
@@ -80,6 +83,18 @@ def _worker(repeats: int) -> dict:
         for name, v in zip(rows, (t1 - t0, t2 - t1, t3 - t2)):
             rows[name].append(v)
     out.update({k: statistics.median(v) for k, v in rows.items()})
+    if compile_:  # the size of each step rule's program and XLA's compile of it, once (no cache)
+        import re
+
+        jax.config.update("jax_enable_compilation_cache", False)
+        for rule in ("legacy", "kl"):
+            gps = programs._gps(RigConfig(), TaskConfig(), GPSConfig(step_rule=rule))
+            state = jax.jit(sh.over_seeds(gps.init)).trace(programs._keys_shape(1)).out_info
+            lowered = jax.jit(sh.over_seeds(gps.iteration)).trace(state).lower()
+            out[f"{rule}_ops"] = len(re.findall(r"\bstablehlo\.", lowered.as_text()))
+            t0 = time.perf_counter()
+            lowered.compile()
+            out[f"{rule}_compile_s"] = time.perf_counter() - t0
     return out
 
 
@@ -89,17 +104,24 @@ LABELS = {"rollout_vmap1_s": "rig rollout, 10 lanes, 1 vmap (make_jaxpr)",
           "init_trace_s": "GPS init, defaults, 1 seed: trace",
           "iteration_trace_s": "GPS iteration, defaults, 1 seed: trace",
           "iteration_lower_s": "GPS iteration: lower to StableHLO"}
+# with --compile (once a subprocess; ops are counts, not seconds)
+COMPILE_LABELS = {"legacy_ops": "GPS iteration, defaults: StableHLO ops (count)",
+                  "legacy_compile_s": "GPS iteration, defaults: XLA compile (no cache)",
+                  "kl_ops": "GPS iteration, step_rule='kl': StableHLO ops (count)",
+                  "kl_compile_s": "GPS iteration, step_rule='kl': XLA compile (no cache)"}
 
 
 def main():
     if len(sys.argv) > 1 and sys.argv[1] == "--worker":
-        print(json.dumps(_worker(int(sys.argv[2]))), flush=True)
+        print(json.dumps(_worker(int(sys.argv[2]), "--compile" in sys.argv)), flush=True)
         return
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--baseline", type=Path, help="the old code's tree (none: new only)")
     p.add_argument("--baseline-commit", help="or a commit of this repository (a temporary worktree)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--rounds", type=int, default=1, help="subprocesses a tree, alternating old and new")
+    p.add_argument("--compile", action="store_true",
+                   help="also each step rule's iteration: its StableHLO op count and XLA's compile of it")
     p.add_argument("--name", default="trace", help="benchmarks/<name>.{json,md}")
     p.add_argument("--note", default="")
     a = p.parse_args()
@@ -118,19 +140,21 @@ def main():
         runs = {name: [] for name in trees}
         for k in range(a.rounds):
             for name in (list(trees) if k % 2 == 0 else list(trees)[::-1]):
-                cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(a.repeats)]
+                cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(a.repeats)] + (
+                    ["--compile"] if a.compile else [])
                 r = subprocess.run(cmd, env=_env(trees[name]), capture_output=True, text=True, timeout=1800)
                 lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
                 if r.returncode or not lines:
                     raise SystemExit(f"the worker on {trees[name]} failed:\n{r.stderr[-4000:]}")
                 runs[name].append(json.loads(lines[-1]))
-        got = {name: {key: statistics.median(r[key] for r in rs) for key in LABELS} for name, rs in runs.items()}
+        labels = {**LABELS, **(COMPILE_LABELS if a.compile else {})}
+        got = {name: {key: statistics.median(r[key] for r in rs) for key in labels} for name, rs in runs.items()}
     finally:
         if tmp:
             subprocess.run(["git", "-C", str(HERE.parent), "worktree", "remove", "--force", tmp],
                            capture_output=True)
     rows = []
-    for key, label in LABELS.items():
+    for key, label in labels.items():
         row = {"measurement": label, "new_s": round(got["new"][key], 3)}
         if "old" in got:
             row.update(old_s=round(got["old"][key], 3), ratio=f"{got['old'][key] / got['new'][key]:.2f}x")

@@ -20,6 +20,8 @@ rounding: XLA may fuse a batch of S / D differently from one of S).
 
 On one device or each, :func:`over_seeds` can run the seeds `chunk` at a time
 (``lax.map``) instead of all at once, for more seeds than fit in a device's memory.
+:func:`on_mesh` runs a function that is already over one device's seeds (the experiment
+runner's stored one-device programs) on every device of the mesh.
 
 Several hosts: call :func:`initialize_distributed` first on every process;
 ``jax.devices()`` then lists all hosts' devices, :func:`seed_mesh` spans them,

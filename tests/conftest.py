@@ -15,11 +15,16 @@ from pathlib import Path
 #   instead of 29 s; the whole suite on a cold cache took 459 s instead of 799 s (2 cores,
 #   same machine, one after the other). At -O3 (pour.py's programs) it compiles slower
 #   and runs slower, so only the tests use it.
+# - LLVM's code generation in one piece, not split into parts for a thread pool: at -O0 the
+#   split costs more than it saves, and the suite's two workers keep both cores busy anyway
+#   (the tiny MJX init + iteration compile in 8.2-9.8 CPU-s instead of 9.6-13.5, three
+#   alternating rounds, 2026-12-25).
 # The numbers move by rounding only (1.6e-10 and 1e-11 relative after three tiny
 # iterations). Set before JAX starts its backend, and in os.environ so that every
 # subprocess (the CLI's children, the notebooks' kernels, the sharding child) compiles
 # alike: XLA's flags are part of the compilation cache's key.
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+TEST_XLA_FLAGS = ("--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false "
+                  "--xla_cpu_parallel_codegen_split_count=1")
 if TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):  # (both flags, as one string)
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
 
