@@ -145,12 +145,11 @@ def _shard(fn: Callable, mesh: Mesh, method: str, donate: bool, chunk: int | Non
     if method == "jit" and chunk is not None:  # a scan over a partitioned axis: not here
         raise ValueError(f"chunk={chunk!r}: only with method='shard_map' (each device's own seeds)")
     batched = over_seeds(fn, chunk)
-    donate_argnums = (0,) if donate else ()
     if method == "shard_map":
         jitted = on_mesh(batched, mesh, donate=donate)
     else:
         s = NamedSharding(mesh, P(SEEDS))
-        jitted = jax.jit(batched, in_shardings=(s,), out_shardings=s, donate_argnums=donate_argnums)
+        jitted = jax.jit(batched, in_shardings=(s,), out_shardings=s, donate_argnums=(0,) if donate else ())
 
     def call(x):
         return jitted(shard_states(x, mesh))

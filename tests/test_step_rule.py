@@ -300,3 +300,6 @@ def test_kl_step_on_a_linear_quadratic_system():
     assert tight_kl > 0.5 * 0.1 * free_kl, (tight_kl, free_kl)
     assert lq["old_cost"] - free == pytest.approx(lq["optimum"], rel=1e-6)  # the LQ optimum
     assert 0.0 < tight < free  # a bounded step improves, less than the free one
+    # a NaN bound (a NaN step multiplier) keeps the bisection's bracket finite: a finite step
+    tr, _, info = step(jnp.asarray(jnp.nan))
+    assert cfg.eta_min <= float(info["eta"]) <= cfg.eta_max and np.all(np.isfinite(np.asarray(tr.X)))

@@ -69,8 +69,8 @@ class Programs:
         if self.mesh is None:
             c = stored.Flat(entry)
         else:  # the fills whole on every device, params, keys and errors split by seed
-            P = sh.P
-            c = sh.on_mesh(stored.function(entry), self.mesh, in_specs=(P(sh.SEEDS), P(), P(sh.SEEDS))).lower(
+            specs = (sh.P(sh.SEEDS), sh.P(), sh.P(sh.SEEDS))
+            c = sh.on_mesh(stored.function(entry), self.mesh, in_specs=specs).lower(
                 self.state_shape.params, fills, self.state_shape.key).compile()
         self._evaluate[E] = c
         return c, time.perf_counter() - t0

@@ -204,11 +204,13 @@ def _bounded_step(problem: Problem, config: GPSConfig, pi_old, pi, d, tr, lam, b
         kept = jax.tree.map(lambda a, b: jnp.where(last, a, b), result, kept)
         return lo, hi, min_ok, stay_cost, jnp.where(last, eta_i, eta), kept
 
-    # the carries start from the bound (0 * bound: batched like the body's outputs under vmap,
-    # so the loop is batched once, not found batched after a first pass)
-    zero = 0.0 * bound
+    # the carries start from the bound (a zero computed from it: batched like the body's
+    # outputs under vmap, so the loop is batched once, not found batched after a first pass);
+    # from isnan(bound), as gpsjax.dynamics.gmm._em's, so a NaN bound (a NaN step multiplier)
+    # leaves the bracket at [eta_min, eta_max] instead of making it NaN
+    zero = 0.0 * jnp.isnan(bound).astype(tr.X.dtype)
     zeros = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype) + zero.astype(a.dtype), jax.eval_shape(step, lo0))
-    init = (lo0 + zero, jnp.log(config.eta_max) + zero, zero > 0, zero.astype(tr.X.dtype), lo0 + zero, zeros)
+    init = (lo0 + zero, jnp.log(config.eta_max) + zero, zero > 0, zero, lo0 + zero, zeros)
     _, _, _, stay_cost, eta, (tr, ctrl, info) = jax.lax.fori_loop(0, B + 3, body, init)
     return tr, ctrl, {**info, "eta": eta, "kl": kl(tr), "model_cost_old": stay_cost}
 
