@@ -356,8 +356,8 @@ def test_jit_equals_eager(sample_dtype, rtol):
 def test_float32_steps_follow_float64_steps(base):
     """step_dtype="float32": the same fit as float64 steps to float32's precision, on the same
     training set (the draws stay float64); the network and the optimizer state come back in
-    float64, and the full-batch losses are float64 evaluations (the initial one exact). The
-    float64 fit has no float32 value anywhere in its program."""
+    float64, and the full-batch losses are float32 evaluations returned in float64 (the initial
+    one to float32's rounding). The float64 fit has no float32 value anywhere in its program."""
     X_hat, U_hat, K, prec = _small_problem(16)
     params = perturbed(init_jit(jax.random.key(16), X_hat, U_hat), np.random.default_rng(16), 0.2)
     out = {}
@@ -372,7 +372,9 @@ def test_float32_steps_follow_float64_steps(base):
     for a, b in zip(jax.tree.leaves((p32, s32)), jax.tree.leaves((p64, s64))):
         assert a.dtype == b.dtype
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-6)
-    assert float(m32["initial_loss"]) == float(m64["initial_loss"])
+    assert m32["initial_loss"].dtype == m32["final_loss"].dtype == m32["mse"].dtype == jnp.float64
+    np.testing.assert_allclose(m32["initial_loss"], m64["initial_loss"], rtol=1e-6)
+    assert float(m32["initial_loss"]) != float(m64["initial_loss"])  # a float32 evaluation
     np.testing.assert_allclose(m32["final_loss"], m64["final_loss"], rtol=1e-5)
     np.testing.assert_allclose(m32["loss"], m64["loss"], rtol=1e-5)
     assert np.max(np.abs(np.asarray(p32.net["params"]["out"]["kernel"]) - np.asarray(p64.net["params"]["out"]["kernel"]))) > 0
@@ -501,6 +503,12 @@ def test_fit_status_flags_nonfinite_data_and_results():
     x[0, 0], W[0] = np.inf, 0.0
     m = regress_jit(params, opt, x, u, jax.random.key(0), SMALL, W)[2]
     assert int(m["status"]) in (pf.STATUS_NONFINITE_DATA, pf.STATUS_NONFINITE)
+    # a caller's own finiteness flag (fit_policy's, from the arrays the set is drawn from)
+    # stands for the pass over the points
+    x[0, 0] = 1.0
+    flag = lambda f: int(regress_jit(params, opt, x, u, jax.random.key(0), SMALL, W, data_finite=f)[2]["status"])
+    assert flag(jnp.asarray(False)) == pf.STATUS_NONFINITE_DATA and flag(jnp.asarray(True)) == pf.STATUS_OK
+    assert flag(None) == pf.STATUS_OK
 
 
 @pytest.mark.parametrize("P,B", [(63000, 1024), (97, 10), (1, 1), (64, 64)])
@@ -524,11 +532,12 @@ def test_minibatch_walk_visits_every_point_once_per_pass(P, B):
 def test_minibatch_windows_are_the_walk_gathered_each_step(P, B, weighted):
     """regress_policy takes minibatch i as a window of the walk laid out once per fit; the
     reference gathers minibatch_indices(offset, i, B, P) every step, as the walk defines
-    it. Same rows in the same order: the fits agree to rounding (the two programs fuse
+    it, and normalizes them there (the fit normalizes its points once). Same rows in the same order: the fits agree to rounding (the two programs fuse
     apart; a row out of place moves them by far more)."""
     import optax
 
     from gpsjax.policy.fit import _loss, make_optimizer, minibatch_indices
+    from gpsjax.policy.network import normalize
 
     rng = np.random.default_rng(P)
     x = jnp.asarray(rng.normal(size=(P, 3)))
@@ -546,7 +555,8 @@ def test_minibatch_windows_are_the_walk_gathered_each_step(P, B, weighted):
         def step(carry, i):
             net, state = carry
             idx = minibatch_indices(offset, i, B, P)
-            loss, g = jax.value_and_grad(_loss)(net, params, x[idx], u[idx], None if W is None else W[idx])
+            z = normalize(params, x[idx])  # normalized each step, as the fit did before 2026-12-25
+            loss, g = jax.value_and_grad(_loss)(net, params, z, u[idx], None if W is None else W[idx])
             updates, state = opt.update(g, state, net)
             return (optax.apply_updates(net, updates), state), loss
 

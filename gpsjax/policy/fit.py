@@ -36,7 +36,7 @@ import optax
 
 from gpsjax.control.controller import LinearGaussianController, Trajectory
 from gpsjax.config import check_bools, check_choice, check_ints, check_numbers, check_optional_ints
-from gpsjax.policy.network import PolicyParams, policy_apply
+from gpsjax.policy.network import PolicyParams, apply_normalized, normalize, policy_apply
 
 _OPTIMIZERS = ("adam", "sgd")
 _FLOAT_DTYPES = ("float32", "float64")  # sample_dtype's and step_dtype's choices
@@ -72,10 +72,12 @@ class PolicyFitConfig:
     step_dtype: "float64" (default) or "float32": the precision of the optimizer's steps.
       float32 runs them on float32 copies of the network, its optimizer state, the
       normalization and the training set (the paper's Caffe trained in float32), and casts
-      the network and the optimizer state back after the last step; the training set, its
-      draws and the full-batch losses in the metrics stay float64. Why: on a GPU the steps
-      are bound by memory bandwidth, 22 % of a 1,024-seed iteration's kernel time in float64
-      (BENCHMARKS.md); float32 took that iteration from 5.44 to 4.91 s on an H200.
+      the network and the optimizer state back after the last step; the training set and
+      its draws stay float64, and the metrics' full-batch losses are computed on the float32
+      copies (at 1,024 seeds a float64 pass over the 63,000 points of a seed's fit wrote
+      8 GB). Why: on a GPU the steps are bound by memory bandwidth, 22 % of a 1,024-seed
+      iteration's kernel time in float64 (BENCHMARKS.md); float32 took that iteration from
+      5.44 to 4.91 s on an H200.
     """
 
     num_steps: int = 200
@@ -193,8 +195,9 @@ def training_set(
     return x, u, W
 
 
-def _loss(net, params: PolicyParams, x, u, W):
-    e = (policy_apply(params.replace(net=net), x) - u) / params.u_std
+def _loss(net, params: PolicyParams, z, u, W):
+    """The loss on normalized inputs z: [P, dx] (normalize)."""
+    e = (apply_normalized(params.replace(net=net), z) - u) / params.u_std
     if W is None:
         return jnp.mean(jnp.sum(e * e, axis=-1))
     return jnp.mean(jnp.einsum("pi,pij,pj->p", e, W, e))
@@ -251,16 +254,22 @@ def regress_policy(
     key: jax.Array,
     config: PolicyFitConfig,
     W: jax.Array | None = None,
+    *,
+    data_finite: jax.Array | None = None,
 ) -> tuple[PolicyParams, optax.OptState, dict]:
     """``config.num_steps`` optimizer steps of least squares pi(x) ~ u.
 
     x: [P, dx]; u: [P, du]; W: [P, du, du] weights on the normalized error or None.
     key: where the minibatches' walk through the points starts (minibatch_indices; unused
     with full batch).
+    data_finite: [] bool, whether x, u and W are finite, from a caller that knows it more
+    cheaply than a pass over the P points (fit_policy: from the arrays they were drawn
+    from); None: checked on x, u and W.
     Returns the new params and optimizer state, and metrics:
-    loss: [num_steps] (the loss of the (mini)batch before each step, in config.step_dtype),
+    loss: [num_steps] (the loss of the (mini)batch before each step),
     initial_loss, final_loss (full batch, before the first and after the last step),
-    mse: mean squared error in raw control units after the fit (unweighted, all points);
+    mse: mean squared error in raw control units after the fit (unweighted, all points),
+    all computed in config.step_dtype (the full-batch ones returned in x's dtype);
     status: [] int32, STATUS_OK, STATUS_NONFINITE_DATA or STATUS_NONFINITE (the worst).
     """
     if x.ndim != 2 or x.shape[-1] != params.dx:
@@ -275,7 +284,9 @@ def regress_policy(
     grad_fn = jax.value_and_grad(_loss)
     low = _as_dtype(config.step_dtype)
     p_step = low(params)
-    batch = _minibatches(*low((x, u, W)), key, B)
+    x_low, u_low, W_low = low((x, u, W))
+    z = normalize(p_step, x_low)  # the inputs normalized once for the fit, not in each step
+    batch = _minibatches(z, u_low, W_low, key, B)
 
     def step(carry, i):
         net, state = carry
@@ -283,17 +294,20 @@ def regress_policy(
         updates, state = opt.update(g, state, net)
         return (optax.apply_updates(net, updates), state), loss
 
-    initial_loss = _loss(params.net, params, x, u, W)
+    full = lambda net: _loss(net, p_step, z, u_low, W_low)
+    initial_loss = full(p_step.net)
     carry, losses = jax.lax.scan(step, low((params.net, opt_state)), jnp.arange(config.num_steps))
-    net, opt_state = _like(carry, (params.net, opt_state))
-    params = params.replace(net=net)
+    wide = lambda a: a.astype(x.dtype)
     metrics = {
         "loss": losses,
-        "initial_loss": initial_loss,
-        "final_loss": _loss(net, params, x, u, W),
-        "mse": jnp.mean((policy_apply(params, x) - u) ** 2),
+        "initial_loss": wide(initial_loss),
+        "final_loss": wide(full(carry[0])),
+        "mse": wide(jnp.mean((apply_normalized(p_step.replace(net=carry[0]), z) - u_low) ** 2)),
     }
-    metrics["status"] = _fit_status((x, u, W), (params, opt_state, metrics["final_loss"]))
+    net, opt_state = _like(carry, (params.net, opt_state))
+    params = params.replace(net=net)
+    data_finite = _finite((x, u, W)) if data_finite is None else data_finite
+    metrics["status"] = _fit_status(data_finite, (params, opt_state, metrics["final_loss"]))
     return params, opt_state, metrics
 
 
@@ -316,9 +330,9 @@ def _finite(tree) -> jax.Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.asarray(True)
 
 
-def _fit_status(data, result) -> jax.Array:
+def _fit_status(data_finite, result) -> jax.Array:
     status = jnp.where(~_finite(result), STATUS_NONFINITE,
-                       jnp.where(~_finite(data), STATUS_NONFINITE_DATA, STATUS_OK))
+                       jnp.where(~data_finite, STATUS_NONFINITE_DATA, STATUS_OK))
     return status.astype(jnp.int32)
 
 
@@ -341,7 +355,10 @@ def fit_policy(
     """
     k_samples, k_batches = jax.random.split(key)
     x, u, W = training_set(params, X_hat, U_hat, K, k_samples, config, precision)
-    return regress_policy(params, opt_state, x, u, k_batches, config, W)
+    # x and u are finite where the arrays they are drawn from are (the noise is; overflow
+    # aside): a check of those, not a pass over the P points (at 1,024 seeds on a GPU, 7 ms a fit)
+    data_finite = _finite((X_hat, U_hat, K, W, params.x_std))
+    return regress_policy(params, opt_state, x, u, k_batches, config, W, data_finite=data_finite)
 
 
 def fit_policy_to_controllers(

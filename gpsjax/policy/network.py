@@ -182,7 +182,18 @@ def policy_apply(params: PolicyParams, x: jax.Array) -> jax.Array:
     """
     if x.ndim < 1 or x.shape[-1] != params.dx:
         raise ValueError(f"x must have last axis dx = {params.dx}, got shape {x.shape}")
-    z = (x - params.x_mean) / params.x_std
+    return apply_normalized(params, normalize(params, x))
+
+
+def normalize(params: PolicyParams, x: jax.Array) -> jax.Array:
+    """The network's input z = (x - x_mean) / x_std. x: [..., dx] raw -> z: [..., dx]."""
+    return (x - params.x_mean) / params.x_std
+
+
+def apply_normalized(params: PolicyParams, z: jax.Array) -> jax.Array:
+    """u = pi on a normalized input (policy_apply after normalize). z: [..., dx] -> u: [..., du].
+
+    Why apart: a policy fit normalizes its training set once, not in every step."""
     return params.u_mean + params.u_std * params.module.apply(params.net, z)
 
 
