@@ -294,21 +294,21 @@ def regress_policy(
         updates, state = opt.update(g, state, net)
         return (optax.apply_updates(net, updates), state), loss
 
-    full = lambda net: _loss(net, p_step, z, u_low, W_low)
-    initial_loss = full(p_step.net)
     carry, losses = jax.lax.scan(step, low((params.net, opt_state)), jnp.arange(config.num_steps))
-    wide = lambda a: a.astype(x.dtype)
-    metrics = {
-        "loss": losses,
-        "initial_loss": wide(initial_loss),
-        "final_loss": wide(full(carry[0])),
-        "mse": wide(jnp.mean((apply_normalized(p_step.replace(net=carry[0]), z) - u_low) ** 2)),
-    }
+    metrics = {"loss": losses, **_full_batch(p_step, carry[0], z, u_low, W_low, x.dtype)}
     net, opt_state = _like(carry, (params.net, opt_state))
     params = params.replace(net=net)
     data_finite = _finite((x, u, W)) if data_finite is None else data_finite
     metrics["status"] = _fit_status(data_finite, (params, opt_state, metrics["final_loss"]))
     return params, opt_state, metrics
+
+
+def _full_batch(params: PolicyParams, net, z, u, W, dtype) -> dict:
+    """initial_loss (params.net's), final_loss and mse (net's) over all points z: [P, dx],
+    u: [P, du], W, computed in their dtype and returned in dtype."""
+    wide = lambda a: a.astype(dtype)
+    return {"initial_loss": wide(_loss(params.net, params, z, u, W)), "final_loss": wide(_loss(net, params, z, u, W)),
+            "mse": wide(jnp.mean((apply_normalized(params.replace(net=net), z) - u) ** 2))}
 
 
 def _as_dtype(name: str):
