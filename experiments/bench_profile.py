@@ -1,10 +1,11 @@
 """Where one GPS iteration's device time goes, by the line of source that made each kernel.
 
-    python experiments/bench_profile.py [--seeds 1024] [--top 30] [--set gps.FIELD=VALUE ...]
+    python experiments/bench_profile.py [--seeds 1024] [--top 30] [--kernels] [--set gps.FIELD=VALUE ...]
 
 Traces the jitted, vmapped iteration (on the init state of K seeds, as bench_gps) with
 jax.profiler, sums the device's kernel time by the source line in each kernel's HLO
-metadata (from the compiled program's text: a fusion's line is its root's), and by file.
+metadata (from the compiled program's text: a fusion's line is its root's), and by file;
+with --kernels also by HLO instruction, which tells one fusion from another on the same line.
 A GPU's trace holds one event per kernel; the CPU's holds none (XLA:CPU runs the program
 as one event), so on the CPU only the program's total is reported. For the per-kernel view
 run it with XLA_FLAGS=--xla_gpu_enable_command_buffer= (no CUDA graphs: a graph's kernels
@@ -102,15 +103,18 @@ def device_events(trace_dir: str) -> tuple[list[dict], dict[str, float]]:
     return kernels, dict(lines)
 
 
-def summarize(events: list[dict], where: dict[str, str], top: int) -> list[dict]:
-    """Device time by source line and by file, the largest first (top of each)."""
+def summarize(events: list[dict], where: dict[str, str], top: int, kernels: bool = False) -> list[dict]:
+    """Device time by source line and by file, the largest first (top of each); with kernels,
+    also by HLO instruction ("name: line", the kernel a fusion or library call became)."""
     total = sum(e.get("dur", 0) for e in events) or 1.0
+    line = lambda name: where.get(name, where.get(name.split(".")[0], "? (" + name[:40] + ")"))
+    keys = [line, lambda name: line(name).split(":", 1)[0] + " (whole file)"]
     rows = []
-    for key in (lambda s: s, lambda s: s.split(":", 1)[0] + " (whole file)"):
+    for key in keys + ([lambda name: f"{name}: {line(name)}"] if kernels else []):
         dur, n = collections.Counter(), collections.Counter()
         for e in events:
             name = (e.get("args", {}).get("hlo_op") or e["name"]).lstrip("%")
-            w = key(where.get(name, where.get(name.split(".")[0], "? (" + name[:40] + ")")))
+            w = key(name)
             dur[w] += e.get("dur", 0)
             n[w] += 1
         rows += [{"where": w, "kernels": n[w], "device_ms": d / 1e3, "share": f"{d / total:.1%}"}
@@ -124,6 +128,8 @@ def main():
     p.add_argument("--top", type=int, default=30)
     p.add_argument("--set", action="append", default=[], help="gps.FIELD=VALUE or rig.dtype=VALUE (repeatable), as bench_gps's")
     p.add_argument("--name", default="gps_profile", help="benchmarks/<name>[_<platform>].{json,md}")
+    p.add_argument("--kernels", action="store_true",
+                   help="also the top kernels by HLO instruction (e.g. one fusion's share across its calls)")
     a = p.parse_args()
     try:
         rig_cfg, cfg = bench_gps.configs_of(a.set)
@@ -141,7 +147,7 @@ def main():
     events, lines = device_events(d)
     for line, ms in sorted(lines.items(), key=lambda kv: -kv[1]):
         print(f"device line {line}: {ms:.1f} ms")
-    rows = summarize(events, where, a.top)
+    rows = summarize(events, where, a.top, kernels=a.kernels)
     total = sum(e.get("dur", 0) for e in events) / 1e3
     plat = jax.devices()[0].platform
     settings = f", {' '.join(a.set)}" if a.set else ""

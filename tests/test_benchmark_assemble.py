@@ -67,6 +67,13 @@ def test_profile_maps_kernels_to_source_lines(monkeypatch):
     line = inspect.getsourcelines(_traced_probe)[1] + 3
     assert f"test_benchmark_assemble.py:{line} (_traced_probe)" in {w.rsplit("/", 1)[-1] for w in where.values()}
     assert bp.summarize([], where, 5) == []
+    events = [{"name": "fusion.1", "dur": 3.0}, {"name": "x", "dur": 2.0, "args": {"hlo_op": "%fusion.1"}},
+              {"name": "gemm.2", "dur": 5.0}]
+    rows = bp.summarize(events, {"fusion.1": "a.py:1 (f)", "gemm.2": "a.py:1 (f)"}, 5, kernels=True)
+    got = {r["where"]: (r["kernels"], r["device_ms"]) for r in rows}
+    assert got["a.py:1 (f)"] == (3, 0.01) and got["a.py (whole file)"] == (3, 0.01)
+    assert got["fusion.1: a.py:1 (f)"] == (2, 0.005) and got["gemm.2: a.py:1 (f)"] == (1, 0.005)
+    assert len(bp.summarize(events, {}, 5)) == 4  # without kernels: by line and by file only
 
 
 def test_chunk_error_names_the_counts_a_chunk_does_not_divide(monkeypatch):
