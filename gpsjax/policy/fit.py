@@ -36,7 +36,7 @@ import optax
 
 from gpsjax.control.controller import LinearGaussianController, Trajectory
 from gpsjax.config import check_bools, check_choice, check_ints, check_numbers, check_optional_ints
-from gpsjax.policy.network import PolicyParams, apply_normalized, normalize, policy_apply
+from gpsjax.policy.network import PolicyParams, apply_normalized, normalize
 
 _OPTIMIZERS = ("adam", "sgd")
 _FLOAT_DTYPES = ("float32", "float64")  # sample_dtype's and step_dtype's choices
