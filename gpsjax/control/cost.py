@@ -134,5 +134,10 @@ def stage_costs(l: Cost, X: jax.Array, U: jax.Array) -> jax.Array:
 
 def total_cost(l: Cost, X: jax.Array, U: jax.Array) -> jax.Array:
     """sum_{t<T} l(X_t, U_t, t) + l(X_T, 0, T). X: [T+1, dx]; U: [T, du] -> scalar."""
-    c = stage_costs(l, X, U)
-    return jnp.sum(c[:-1]) + c[-1]  # (the running sum, then the terminal cost: as it always summed)
+    return summed_stages(stage_costs(l, X, U))
+
+
+def summed_stages(c: jax.Array) -> jax.Array:
+    """A trajectory's total from its stage costs c: [T+1] (stage_costs', or quadratize's l): the
+    running sum, then the terminal cost, as total_cost always summed (the same rounding)."""
+    return jnp.sum(c[:-1]) + c[-1]

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 from gpsjax.config import check_ints, check_numbers
 from gpsjax.control import linalg
 from gpsjax.control.controller import LinearGaussianController, Trajectory, controller_from_precision
-from gpsjax.control.cost import Cost, QuadraticCost, policy_deviation_cost, quadratize, total_cost
+from gpsjax.control.cost import Cost, QuadraticCost, policy_deviation_cost, quadratize, summed_stages, total_cost
 from gpsjax.control.lanes import only_where
 from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
 
@@ -356,7 +356,7 @@ def ilqg_step(
     new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, trajectory)
     alpha = jnp.where(ok, alpha, 0.0)
     model_new = forward_pass(dynamics, trajectory, bp.K, bp.k, alpha)
-    cost_before = jnp.sum(qc.l[:-1]) + qc.l[-1]  # total_cost(l_star, X, U), from the expansion's values
+    cost_before = summed_stages(qc.l)  # total_cost(l_star, X, U), from the expansion's values
     cost_after = jnp.where(ok, jnp.min(costs), cost_before)
     ctrl = controller_from_precision(new, bp.K, bp.Q_uu)
     info = dict(

@@ -66,12 +66,9 @@ class Programs:
         # one device's evaluation of its seeds (`key`: the configs, its seed count, the chunk)
         entry = stored.traced(self.store, (self.key, "evaluate", E), _evaluation(self.evaluate_fn, self.chunk),
                               local[0], fills, local[1])
-        if self.mesh is None:
-            c = stored.Flat(entry)
-        else:  # the fills whole on every device, params, keys and errors split by seed
-            specs = (sh.P(sh.SEEDS), sh.P(), sh.P(sh.SEEDS))
-            c = sh.on_mesh(stored.function(entry), self.mesh, in_specs=specs).lower(
-                self.state_shape.params, fills, self.state_shape.key).compile()
+        # over a mesh: the fills whole on every device, params, keys and errors split by seed
+        c = _compiled(entry, self.mesh, self.state_shape.params, fills, self.state_shape.key,
+                      in_specs=(sh.P(sh.SEEDS), sh.P(), sh.P(sh.SEEDS)))
         self._evaluate[E] = c
         return c, time.perf_counter() - t0
 
@@ -88,6 +85,15 @@ def _evaluation(evaluate_fn, chunk):
 def _sds(shape, dtype, mesh):
     """A ShapeDtypeStruct, split over the mesh's seeds axis when there is a mesh."""
     return jax.ShapeDtypeStruct(shape, dtype, sharding=None if mesh is None else sh.seeds_sharding(mesh))
+
+
+def _compiled(entry: stored.Entry, mesh, *args, in_specs=(sh.P(sh.SEEDS),)):
+    """A one-device program ready to run: stored.Flat without a mesh; over the mesh, its
+    exported program on every device (sharding.on_mesh) compiled for args, the run's
+    ShapeDtypeStructs."""
+    if mesh is None:
+        return stored.Flat(entry)
+    return sh.on_mesh(stored.function(entry), mesh, in_specs=in_specs).lower(*args).compile()
 
 
 def _local_shape(tree, devices: int):
@@ -237,15 +243,11 @@ def _build_programs(rig_cfg, task_cfg, gps_cfg, seeds: int, devices: int, store,
     init = _init_entry(rig_cfg, task_cfg, gps_cfg, per, store, chunk)
     local = stored.out_shape(init)
     mesh = sh.seed_mesh(jax.devices()[:devices]) if devices > 1 else None
-    if mesh is None:
-        state_shape, compile_ = local, lambda entry, *args: stored.Flat(entry)
-    else:
-        state_shape = _over_mesh(local, mesh)
-        compile_ = lambda entry, *args: sh.on_mesh(stored.function(entry), mesh).lower(*args).compile()
+    state_shape = local if mesh is None else _over_mesh(local, mesh)
     # the iteration is traced (or loaded) and compiled on a thread while init compiles here
-    iteration = _Background(lambda: compile_(
-        _iteration_entry(rig_cfg, task_cfg, gps_cfg, per, store, local, chunk), state_shape))
-    init_c = compile_(init, _keys_shape(seeds, mesh))
+    iteration = _Background(lambda: _compiled(
+        _iteration_entry(rig_cfg, task_cfg, gps_cfg, per, store, local, chunk), mesh, state_shape))
+    init_c = _compiled(init, mesh, _keys_shape(seeds, mesh))
     return Programs(init=init_c, iteration=iteration.result(), evaluate_fn=gps.evaluate,
                     state_shape=state_shape, compile_s=time.perf_counter() - t0, mesh=mesh,
                     key=(rig_cfg, task_cfg, gps_cfg, per) + _chunk_tag(chunk), store=store, chunk=chunk)
