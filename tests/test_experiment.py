@@ -676,9 +676,10 @@ def test_2_boolean_on_the_command_line(tmp):
     assert not out.exists()
 
 
-def test_many_seeds_sets_its_three_settings_and_set_comes_after(tmp, monkeypatch):
-    """--many-seeds: float32 steps and noise, 2 eval draws; a --set of the same field wins;
-    without it the defaults (float64, 8 draws). Checked on the configs the run would get."""
+def test_many_seeds_sets_its_four_settings_and_set_comes_after(tmp, monkeypatch):
+    """--many-seeds: float32 steps and noise, minibatches of 512, 2 eval draws; a --set of the
+    same field wins; without it the defaults (float64, 1,024 rows, 8 draws). Checked on the
+    configs the run would get."""
     from gpsjax.experiment import cli
 
     class Stop(Exception):
@@ -694,9 +695,10 @@ def test_many_seeds_sets_its_three_settings_and_set_comes_after(tmp, monkeypatch
     for args in (["--many-seeds"], ["--many-seeds", "--set", "gps.eval_draws=4"], []):
         r = runner.invoke(ex.app, ["--out", str(tmp / "many"), "--no-progress", "--no-compilation-cache", *args])
         assert isinstance(r.exception, Stop), r.output
-    assert [(g.policy_fit.step_dtype, g.policy_fit.sample_dtype, g.eval_draws) for g in got] == [
-        ("float32", "float32", 2), ("float32", "float32", 4), ("float64", "float64", 8)]
-    assert len(ex.MANY_SEEDS) == 3 and not (tmp / "many").exists()
+    assert [(g.policy_fit.step_dtype, g.policy_fit.sample_dtype, g.policy_fit.batch_size, g.eval_draws)
+            for g in got] == [("float32", "float32", 512, 2), ("float32", "float32", 512, 4),
+                              ("float64", "float64", 1024, 8)]
+    assert len(ex.MANY_SEEDS) == 4 and not (tmp / "many").exists()
 
 
 def _poisoned_programs(monkeypatch, at: int, poison):

@@ -91,7 +91,8 @@ _HELP = {
                          "starts at once.",
     "cache_dir": "The compilation cache's folder (default $XDG_CACHE_HOME/gpsjax/jax, i.e. ~/.cache/gpsjax/jax).",
     "many_seeds": "Settings for a study of many seeds: float32 Adam steps and sample noise in the policy "
-                  "fits, 2 eval draws (README; --set applies after them). Not the defaults.",
+                  "fits, minibatches of 512 there, 2 eval draws (README; --set applies after them). "
+                  "Not the defaults.",
     "overrides": "Advanced: override any config field, SECTION.FIELD=VALUE with SECTION rig, task or gps "
                  "(nested: gps.policy_fit.num_steps=50), VALUE as JSON. Repeatable; applied after the "
                  "other options.",

@@ -76,8 +76,12 @@ def _replaced(cfg, changes: dict):
 # steps and sample noise in the policy fits, and 2 eval draws (under the default rule only
 # reported). On an H200 they took 1,024 seeds' iteration from 5.44 to 4.06 s, and 10-seed
 # studies on two rigs, each precision alone and all three together, found the runs within the
-# float64 runs' intervals (docs/study.md). Applied before the --set overrides.
-MANY_SEEDS = ("gps.policy_fit.step_dtype=float32", "gps.policy_fit.sample_dtype=float32", "gps.eval_draws=2")
+# float64 runs' intervals (docs/study.md). The fourth, minibatches of 512 rows in the policy
+# fits' Adam steps (bound by their bytes): 3.29 -> 3.01 s on an H100, and 20 seeds on each of
+# two rigs within the three's intervals (RESULTS.md, "Minibatches of 512"). Applied before the
+# --set overrides.
+MANY_SEEDS = ("gps.policy_fit.step_dtype=float32", "gps.policy_fit.sample_dtype=float32", "gps.eval_draws=2",
+              "gps.policy_fit.batch_size=512")
 
 # fields that moved: the old spellings of --set keep working (and old configs restore,
 # gpsjax.experiment.configs.upgrade_config)
