@@ -28,7 +28,7 @@ import numpy as np
 
 import gpsjax  # noqa: F401  (float64)
 from gpsjax.dynamics import GMM, component_log_probs, fit_gmm
-from gpsjax.dynamics import gmm as gmm_module
+from gpsjax.dynamics import gaussian as gaussian_module
 
 from bench_common import timed, write
 
@@ -103,7 +103,7 @@ def main():
     keys = jax.random.split(jax.random.PRNGKey(1), lanes)
     ref = None
     for form, stacked in (("per component", False), ("stacked", True)):
-        gmm_module._stacked_default = lambda s=stacked: s
+        gaussian_module._stacked_default = lambda s=stacked: s
         fit = jax.vmap(lambda x, k, i: fit_gmm(x, k, K, 10, 1e-6, init=i, tol=1e-3)[0])
         out, rw = row("fit_gmm warm, 10 iterations", form, lanes, fit, (z, keys, init), ref)
         ref = out if ref is None else ref

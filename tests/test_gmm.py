@@ -288,10 +288,11 @@ def test_convergence_test_stops_early_and_changes_nothing_beyond_tol(mixture_dat
 def test_stacked_log_probs_equal_scipy_and_the_per_component_form(monkeypatch, mixture_data):
     """component_log_probs' two forms (stacked: the GPU's, one matmul for all components;
     per component: the CPU's) against SciPy's logpdf on random means and covariances, one of
-    them nearly singular (condition 1e8); and EM with the stacked form forced on this CPU
-    fits the mixture the per-component form fits."""
-    from gpsjax.dynamics import component_log_probs
-    from gpsjax.dynamics import gmm as gmm_module
+    them nearly singular (condition 1e8); second_moments' two forms (the M-step's) against a
+    NumPy loop; and EM with both stacked forms forced on this CPU fits the mixture the
+    per-component forms fit."""
+    from gpsjax.dynamics import component_log_probs, second_moments
+    from gpsjax.dynamics import gaussian as gaussian_module
 
     rng = np.random.default_rng(31)
     N, K, D = 200, 4, 7
@@ -304,11 +305,16 @@ def test_stacked_log_probs_equal_scipy_and_the_per_component_form(monkeypatch, m
     for stacked in (False, True):
         got = np.asarray(jax.jit(lambda a, b, c: component_log_probs(a, b, c, stacked=stacked))(x, means, covs))
         np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9 * np.max(np.abs(ref)))
+    r = rng.dirichlet(np.ones(K), size=N) * rng.uniform(0, 2, size=(N, 1))  # weighted responsibilities
+    ref = np.stack([sum(r[n, k] * np.outer(x[n], x[n]) for n in range(N)) for k in range(K)])
+    for stacked in (False, True):
+        got = np.asarray(jax.jit(lambda a, b: second_moments(a, b, stacked=stacked))(r, x))
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12 * np.max(np.abs(ref)))
 
     data = mixture_data[0][:1000]
     run = lambda: jax.jit(lambda d: fit_gmm(d, jax.random.key(4), 3, 20, 1e-6))(data)
     per_component = run()
-    monkeypatch.setattr(gmm_module, "_stacked_default", lambda: True)
+    monkeypatch.setattr(gaussian_module, "_stacked_default", lambda: True)
     stacked = run()
     for a, b in zip(jax.tree.leaves(per_component), jax.tree.leaves(stacked)):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-9, atol=1e-9)

@@ -1,13 +1,7 @@
 """gpsjax.dynamics: learned time-varying linear-Gaussian dynamics (paper §3.3)."""
 
-from gpsjax.dynamics.gmm import (
-    GMM,
-    component_log_probs,
-    fit_gmm,
-    gaussian_log_prob,
-    weighted_mean_cov,
-    weighted_standardizer,
-)
+from gpsjax.dynamics.gaussian import component_log_probs, gaussian_log_prob, second_moments, weighted_mean_cov
+from gpsjax.dynamics.gmm import GMM, fit_gmm, weighted_standardizer
 from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
 from gpsjax.dynamics.niw import (
     DynamicsConfig,
@@ -42,6 +36,7 @@ __all__ = [
     "gaussian_log_prob",
     "niw_posterior",
     "prior_log_weights",
+    "second_moments",
     "timestep_prior",
     "transition_points",
     "weighted_mean_cov",

@@ -42,10 +42,10 @@ from flax import struct
 import jax
 from jax import lax
 import jax.numpy as jnp
-from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import logsumexp
 
-_LOG_2PI = math.log(2.0 * math.pi)
+from gpsjax.dynamics.gaussian import _safe_log, _tiny, component_log_probs, second_moments, weighted_mean_cov
+
 # A component is dead below this fraction of an even share of the total weight.
 _DEAD_FRACTION = 1e-3
 
@@ -68,65 +68,6 @@ class GMM:
     def log_prob(self, x: jax.Array) -> jax.Array:
         """log sum_k weight_k N(x | mean_k, cov_k). x: [D] -> []."""
         return logsumexp(self.component_log_prob(x) + _safe_log(self.weights))
-
-
-def _safe_log(w: jax.Array) -> jax.Array:
-    """log w with log 0 = -inf and no NaN in either branch."""
-    return jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)), -jnp.inf)
-
-
-def _tiny(x: jax.Array) -> jax.Array:
-    return jnp.finfo(x.dtype).tiny
-
-
-def gaussian_log_prob(data: jax.Array, mean: jax.Array, cov: jax.Array) -> jax.Array:
-    """log N(data_i | mean, cov) by Cholesky. data: [N, D], mean: [D], cov: [D, D] -> [N]."""
-    D = data.shape[-1]
-    L = jnp.linalg.cholesky(cov)
-    # A matmul by the small inverse factor is about twice as fast on CPU as a
-    # triangular solve with N right-hand sides, and as accurate at these sizes.
-    L_inv = solve_triangular(L, jnp.eye(D, dtype=cov.dtype), lower=True)
-    y = (data - mean) @ L_inv.T
-    return -0.5 * jnp.sum(y * y, axis=1) - jnp.sum(jnp.log(jnp.diagonal(L))) - 0.5 * D * _LOG_2PI
-
-
-def _stacked_default() -> bool:
-    """component_log_probs' form where none is asked for: stacked off the CPU."""
-    return jax.default_backend() != "cpu"
-
-
-def component_log_probs(data: jax.Array, means: jax.Array, covs: jax.Array, *,
-                        stacked: bool | None = None) -> jax.Array:
-    """log N(data_i | means_k, covs_k). data: [N, D], means: [K, D], covs: [K, D, D] -> [N, K].
-
-    stacked: whiten the data against all K inverse factors in one matmul, [N, D] @ [D, K D],
-    and shift by each mean's whitened image after (the GPU's choice: its per-component form
-    writes the [K, N, D] differences and their products, and memory is what EM waits on at
-    many seeds); False: one small matmul of the differences per component (the CPU's);
-    None: by the default backend. Both agree to rounding (tests/test_gmm.py)."""
-    if stacked is None:
-        stacked = _stacked_default()
-    if not stacked:
-        return jax.vmap(gaussian_log_prob, in_axes=(None, 0, 0), out_axes=1)(data, means, covs)
-    K, D = means.shape
-    L = jnp.linalg.cholesky(covs)
-    eye = jnp.broadcast_to(jnp.eye(D, dtype=covs.dtype), covs.shape)
-    A = jnp.swapaxes(solve_triangular(L, eye, lower=True), 1, 2)  # [K, D, D]: y_k = x @ A_k
-    y = jnp.einsum("nd,kde->nke", data, A) - jnp.einsum("kd,kde->ke", means, A)[None]
-    log_det = jnp.sum(jnp.log(jnp.diagonal(L, axis1=1, axis2=2)), axis=1)
-    return -0.5 * jnp.sum(y * y, axis=2) - log_det[None] - 0.5 * D * _LOG_2PI
-
-
-def weighted_mean_cov(data: jax.Array, weights: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Weighted mean and maximum-likelihood (divide by sum w) covariance.
-
-    data: [N, D] (masked rows already finite), weights: [N] -> mean: [D], cov: [D, D].
-    """
-    W = jnp.maximum(jnp.sum(weights), _tiny(data))
-    mean = weights @ data / W
-    diff = data - mean
-    cov = (weights[:, None] * diff).T @ diff / W
-    return mean, 0.5 * (cov + cov.T)
 
 
 def weighted_standardizer(data: jax.Array, weights: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -218,7 +159,7 @@ def _m_step(u, z, w, r, active, num_active, ridge, global_cov):
     # Second moments about the standardized origin, then the mean removed: no
     # [K, N, D] temporary. z is standardized and the ridge is >= 1e-6-ish, so the
     # cancellation costs at most ~eps |mean|^2 / ridge relative.
-    covs = jnp.einsum("nk,nd,ne->kde", wr, z, z) / Nk_safe[:, None, None] - means[:, :, None] * means[:, None, :]
+    covs = second_moments(wr, z) / Nk_safe[:, None, None] - means[:, :, None] * means[:, None, :]
     covs = 0.5 * (covs + jnp.swapaxes(covs, 1, 2)) + ridge * jnp.eye(D, dtype=z.dtype)
 
     dead = active & (Nk <= _DEAD_FRACTION * W / num_active)

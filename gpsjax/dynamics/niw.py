@@ -66,14 +66,8 @@ from jax.scipy.linalg import cho_factor, cho_solve
 from jax.scipy.special import logsumexp
 
 from gpsjax.config import check_bools, check_choice, check_ints, check_numbers, check_optional_ints
-from gpsjax.dynamics.gmm import (
-    GMM,
-    _safe_log,
-    component_log_probs,
-    fit_gmm,
-    weighted_mean_cov,
-    weighted_standardizer,
-)
+from gpsjax.dynamics.gaussian import _safe_log, component_log_probs, weighted_mean_cov
+from gpsjax.dynamics.gmm import GMM, fit_gmm, weighted_standardizer
 from gpsjax.dynamics.linear_gaussian import LinearGaussianDynamics
 from gpsjax.dynamics.transitions import (  # moved there; re-exported, so niw.transition_points etc. still work
     _gmm_points,
