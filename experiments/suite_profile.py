@@ -6,7 +6,8 @@ Each line of DIR/<worker>.jsonl: {"test": nodeid, "wall_s": setup + call + teard
 seconds JAX's monitoring events reported while the test ran in this process: "trace_s",
 "lower_s", "compile_s" (XLA's compiles), "cache_load_s" (programs read from the persistent
 compilation cache), "compiles" (their count), "slow_compiles" ([function name, seconds] of
-each XLA compile over GPSJAX_SUITE_SLOW_S seconds, default 1)}. Work in the test's subprocesses (CLI children,
+each XLA compile over GPSJAX_SUITE_SLOW_S seconds, default 1), "worker" (xdist's name, or
+"main"), "end_s" (the Unix time the test ended: the workers' schedule and idle tail)}. Work in the test's subprocesses (CLI children,
 notebook kernels, the sharding child) counts in its wall time only.
 """
 
@@ -54,6 +55,7 @@ def pytest_runtest_protocol(item, nextitem):
     _now.clear()
     t0 = time.perf_counter()
     yield
-    row = {"test": item.nodeid, "wall_s": time.perf_counter() - t0, **_now}
+    row = {"test": item.nodeid, "wall_s": time.perf_counter() - t0, **_now,
+           "worker": os.environ.get("PYTEST_XDIST_WORKER", "main"), "end_s": time.time()}
     with _path().open("a") as f:
         f.write(json.dumps(row) + "\n")

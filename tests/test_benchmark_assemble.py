@@ -117,6 +117,7 @@ def test_suite_profile_rows_and_their_sums_by_file(tmp_path):
     import os
     import subprocess
     import sys
+    import time
 
     (tmp_path / "test_toy.py").write_text(
         "import time, jax, jax.numpy as jnp\n"
@@ -132,6 +133,9 @@ def test_suite_profile_rows_and_their_sums_by_file(tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "main.jsonl").read_text().splitlines()]
     assert [r["test"] for r in rows] == ["test_toy.py::test_sleeps", "test_toy.py::test_compiles"]
     assert rows[0]["wall_s"] >= 0.3 and "compile_s" not in rows[0]
+    # the schedule: this process's name (no xdist here) and each test's end, in order
+    assert {r["worker"] for r in rows} == {"main"}
+    assert rows[1]["end_s"] - rows[0]["end_s"] >= 0 and rows[0]["end_s"] <= time.time()
     assert rows[1]["compiles"] >= 1 and rows[1]["compile_s"] > 0 and rows[1]["lower_s"] > 0
     # every compile named (the threshold 0 here): the jitted lambda's among them
     assert len(rows[1]["slow_compiles"]) == rows[1]["compiles"]

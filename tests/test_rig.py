@@ -208,15 +208,16 @@ def test_jit_equals_eager(monkeypatch):
 
 
 def test_unrolled_inner_loops_roll_out_the_same():
-    """Rig.unroll changes the program, not the result: the GPU's default (the 5 substeps of a
-    scale sample in one loop body) against the module's rolled program (its second use here:
-    one compile less), on a pour past the onset and back. Each count reaches its own loop, also
-    with remainders (5 substeps by 2, 10 samples by 3: the jaxpr only, as the remainders are
-    lax.scan's, and that compile takes 18 s here); a bad unroll is refused by name."""
+    """Rig.unroll changes the program, not the result: the scale samples' loop unrolled by 2
+    against the module's rolled program (its second use here: one compile less), on a pour past
+    the onset and back. Each count reaches its own loop: the GPU's default (the 5 substeps of a
+    scale sample in one loop body), also with remainders (5 substeps by 2, 10 samples by 3), in
+    the jaxpr only, as the unrolling is lax.scan's (the GPU default's compile took 9.7 s here in
+    the suite, the remainders' 18 s; samples by 2, 2 s); a bad unroll is refused by name."""
     U = jnp.asarray(np.where(np.arange(T) < 3, 2.0, -0.5).reshape(T, 1))
     key = jax.random.PRNGKey(8)
     assert RIG.unroll != (5, 1)
-    for unroll in [(5, 1), (2, 3)]:
+    for unroll in [(5, 1), (2, 3), (1, 2)]:
         rig = make_rig(RIG.rig_cfg, RIG.task_cfg, unroll=unroll)
         fn = lambda u, f, k: rollout(rig, open_loop, u, f, k)
         jaxpr = str(jax.make_jaxpr(fn)(U, 390.0, key))
@@ -224,7 +225,7 @@ def test_unrolled_inner_loops_roll_out_the_same():
         # after its length, before another scan's
         for length, k in zip((5, 10), unroll):
             assert re.search(rf"length={length}\b(?:(?!length=).)*?unroll={k}\b", jaxpr, re.S), unroll
-        if unroll == (5, 1):
+        if unroll == (1, 2):
             unrolled, rolled = jax.jit(fn)(U, 390.0, key), _roll(U, 390.0, key)
     assert float(rolled.poured[-1]) > 1.0  # the water moved
     for a, b in zip(jax.tree.leaves(rolled), jax.tree.leaves(unrolled)):

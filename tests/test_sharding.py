@@ -4,11 +4,15 @@ The multi-device checks run in a subprocess (this file run as a script) with
 XLA_FLAGS=--xla_force_host_platform_device_count=4, which must be set before
 jax is imported; this process has one CPU device and checks the validation.
 
-The 8-seed GPS run uses the stand-in rig of tests/toy_rig.py (a few lines of jnp
-behind the same rollout_fn protocol), the sharding does not see what the rig is. The experiment
-runner's check runs the MJX rig on the tiny configuration of test_experiment: 2 seeds on 2 of
-the child's devices against the same run on this process's one device, which is
-test_experiment's two_seeds run (the same programs: the suite compiles them once). Each
+The iteration sharded in chunks (each device's seeds one at a time) is a stand-in of a few
+lines with the patterns that matter (a state carried over iterations, a key-dependent while
+loop, metrics): sharded_iteration does not see what the iteration computes, and the GPS
+iteration's own sharded check is the experiment runner's. That one runs the MJX rig on the
+tiny configuration of test_experiment: 2 seeds on 2 of the child's devices against the same
+run on this process's one device, which is test_experiment's two_seeds run (the same programs:
+the suite compiles them once). (Until 2026-12-25 the chunked check ran the GPS iteration on
+tests/toy_rig.py's stand-in rig: 25 of the child's 51 s, its three programs compiled for it
+alone.) Each
 device runs the one-device program of its one seed, which this process keeps in the store
 (test_experiment's `full` run's programs), so the child traces no GPS program and compiles
 only its own. experiments/bench_sharding.py times the real rig sharded.
@@ -31,7 +35,6 @@ from jax import lax
 import gpsjax  # noqa: F401  (float64)
 from gpsjax import sharding as sh
 from conftest import xla_flags_with_devices
-from toy_rig import toy_gps
 
 REPO = Path(__file__).resolve().parent.parent
 NUM_DEVICES, NUM_SEEDS, ITERS = 4, 8, 2
@@ -40,26 +43,9 @@ NUM_DEVICES, NUM_SEEDS, ITERS = 4, 8, 2
 # (4 fills: the one-seed evaluation program of test_experiment's runs, E = 4, is each device's)
 EXP_SEEDS, EXP_DEVICES, EVAL_FILLS = 2, 2, [220.0, 250.0, 300.0, 350.0]
 EXP_RUN = dict(seeds=EXP_SEEDS, seed=0, eval_fills=0, progress=False, figures=False)  # as two_seeds
-# Sharded and unsharded programs differ in XLA's fusion and loop order for a batch of
-# S / D vs S, so the rounding differs; the ill-conditioned NIW intercept f amplifies it
-# to ~1e-9 of its scale after two iterations (one device running 2-seed chunks differs
-# from the 8-seed run as much). Different seeds differ by O(1) of the scale.
-RTOL = 1e-7
 
 
-# ---- the stand-in rig and the tiny GPS problem ---------------------------------------
-
-def tiny_gps():
-    from gpsjax.dynamics import DynamicsConfig
-    from gpsjax.gps import GPSConfig
-    from gpsjax.policy import PolicyFitConfig
-
-    cfg = GPSConfig(history=2, inner_steps=2, initial_rollouts=2, samples_per_iteration=1, policy_rollouts=2,
-                    max_rollouts=5, dynamics=DynamicsConfig(num_components=2, em_iters=10),
-                    policy_fit=PolicyFitConfig(num_steps=20))
-    fns = toy_gps(cfg)
-    return fns.init, fns.iteration
-
+# ---- the stand-in per-seed functions ----------------------------------------------------
 
 def cheap(key):
     """A per-seed function with the patterns that matter: a key-dependent while loop, and the
@@ -70,6 +56,16 @@ def cheap(key):
                           (0, jax.random.normal(k_x, (3,))))
     y, flag = lax.cond(x[0] > 0, lambda v: (v + 1.0, v[1] > 0), lambda v: (v, False), x)
     return {"x": y, "n": i, "flag": flag, "key": k_x}
+
+
+def cheap_iteration(state):
+    """One seed's stand-in iteration: state {"key", "x": [3], "iteration"} -> (state, metrics),
+    each iteration's while loop as long as its key says, the state carried to the next."""
+    key, k = jax.random.split(state["key"])
+    out = cheap(k)
+    x = 0.9 * state["x"] + out["x"]
+    metrics = {"errors_g": jnp.sum(x) * 10.0, "n": out["n"], "flag": out["flag"]}
+    return {"key": key, "x": x, "iteration": state["iteration"] + 1}, metrics
 
 
 # ---- comparisons ----------------------------------------------------------------------
@@ -123,13 +119,13 @@ def child(resume_dir: Path) -> dict:
     except ValueError as e:
         report["six_seeds"] = str(e)
 
-    # the GPS iteration sharded in chunks (each device's 2 seeds one at a time, over_seeds'
-    # lax.map inside shard_map); the unchunked sharded iteration is the experiment runner's,
-    # checked on the MJX rig below, so only this one is compiled here
-    init, iteration = tiny_gps()
-    state0 = jax.jit(jax.vmap(init))(keys)
-    step = jax.jit(jax.vmap(iteration))
-    sharded_step = sh.sharded_iteration(iteration, mesh, chunk=1)
+    # an iteration sharded in chunks (each device's 2 seeds one at a time, over_seeds'
+    # lax.map inside shard_map); the unchunked sharded GPS iteration is the experiment
+    # runner's, checked on the MJX rig below
+    state0 = {"key": keys, "x": jax.random.normal(jax.random.PRNGKey(3), (NUM_SEEDS, 3)),
+              "iteration": jnp.zeros(NUM_SEEDS, jnp.int32)}
+    step = jax.jit(jax.vmap(cheap_iteration))
+    sharded_step = sh.sharded_iteration(cheap_iteration, mesh, chunk=1)
     ref_s, got_s = state0, sh.shard_states(state0, mesh)
     ref_m, got_m = [], []
     for _ in range(ITERS):
@@ -137,7 +133,7 @@ def child(resume_dir: Path) -> dict:
         ref_m.append(m)
         got_s, m = sharded_step(got_s)
         got_m.append(m)
-    report["gps"] = {
+    report["chunked"] = {
         "diff": worst_differences((ref_s, ref_m), (got_s, got_m)),
         "layout": layouts((got_s, got_m)),
         # the same comparison against other devices' seeds: what a mix-up would look like
@@ -273,21 +269,21 @@ def test_indivisible_seed_count_names_both(report):
     assert msg is not None and "num_seeds=6" in msg and "4 devices" in msg
 
 
-def test_gps_sharded_matches_unsharded(report):
+def test_iteration_in_chunks_sharded_matches_unsharded(report):
     """In chunks, each device's 2 seeds one at a time: two iterations' states and metrics as
     the vmapped run's, and a mix-up of seeds would show."""
-    r = report["gps"]
+    r = report["chunked"]
     diff = r["diff"]
-    assert any("errors_g" in p for p in diff) and any(".dynamics.F" in p for p in diff)
-    bad = {p: d for p, d in diff.items() if not d <= RTOL}
+    assert any("errors_g" in p for p in diff) and any("['x']" in p for p in diff) and len(diff) == 3 + 2 * 3  # the state, each iteration's metrics
+    bad = {p: d for p, d in diff.items() if not d <= 1e-12}
     assert not bad, bad
     # the tolerance separates seeds: the reference's seeds shifted by one device fail it
-    assert max(r["rolled"].values()) > 1e3 * RTOL
+    assert max(r["rolled"].values()) > 1e-3
     assert np.all(np.isfinite(r["errors_g_ref"]))
 
 
-def test_gps_outputs_sharded_over_four_devices(report):
-    _assert_seed_layout(report["gps"]["layout"])
+def test_iteration_in_chunks_outputs_sharded_over_four_devices(report):
+    _assert_seed_layout(report["chunked"]["layout"])
 
 
 def test_experiment_seeds_split_over_devices_match_one_device(report, one_device):
