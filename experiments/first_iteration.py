@@ -11,6 +11,12 @@ inner step (under the model), the step's KL, the predicted improvement, the poli
 loss, and whether the step was kept, without a run folder (a run's results.json has them
 per seed in diagnostics_per_seed, but not the maximum over the conditions). A first fit that cannot identify the command shows as
 costs and KLs many orders above the others.
+
+--model adds, per condition, what the iteration's fitted model (state.dynamics: F = [Fx Fu])
+and iLQG's gains K say about stability: log10 of |prod_t Fx_t| (the model's open-loop growth
+over the horizon) and of |prod_t (Fx_t + Fu_t K_t)| (the closed loop under the new gains), the
+largest spectral radius of Fx_t, max |K| and max |Fu| (RESULTS.md, "The first iteration's
+divergence").
 """
 
 from __future__ import annotations
@@ -28,6 +34,29 @@ from gpsjax.gps import GPSConfig
 
 app = typer.Typer(add_completion=False)
 COLUMNS = ("ilqg_cost_before", "ilqg_cost_after", "kl", "predicted_improvement", "policy_loss")
+MODEL_COLUMNS = ("log10_open_growth", "max_rho_Fx", "log10_closed_growth", "max_abs_K", "max_abs_Fu")
+
+
+def growth(A: np.ndarray) -> tuple[float, float]:
+    """A: [T, d, d] -> (log10 of the spectral norm of A_{T-1} ... A_0, max_t spectral radius of A_t)."""
+    P = np.eye(A.shape[-1])
+    for a in A:
+        P = a @ P
+    return float(np.log10(np.linalg.norm(P, 2) + 1e-300)), float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+def model_rows(F: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """F: [..., T, dx, dx + du] the fitted dynamics, K: [..., T, du, dx] the gains ->
+    [..., len(MODEL_COLUMNS)]."""
+    dx = F.shape[-2]
+    Fx, Fu = F[..., :dx], F[..., dx:]
+    lead = F.shape[:-3]
+    out = np.empty(lead + (len(MODEL_COLUMNS),))
+    for i in np.ndindex(*lead):
+        g_open, rho = growth(Fx[i])
+        g_closed, _ = growth(Fx[i] + Fu[i] @ K[i])
+        out[i] = (g_open, rho, g_closed, np.max(np.abs(K[i])), np.max(np.abs(Fu[i])))
+    return out
 
 
 def seed_rows(metrics: dict) -> np.ndarray:
@@ -52,23 +81,30 @@ def main(seeds: int = typer.Option(10, min=1, help="Seeds, vmapped."),
          iterations: int = typer.Option(1, min=1, help="Iterations to run."),
          set_: List[str] = typer.Option([], "--set", help="SECTION.FIELD=VALUE, as pour.py's."),
          per_condition: bool = typer.Option(False, "--per-condition",
-                                            help="A row per condition, not the maximum over them.")) -> None:
+                                            help="A row per condition, not the maximum over them."),
+         model: bool = typer.Option(False, "--model", help="Per condition, the fitted model's and the new "
+                                    "gains' stability (implies --per-condition).")) -> None:
+    per_condition = per_condition or model
     rig_cfg, task_cfg, gps_cfg = ex.apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), set_)
     progs = ex.build_programs(rig_cfg, task_cfg, gps_cfg, seeds)
     state = progs.init(ex.seed_keys(seed, seeds))
     what = "per condition" if per_condition else "max over conditions of |value|"
     typer.echo(f"first iterations, {seeds} seeds from {seed}, --set {' '.join(set_) or '(none)'}; {what}\n")
     head = "| iteration | seed | " + ("condition | " if per_condition else "")
-    typer.echo(head + " | ".join(COLUMNS) + " | kept |\n|" + "---:|" * (len(COLUMNS) + 3 + per_condition))
+    extra = MODEL_COLUMNS if model else ()
+    typer.echo(head + " | ".join(COLUMNS) + " | kept |" + "".join(f" {c} |" for c in extra) + "\n|"
+               + "---:|" * (len(COLUMNS) + 3 + per_condition + len(extra)))
     for i in range(iterations):
         state, m = progs.iteration(state)
         m = jax.device_get(m)
         rows = condition_rows(m) if per_condition else seed_rows(m)[:, None]
+        stab = model_rows(np.asarray(state.dynamics.F), np.asarray(state.controller.K)) if model else None
         for k, per_seed in enumerate(rows):
             for c, row in enumerate(per_seed):
                 vals = " | ".join(f"{v:.3g}" for v in row[:-1])
                 cond = f"{c} | " if per_condition else ""
-                typer.echo(f"| {i + 1} | {seed + k} | {cond}{vals} | {'yes' if row[-1] else 'no'} |")
+                more = "".join(f" {v:.3g} |" for v in stab[k, c]) if model else ""
+                typer.echo(f"| {i + 1} | {seed + k} | {cond}{vals} | {'yes' if row[-1] else 'no'} |{more}")
 
 
 if __name__ == "__main__":

@@ -585,6 +585,27 @@ def test_first_iteration_condition_rows_by_hand():
             np.testing.assert_array_equal(rows[k, c], want + [1.0 - k])
 
 
+def test_first_iteration_model_rows_against_closed_forms():
+    """experiments/first_iteration.py --model: a constant diagonal Fx grows as its largest entry
+    to the power T; gains K = 0 leave the closed loop the open one; gains that cancel Fx
+    (Fu K = -Fx) make the closed loop's product zero; and the maxima of |K| and |Fu|."""
+    fi = experiment_script("first_iteration")
+    T, dx = 5, 3
+    rng = np.random.default_rng(8)
+    a = np.array([1.5, -0.5, 0.9])
+    Fx = np.broadcast_to(np.diag(a), (T, dx, dx))
+    Fu = rng.normal(size=(T, dx, 1))
+    g, rho = fi.growth(Fx)
+    assert g == pytest.approx(T * np.log10(1.5), rel=1e-12) and rho == pytest.approx(1.5, rel=1e-12)
+    F = np.concatenate([Fx, Fu], -1)[None]  # one condition
+    rows = fi.model_rows(F, np.zeros((1, T, 1, dx)))
+    assert rows.shape == (1, len(fi.MODEL_COLUMNS))
+    np.testing.assert_allclose(rows[0], [g, rho, g, 0.0, np.max(np.abs(Fu))], rtol=1e-12)
+    Fu1 = np.broadcast_to(np.eye(dx), (T, dx, dx))  # du = dx: K = -Fx cancels it
+    rows = fi.model_rows(np.concatenate([Fx, Fu1], -1)[None], -np.asarray(Fx)[None])
+    assert rows[0, 2] < -100 and rows[0, 3] == pytest.approx(1.5) and rows[0, 4] == 1.0
+
+
 def test_fit_drift_is_zero_from_a_fresh_optimizer_and_not_with_momentum():
     """experiments/fit_drift.py: refitted onto its own commands, a policy's gradient is zero, so
     from a fresh Adam state it stays exactly where it is; with the momentum of an earlier fit
