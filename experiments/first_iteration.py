@@ -16,7 +16,10 @@ costs and KLs many orders above the others.
 and iLQG's gains K say about stability: log10 of |prod_t Fx_t| (the model's open-loop growth
 over the horizon) and of |prod_t (Fx_t + Fu_t K_t)| (the closed loop under the new gains), the
 largest spectral radius of Fx_t, max |K| and max |Fu| (RESULTS.md, "The first iteration's
-divergence").
+divergence"), and the fraction of the commands' variance that is linear in the states in the
+data the iteration was fitted to (R^2 of u on [x, 1] over the condition's kept rollouts and
+times: 1 where the data are closed-loop without noise, the commands a linear function of the
+state, so a fit cannot tell Fx from Fu).
 """
 
 from __future__ import annotations
@@ -35,6 +38,19 @@ from gpsjax.gps import GPSConfig
 app = typer.Typer(add_completion=False)
 COLUMNS = ("ilqg_cost_before", "ilqg_cost_after", "kl", "predicted_improvement", "policy_loss")
 MODEL_COLUMNS = ("log10_open_growth", "max_rho_Fx", "log10_closed_growth", "max_abs_K", "max_abs_Fu")
+
+
+def command_r2(X: np.ndarray, U: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """R^2 of the least-squares fit of u on [x, 1] over each condition's valid rollouts and
+    times. X: [..., M, T+1, dx], U: [..., M, T, du], valid: [..., M] -> [...]."""
+    out = np.empty(valid.shape[:-1])
+    for i in np.ndindex(*out.shape):
+        x = X[i][valid[i], :-1].reshape(-1, X.shape[-1])
+        u = U[i][valid[i]].reshape(-1, U.shape[-1])
+        A = np.c_[x, np.ones(len(x))]
+        res = u - A @ np.linalg.lstsq(A, u, rcond=None)[0]
+        out[i] = 1.0 - np.sum(res ** 2) / np.sum((u - u.mean(0)) ** 2)
+    return out
 
 
 def growth(A: np.ndarray) -> tuple[float, float]:
@@ -91,14 +107,16 @@ def main(seeds: int = typer.Option(10, min=1, help="Seeds, vmapped."),
     what = "per condition" if per_condition else "max over conditions of |value|"
     typer.echo(f"first iterations, {seeds} seeds from {seed}, --set {' '.join(set_) or '(none)'}; {what}\n")
     head = "| iteration | seed | " + ("condition | " if per_condition else "")
-    extra = MODEL_COLUMNS if model else ()
+    extra = MODEL_COLUMNS + ("data_r2_u_on_x",) if model else ()
     typer.echo(head + " | ".join(COLUMNS) + " | kept |" + "".join(f" {c} |" for c in extra) + "\n|"
                + "---:|" * (len(COLUMNS) + 3 + per_condition + len(extra)))
     for i in range(iterations):
+        r2 = command_r2(*(np.asarray(a) for a in (state.X, state.U, state.valid))) if model else None
         state, m = progs.iteration(state)
         m = jax.device_get(m)
         rows = condition_rows(m) if per_condition else seed_rows(m)[:, None]
-        stab = model_rows(np.asarray(state.dynamics.F), np.asarray(state.controller.K)) if model else None
+        stab = (np.concatenate([model_rows(np.asarray(state.dynamics.F), np.asarray(state.controller.K)),
+                                r2[..., None]], -1) if model else None)
         for k, per_seed in enumerate(rows):
             for c, row in enumerate(per_seed):
                 vals = " | ".join(f"{v:.3g}" for v in row[:-1])

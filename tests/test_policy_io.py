@@ -604,6 +604,15 @@ def test_first_iteration_model_rows_against_closed_forms():
     Fu1 = np.broadcast_to(np.eye(dx), (T, dx, dx))  # du = dx: K = -Fx cancels it
     rows = fi.model_rows(np.concatenate([Fx, Fu1], -1)[None], -np.asarray(Fx)[None])
     assert rows[0, 2] < -100 and rows[0, 3] == pytest.approx(1.5) and rows[0, 4] == 1.0
+    # the commands' R^2 on the states: 1 for u linear in x, about 0 for u independent of x,
+    # only the valid rollouts counted (the invalid one holds commands unrelated to x)
+    M, dx = 4, 3
+    X = rng.normal(size=(2, M, T + 1, dx))
+    U = np.stack([X[0, :, :-1] @ np.array([[1.0], [-2.0], [0.5]]) + 3.0, rng.normal(size=(M, T, 1))])
+    U[0, 3] = rng.normal(size=(T, 1)) * 100
+    valid = np.array([[True, True, True, False], [True] * M])
+    r2 = fi.command_r2(X, U, valid)
+    assert r2.shape == (2,) and r2[0] == pytest.approx(1.0, abs=1e-12) and r2[1] < 0.5
 
 
 def test_fit_drift_is_zero_from_a_fresh_optimizer_and_not_with_momentum():
