@@ -17,7 +17,7 @@ and iLQG's gains K say about stability: log10 of |prod_t Fx_t| (the model's open
 over the horizon) and of |prod_t (Fx_t + Fu_t K_t)| (the closed loop under the new gains), the
 largest spectral radius of Fx_t, max |K| and max |Fu| (RESULTS.md, "The first iteration's
 divergence"), and the fraction of the commands' variance that is linear in the states in the
-data the iteration was fitted to (R^2 of u on [x, 1] over the condition's kept rollouts and
+data the iteration fits from (R^2 of u on [x, 1] over the condition's rollouts in the buffer and
 times: 1 where the data are closed-loop without noise, the commands a linear function of the
 state, so a fit cannot tell Fx from Fu).
 """
