@@ -6,8 +6,9 @@ For that many lanes (vmapped, float64), compile time apart from run time:
 
 - the E-step's log-densities, gpsjax.dynamics.component_log_probs in its two forms
   (stacked: one matmul for all components; per component);
-- the M-step's second moments sum_n r_nk z_n z_n^T in several forms (the einsum
-  gpsjax.dynamics.gmm._m_step uses, and others that XLA lays out differently);
+- the M-step's second moments sum_n r_nk z_n z_n^T in several forms (the two of
+  gpsjax.dynamics.second_moments, which _m_step uses: the einsum on the CPU, the stacked rows
+  elsewhere; and others that XLA lays out differently);
 - the whole warm-started fit (fit_gmm from a mixture, 10 iterations) with each E-step form.
 
 Each row's max_rel_diff is its largest difference from the first form of its group,
@@ -27,22 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 
 import gpsjax  # noqa: F401  (float64)
-from gpsjax.dynamics import GMM, component_log_probs, fit_gmm
+from gpsjax.dynamics import GMM, component_log_probs, fit_gmm, second_moments
 from gpsjax.dynamics import gaussian as gaussian_module
 
 from bench_common import timed, write
 
 N, D, K = 1500, 21, 8
-
-
-def moments_einsum(r, z):
-    """[N, K], [N, D] -> [K, D, D] as _m_step writes it."""
-    return jnp.einsum("nk,nd,ne->kde", r, z, z)
-
-
-def moments_stacked_left(r, z):
-    """The [N, K D] weighted rows, transposed, times z."""
-    return ((r[:, :, None] * z[:, None, :]).reshape(N, K * D).T @ z).reshape(K, D, D)
 
 
 def moments_stacked_right(r, z):
@@ -93,7 +84,9 @@ def main():
         rows.append(rw)
     del ref, out
     ref = None
-    for form, fn in (("einsum (_m_step)", moments_einsum), ("stacked rows, left", moments_stacked_left),
+    einsum = lambda r, z: second_moments(r, z, stacked=False)  # (the CPU's)
+    stacked_left = lambda r, z: second_moments(r, z, stacked=True)  # the [N, K D] rows' GEMM (the GPU's)
+    for form, fn in (("einsum (_m_step)", einsum), ("stacked rows, left", stacked_left),
                      ("stacked rows, right", moments_stacked_right), ("per component", moments_per_component)):
         out, rw = row("M-step moments [K, D, D]", form, lanes, jax.vmap(fn), (r, z), ref)
         ref = out if ref is None else ref

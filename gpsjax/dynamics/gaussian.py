@@ -47,7 +47,9 @@ def second_moments(r: jax.Array, z: jax.Array, *, stacked: bool | None = None) -
     stacked: the [N, K D] weighted rows, transposed, times z (one GEMM: 19 ms against the
     einsum's 24 ms at 10,240 mixtures on an H100, benchmarks/dynamics_em_gpu.md); False: the einsum
     (the CPU's: faster there); None: by the default backend. They agree to rounding."""
-    if not (_stacked_default() if stacked is None else stacked):
+    if stacked is None:
+        stacked = _stacked_default()
+    if not stacked:
         return jnp.einsum("nk,nd,ne->kde", r, z, z)
     (N, K), D = r.shape, z.shape[1]
     return ((r[:, :, None] * z[:, None, :]).reshape(N, K * D).T @ z).reshape(K, D, D)

@@ -156,8 +156,8 @@ def _m_step(u, z, w, r, active, num_active, ridge, global_cov):
     Nk = jnp.sum(wr, 0)
     Nk_safe = jnp.maximum(Nk, _tiny(z))
     means = wr.T @ z / Nk_safe[:, None]
-    # Second moments about the standardized origin, then the mean removed: no
-    # [K, N, D] temporary. z is standardized and the ridge is >= 1e-6-ish, so the
+    # Second moments about the standardized origin, then the mean removed: no centred
+    # [K, N, D] differences. z is standardized and the ridge is >= 1e-6-ish, so the
     # cancellation costs at most ~eps |mean|^2 / ridge relative.
     covs = second_moments(wr, z) / Nk_safe[:, None, None] - means[:, :, None] * means[:, None, :]
     covs = 0.5 * (covs + jnp.swapaxes(covs, 1, 2)) + ridge * jnp.eye(D, dtype=z.dtype)
