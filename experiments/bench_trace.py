@@ -45,7 +45,10 @@ def _worker(repeats: int, compile_: bool = False) -> dict:
     from gpsjax.config import RigConfig, TaskConfig
     from gpsjax.gps import GPSConfig
     from gpsjax.rig.rig import make_rig, rollout
+    from gpsjax import sharding as sh
+    from gpsjax.experiment import programs
 
+    getattr(gpsjax, "tune_gc", lambda: None)()  # as the CLI does (a tree before it: Python's default)
     rig = make_rig()
     policy = lambda c, s, t, k: (c, -0.1 * s[:1])
     one = lambda f, k: rollout(rig, policy, jnp.zeros(()), f, k).error
@@ -65,9 +68,6 @@ def _worker(repeats: int, compile_: bool = False) -> dict:
             jax.make_jaxpr(g)(f, k)
             times.append(time.perf_counter() - t0)
         out[f"rollout_vmap{levels}_s"] = statistics.median(times)
-
-    from gpsjax import sharding as sh
-    from gpsjax.experiment import programs
 
     rows = {"init_trace_s": [], "iteration_trace_s": [], "iteration_lower_s": []}
     for _ in range(repeats):

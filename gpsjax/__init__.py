@@ -40,6 +40,36 @@ jax.config.update("jax_enable_x64", True)
 __version__ = "0.1.0"
 
 
+def tune_gc(threshold0: int = 50_000) -> None:
+    """Let Python's cyclic garbage collector run less often, for a process that traces JAX
+    programs: the CLI (gpsjax.experiment.cli) and the tests (tests/conftest.py) call it.
+
+    Tracing allocates millions of short-lived objects (tracers, jaxpr equations). At
+    Python's default threshold (a young collection every 700 net allocations) the collector
+    runs thousands of times in one trace, and each full collection walks every object alive,
+    the imported jax, mujoco and flax included. ``gc.freeze()`` moves the objects alive now
+    (call it after the imports) out of the collector's reach, and ``threshold0`` makes the
+    young collections rarer. Cycles are still collected, later. The tiny GPS iteration's
+    trace took 4.6 s instead of 6.5 s (2 cores, 3 rounds, 2026-12-25;
+    ``experiments/bench_trace.py`` times the default one). Not done on import: a process's
+    collector is its program's choice. Once a process: a later call (the tests call the CLI
+    in-process) changes nothing, so what later calls' callers made is still collected.
+    """
+    import gc
+
+    if threshold0 < 1:
+        raise ValueError(f"threshold0={threshold0}: must be >= 1")
+    if _gc_tuned:
+        return
+    _gc_tuned.append(threshold0)
+    gc.collect()  # (so that no garbage of the imports is frozen for good)
+    gc.freeze()
+    gc.set_threshold(threshold0, 20, 20)
+
+
+_gc_tuned: list = []  # tune_gc's threshold, once it ran
+
+
 def __getattr__(name):
     if name == "load_policy":  # lazily: gpsjax.trained imports the whole package
         from gpsjax.trained import load_policy

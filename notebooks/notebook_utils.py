@@ -115,12 +115,12 @@ def scale_lag(poured, reading, dt: float, max_lag_s: float = 3.0, resolution_s: 
     return float(shifts[np.argmin(mse)]), shifts, mse
 
 
-def execute_notebook(path, cwd, *, env=None, timeout_s: float = 900.0, prepend=()):
+def execute_notebook(path, cwd, *, env=None, timeout_s: float = 900.0, prepend=(), append=()):
     """Run a notebook top to bottom in a fresh python3 kernel (nbclient; a dev dependency).
 
     path: the .ipynb; cwd: the kernel's working directory; env: variables added to this
-    process's environment for the kernel (e.g. {SMALL_ENV: "1"}); prepend: source of code
-    cells run first. The kernelspec's "python" is this interpreter (jupyter_client
+    process's environment for the kernel (e.g. {SMALL_ENV: "1"}); prepend, append: source of
+    code cells run first, and last (in the same kernel: e.g. a cell again, after a change). The kernelspec's "python" is this interpreter (jupyter_client
     substitutes sys.executable). Raises nbclient's CellExecutionError when a cell raises.
     Returns (the executed notebook, its wall time in seconds).
     """
@@ -135,6 +135,7 @@ def execute_notebook(path, cwd, *, env=None, timeout_s: float = 900.0, prepend=(
     env = {**(env or {}), "PYTHONPATH": os.pathsep.join(
         p for p in (here, (env or {}).get("PYTHONPATH", os.environ.get("PYTHONPATH", ""))) if p)}
     nb.cells[0:0] = [nbformat.v4.new_code_cell(src) for src in prepend]
+    nb.cells.extend(nbformat.v4.new_code_cell(src) for src in append)
     client = NotebookClient(nb, timeout=timeout_s, kernel_name="python3",
                             resources={"metadata": {"path": os.fspath(cwd)}})
     t0 = time.perf_counter()

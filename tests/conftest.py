@@ -53,6 +53,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 from gpsjax.experiment import cli as _cli  # noqa: E402
 
 _cli.default_cache_dir = lambda: Path(_CACHE)
+gpsjax.tune_gc()  # as the CLI does: tracing is about a third faster (its docstring)
 
 
 def jaxpr_dependents(jaxpr, sources) -> set:

@@ -175,3 +175,31 @@ def test_importing_gpsjax_sets_the_flags_before_the_backend_starts():
                          cwd=PKG.parent)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "3.0"
+
+
+def test_tune_gc_raises_the_threshold_once_and_names_a_bad_value():
+    """In a fresh interpreter: importing gpsjax leaves Python's collector as it was;
+    tune_gc() freezes what is alive and raises the young threshold; a second call changes
+    nothing; a threshold below 1 is refused by name."""
+    code = ("import gc, gpsjax; t0 = gc.get_threshold(); gpsjax.tune_gc(); t1 = gc.get_threshold(); "
+            "frozen = gc.get_freeze_count(); gpsjax.tune_gc(999); t2 = gc.get_threshold()\n"
+            "try:\n gpsjax.tune_gc(0); bad = None\nexcept ValueError as e:\n bad = str(e)\n"
+            "print(repr((t0, t1, t2, frozen > 0, bad)))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=PKG.parent)
+    assert out.returncode == 0, out.stderr
+    import ast
+    t0, t1, t2, frozen, bad = ast.literal_eval(out.stdout.strip().splitlines()[-1])
+    assert t0 == (700, 10, 10) and t1 == t2 == (50_000, 20, 20) and frozen
+    assert bad is not None and "threshold0=0" in bad
+
+
+def test_the_cli_tunes_the_collector_first(monkeypatch):
+    """The CLI calls gpsjax.tune_gc before anything else, a bad value's run included."""
+    import gpsjax
+    from typer.testing import CliRunner
+    from gpsjax import experiment as ex
+
+    calls = []
+    monkeypatch.setattr(gpsjax, "tune_gc", lambda *a: calls.append(a))
+    r = CliRunner().invoke(ex.app, ["--iterations", "0"])
+    assert r.exit_code != 0 and "iterations" in r.output and calls == [()]

@@ -165,13 +165,13 @@ def test_committed_notebooks_carry_no_outputs(name):
     assert nb.metadata.kernelspec.name == "python3"
 
 
-def _execute(name: str, cwd: Path, **env) -> nbformat.NotebookNode:
+def _execute(name: str, cwd: Path, append=(), **env) -> nbformat.NotebookNode:
     cache = jax.config.jax_compilation_cache_dir or str(REPO / ".jax_cache")
     env = {nbu.SMALL_ENV: "1", "JAX_COMPILATION_CACHE_DIR": cache,
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5", **env}
     # the kernel must be this interpreter (the venv with gpsjax)
     check = f"import sys; assert sys.executable == {sys.executable!r}, sys.executable"
-    nb, _ = nbu.execute_notebook(NOTEBOOKS / name, cwd, env=env, prepend=[check])
+    nb, _ = nbu.execute_notebook(NOTEBOOKS / name, cwd, env=env, prepend=[check], append=append)
     return nb
 
 
@@ -215,23 +215,31 @@ def _fake_results(rng, n: int, iterations: int = 5, N: int = 3) -> dict:
     }
 
 
-@pytest.mark.parametrize("ablation", [True, False])
-def test_03_results(tmp_path, ablation):
+def test_03_results(tmp_path):
+    """With both ablation runs the notebook draws the ablation; then, in the same kernel (one
+    kernel's start and imports, not two), its ablation cell again with the n = 1 run gone
+    skips it and names the missing run."""
     rng = np.random.default_rng(3)
     paths = {}
     for key, n in (("main", 4), ("n1", 1), ("n4", 4)):
         paths[key] = tmp_path / key / "results.json"
         paths[key].parent.mkdir()
         paths[key].write_text(json.dumps(_fake_results(rng, n)))
-    if not ablation:
-        paths["n1"].unlink()
     main = json.loads(paths["main"].read_text())
+    code = [c.source for c in nbformat.read(NOTEBOOKS / "03_results.ipynb", as_version=4).cells
+            if c.cell_type == "code"]
+    ablation_cell, = [src for src in code if "history ablation skipped" in src]
     nb = _execute("03_results.ipynb", tmp_path, GPSJAX_RESULTS=str(paths["main"]),
-                  GPSJAX_ABLATION_N1=str(paths["n1"]), GPSJAX_ABLATION_N4=str(paths["n4"]))
-    text = nbu.notebook_text(nb)
+                  GPSJAX_ABLATION_N1=str(paths["n1"]), GPSJAX_ABLATION_N4=str(paths["n4"]),
+                  append=[f"Path({str(paths['n1'])!r}).unlink()", ablation_cell])
+    *cells, again = [c for c in nb.cells if c.cell_type == "code"]
+    text = "".join(o.get("text", "") for c in cells for o in c.outputs)
     assert f"converged (all conditions within 10 g) at iteration: {main['converged_iteration']}" in text
     for r in main["iterations"]:
         assert f"{r['iteration']:5d} {r['mean_abs_error_g']:8.2f} {r['max_abs_error_g']:8.2f}" in text
-    assert ("history ablation skipped" in text) == (not ablation)
-    assert nbu.notebook_images(nb) == 3 + ablation  # Figure 3 (a) and (b), generalization (+ the ablation)
+    assert "history ablation skipped" not in text
+    # Figure 3 (a) and (b), generalization, the ablation; the cell run again draws nothing
+    assert nbu.notebook_images(nb) == 4
+    assert [o.get("text", "") for o in again.outputs] == [
+        f"history ablation skipped: no results for n = 1 ({paths['n1']})\n"]
     assert "pour animation skipped" in text and "not a run directory" in text  # results.json alone

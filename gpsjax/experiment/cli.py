@@ -11,6 +11,7 @@ from typing import Optional
 
 import typer
 
+import gpsjax
 from gpsjax.config import RigConfig, TaskConfig
 from gpsjax.experiment.configs import MANY_SEEDS, apply_overrides, validate
 from gpsjax.experiment.loop import NonFiniteError, run_experiment
@@ -136,6 +137,7 @@ def main(
 ) -> None:
     """Run guided policy search on the pouring rig, write the results, the figures and
     checkpoints to OUT, and print a summary. Bad values fail before anything is written."""
+    gpsjax.tune_gc()
     try:
         rig_cfg, task_cfg, gps_cfg = _configs(cup_radius, cup_height, scale_window_min, scale_window_max,
                                               scale_noise, horizon, rate_hz, conditions, fill_min, fill_max,
@@ -158,7 +160,6 @@ def main(
     _summary(res, out)
     if animate:
         from gpsjax import animation
-
         typer.echo("animation in {} ({})".format(*animation.animate_run(out, seed)))
 
 
