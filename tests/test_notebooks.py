@@ -171,7 +171,9 @@ def _execute(name: str, cwd: Path, append=(), **env) -> nbformat.NotebookNode:
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.5", **env}
     # the kernel must be this interpreter (the venv with gpsjax)
     check = f"import sys; assert sys.executable == {sys.executable!r}, sys.executable"
-    nb, _ = nbu.execute_notebook(NOTEBOOKS / name, cwd, env=env, prepend=[check], append=append)
+    # and the collector tuned as in this process (conftest): 0.5-1.5 s less a kernel
+    tune = "import gpsjax; gpsjax.tune_gc()"
+    nb, _ = nbu.execute_notebook(NOTEBOOKS / name, cwd, env=env, prepend=[check, tune], append=append)
     return nb
 
 
