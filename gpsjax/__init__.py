@@ -49,9 +49,9 @@ def tune_gc(threshold0: int = 50_000) -> None:
     runs thousands of times in one trace, and each full collection walks every object alive,
     the imported jax, mujoco and flax included. ``gc.freeze()`` moves the objects alive now
     (call it after the imports) out of the collector's reach, and ``threshold0`` makes the
-    young collections rarer. Cycles are still collected, later. The tiny GPS iteration's
-    trace took 4.6 s instead of 6.5 s (2 cores, 3 rounds, 2026-12-25;
-    ``experiments/bench_trace.py`` times the default one). Not done on import: a process's
+    young collections rarer. Cycles are still collected, later. The default GPS iteration
+    traced 1.30x faster and lowered 1.25x faster (BENCHMARKS.md, ``experiments/bench_trace.py
+    --name trace_gc``); the compiled programs are the same. Not done on import: a process's
     collector is its program's choice. Once a process: a later call (the tests call the CLI
     in-process) changes nothing, so what later calls' callers made is still collected.
     """

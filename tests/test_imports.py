@@ -165,30 +165,25 @@ def test_the_gpu_flags_are_added_unless_the_user_chose():
         assert env == before
 
 
-def test_importing_gpsjax_sets_the_flags_before_the_backend_starts():
-    """In a fresh interpreter the flags are in XLA_FLAGS once gpsjax is imported, and the
-    backend (the CPU here, which ignores GPU flags) still starts and computes."""
-    code = ("import os, gpsjax, jax.numpy as jnp; "
-            "assert gpsjax.GPU_XLA_FLAGS in os.environ['XLA_FLAGS']; print(float(jnp.ones(3).sum()))")
+def test_importing_gpsjax_sets_the_flags_before_the_backend_starts_and_tune_gc():
+    """In a fresh interpreter (one, for both checks: each start imports JAX) the flags are in
+    XLA_FLAGS once gpsjax is imported, and the backend (the CPU here, which ignores GPU flags)
+    still starts and computes. And Python's collector: importing gpsjax leaves it as it was;
+    tune_gc() freezes what is alive and raises the young threshold; a second call changes
+    nothing; a threshold below 1 is refused by name."""
+    code = ("import gc, os, gpsjax, jax.numpy as jnp\n"
+            "assert gpsjax.GPU_XLA_FLAGS in os.environ['XLA_FLAGS']; x = float(jnp.ones(3).sum())\n"
+            "t0 = gc.get_threshold(); gpsjax.tune_gc(); t1 = gc.get_threshold()\n"
+            "frozen = gc.get_freeze_count(); gpsjax.tune_gc(999); t2 = gc.get_threshold()\n"
+            "try:\n gpsjax.tune_gc(0); bad = None\nexcept ValueError as e:\n bad = str(e)\n"
+            "print(repr((x, t0, t1, t2, frozen > 0, bad)))")
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "GPSJAX_XLA_DEFAULTS")}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                          cwd=PKG.parent)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "3.0"
-
-
-def test_tune_gc_raises_the_threshold_once_and_names_a_bad_value():
-    """In a fresh interpreter: importing gpsjax leaves Python's collector as it was;
-    tune_gc() freezes what is alive and raises the young threshold; a second call changes
-    nothing; a threshold below 1 is refused by name."""
-    code = ("import gc, gpsjax; t0 = gc.get_threshold(); gpsjax.tune_gc(); t1 = gc.get_threshold(); "
-            "frozen = gc.get_freeze_count(); gpsjax.tune_gc(999); t2 = gc.get_threshold()\n"
-            "try:\n gpsjax.tune_gc(0); bad = None\nexcept ValueError as e:\n bad = str(e)\n"
-            "print(repr((t0, t1, t2, frozen > 0, bad)))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=PKG.parent)
-    assert out.returncode == 0, out.stderr
     import ast
-    t0, t1, t2, frozen, bad = ast.literal_eval(out.stdout.strip().splitlines()[-1])
+    x, t0, t1, t2, frozen, bad = ast.literal_eval(out.stdout.strip().splitlines()[-1])
+    assert x == 3.0
     assert t0 == (700, 10, 10) and t1 == t2 == (50_000, 20, 20) and frozen
     assert bad is not None and "threshold0=0" in bad
 

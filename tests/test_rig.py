@@ -131,23 +131,27 @@ def test_wrist_tracks_velocity_and_stops_at_joint_limit():
     model = RIG.model
     d = mjx.make_data(model)
 
+    @jax.jit
     def run(d, u, water_g, n):
-        return jax.lax.scan(lambda d, _: (wrist.step(model, d, u, water_g, cfg), (d.qvel[0], d.actuator_force[0])),
-                            d, None, length=n)
+        """n physics steps (n traced: one program for the three phases) -> (the state after
+        them, the last step's input velocity, max |actuator force| over the steps' inputs)."""
+        def body(_, c):
+            d, _, f = c
+            return wrist.step(model, d, u, water_g, cfg), d.qvel[0], jnp.maximum(f, jnp.abs(d.actuator_force[0]))
+        return jax.lax.fori_loop(0, n, body, (d, d.qvel[0], jnp.zeros_like(d.actuator_force[0])))
 
-    run = jax.jit(run, static_argnums=3)
-    d1, (qv, _) = run(d, 0.4, 0.0, 100)  # 1 s, empty cup
-    assert float(qv[-1]) == pytest.approx(0.4, abs=1e-3)
+    d1, qv, _ = run(d, 0.4, 0.0, 100)  # 1 s, empty cup
+    assert float(qv) == pytest.approx(0.4, abs=1e-3)
     # loaded by 300 g of water: tracked within the load torque / kv
     d1 = d1.replace(qvel=jnp.zeros_like(d1.qvel))
-    d2, (qv, f) = run(d1, 0.0, 300.0, 50)
+    d2, qv, f = run(d1, 0.0, 300.0, 50)
     load = float(wrist.water_torque(d2.qpos[0], 300.0, cfg))
-    assert float(qv[-1]) == pytest.approx(load / cfg.actuator_kv, rel=0.05)
-    assert float(jnp.max(jnp.abs(f))) <= cfg.torque_limit + 1e-9
+    assert float(qv) == pytest.approx(load / cfg.actuator_kv, rel=0.05)
+    assert float(f) <= cfg.torque_limit + 1e-9
     # full speed into the upper joint limit: it stops there
-    d3, (qv, _) = run(d2, 1.0, 0.0, 500)
+    d3, qv, _ = run(d2, 1.0, 0.0, 500)
     assert float(d3.qpos[0]) == pytest.approx(cfg.joint_max, abs=0.02)
-    assert abs(float(qv[-1])) < 0.02
+    assert abs(float(qv)) < 0.02
 
 
 def test_torque_limit_binds():
