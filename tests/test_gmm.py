@@ -342,3 +342,21 @@ def test_every_em_carry_starts_computed_from_the_data(mixture_data, tol):
     assert len(carries) >= 6
     free = [i for i, v in enumerate(carries) if isinstance(v, jax.extend.core.Literal) or v not in depends]
     assert free == [], free
+
+
+def test_components_from_counts_the_components_from_one_there():
+    """components_from = P: one component at P points, one more every
+    min_samples_per_component beyond (the count against its closed form), all K past that."""
+    rng = np.random.default_rng(13)
+    x = rng.normal(size=(250, 3))
+    w = np.zeros(250)
+    for n_valid, expect in [(50, 1), (90, 1), (129, 1), (130, 2), (170, 3), (250, 4)]:
+        w[:] = 0.0
+        w[:n_valid] = 1.0
+        gmm, _ = fit(x, jax.random.key(12), num_components=4, num_iters=5, ridge=1e-6, weights=w,
+                     min_samples_per_component=40.0, components_from=90.0)
+        assert expect == min(4, max(1, (n_valid - 90) // 40 + 1))
+        assert np.count_nonzero(np.asarray(gmm.weights)) == expect, n_valid
+        assert np.all(np.isfinite(np.asarray(gmm.covs)))
+    with pytest.raises(ValueError, match="components_from"):
+        fit_gmm(x, jax.random.key(0), 2, 3, 1e-6, components_from=-1.0)

@@ -25,7 +25,10 @@ Choices (documented because the numbers mix grams, 0..400, with radians):
   components the data cannot support: only the first
   ``clip(floor(sum(w) / min_samples_per_component), 1, K)`` components are used
   (a traced number, so one compiled program serves a growing buffer); the rest
-  get weight 0 and finite placeholder parameters.
+  get weight 0 and finite placeholder parameters. With ``components_from > 0``
+  the count starts at 1 there and grows by one every ``min_samples_per_component``
+  points beyond: ``clip(floor((sum(w) - components_from) / min_samples_per_component)
+  + 1, 1, K)`` (GPS's first fit, whose points are fewest, then gets one component).
 - **Dead components** (an active component whose mass falls below 1/1000 of an
   even share, ``N_k <= 1e-3 sum(w) / K_active``) are re-seeded at a random valid
   row with the global covariance and an even share of the weight, never NaN.
@@ -193,6 +196,7 @@ def fit_gmm(
     weights: jax.Array | None = None,
     *,
     min_samples_per_component: float = 0.0,
+    components_from: float = 0.0,
     kmeans_iters: int = 10,
     tol: float = 0.0,
     init: GMM | None = None,
@@ -203,7 +207,8 @@ def fit_gmm(
     data: [N, D]; key: PRNG key; weights: [N] non-negative frequency weights (None = all 1,
     0 = masked out; at least one must be positive). ridge is relative to each dimension's
     spread (see the module docstring). min_samples_per_component > 0 caps the number of
-    active components at sum(weights) / min_samples_per_component.
+    active components at sum(weights) / min_samples_per_component; components_from > 0
+    (with it) counts them from 1 at that total weight (the module docstring).
 
     tol > 0 stops EM once an iteration raises the weighted mean log-likelihood by less
     than tol (scikit-learn's test; a re-seed, which may lower it, never stops it), after
@@ -218,9 +223,10 @@ def fit_gmm(
     mixture); iterations: [] int32, the EM iterations run.
     """
     _check_hyperparameters(num_components, num_iters, ridge, min_samples_per_component, kmeans_iters, tol)
+    _check_positive("components_from", components_from, allow_zero=True)
     x, w, valid, dtype = _weighted_data(data, weights)
     K = num_components
-    num_active, active = _active_components(jnp.sum(w), K, min_samples_per_component, dtype)
+    num_active, active = _active_components(jnp.sum(w), K, min_samples_per_component, dtype, components_from)
     center, scale, z, global_cov = _standardized(x, w, valid, ridge)
 
     # All the randomness in one draw (each random-number call costs compile time).
@@ -250,11 +256,14 @@ def _check_hyperparameters(num_components, num_iters, ridge, min_samples_per_com
     _check_positive("tol", tol, allow_zero=True)
 
 
-def _active_components(W, K: int, min_samples_per_component, dtype):
+def _active_components(W, K: int, min_samples_per_component, dtype, components_from=0.0):
     """The components the total weight W supports (see the module docstring) ->
     (num_active: [] of dtype, active: [K] bool, the first num_active)."""
     msc = jnp.asarray(min_samples_per_component, dtype)
-    capped = jnp.clip(jnp.floor(W / jnp.where(msc > 0, msc, 1.0)), 1, K)
+    start = jnp.asarray(components_from, dtype)
+    per = jnp.where(msc > 0, msc, 1.0)
+    supported = jnp.where(start > 0, jnp.floor((W - start) / per) + 1, jnp.floor(W / per))
+    capped = jnp.clip(supported, 1, K)
     num_active = jnp.where(msc > 0, capped, K).astype(dtype)
     return num_active, jnp.arange(K) < num_active
 

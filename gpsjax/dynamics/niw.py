@@ -100,6 +100,9 @@ class DynamicsConfig:
     prior_weighting: "paper" or "responsibility" (see the module docstring).
     min_samples_per_component: use only floor(points / this) components (at least 1), so
     a handful of rollouts gets one global Gaussian prior; 0 = always all K.
+    components_from: > 0: count the components from 1 at this many points instead, one
+    more every min_samples_per_component points beyond (gpsjax.dynamics.gmm); set to the
+    first fit's points (initial rollouts x T) it gives that fit one Gaussian. 0 = off.
     max_gmm_points: fit the mixture on a random subset of at most this many valid points
     (None = all). kmeans_iters: Lloyd iterations of the EM initialization.
     mean: the Gaussian's mean that F, f are conditioned from: "posterior" (the paper's,
@@ -120,6 +123,7 @@ class DynamicsConfig:
     shared_prior: bool = False
     prior_weighting: str = "paper"
     min_samples_per_component: float = 40.0
+    components_from: float = 0.0
     max_gmm_points: int | None = None
     kmeans_iters: int = 10
     mean: str = "posterior"
@@ -128,7 +132,7 @@ class DynamicsConfig:
         check_ints(self, ("num_components", "em_iters", "em_iters_warm"))
         check_ints(self, ("kmeans_iters",), lo=0)
         check_numbers(self, ("gmm_ridge", "sigma_ridge", "m", "n0"))
-        check_numbers(self, ("min_samples_per_component", "em_tol"), positive=False)
+        check_numbers(self, ("min_samples_per_component", "em_tol", "components_from"), positive=False)
         check_bools(self, ("shared_prior",))
         check_choice(self, "prior_weighting", PRIOR_WEIGHTINGS)
         check_choice(self, "mean", MEANS)
@@ -261,6 +265,7 @@ def fit_gmm_on_points(points: jax.Array, pw: jax.Array, key: jax.Array, config: 
         config.gmm_ridge,
         pw,
         min_samples_per_component=config.min_samples_per_component,
+        components_from=config.components_from,
         kmeans_iters=config.kmeans_iters,
         tol=config.em_tol,
         init=init,
