@@ -343,6 +343,7 @@ def test_gps_sizes_stay_finite():
         ("mean", "median"),
         ("max_gmm_points", 0),
         ("min_samples_per_component", -1.0),
+        ("components_from", -1.0),
         ("shared_prior", 1),
     ],
 )
@@ -429,3 +430,18 @@ def test_history_block_must_divide_dx(small_problem):
     gmm, *_ = prior_gmm(X, U, mask, jax.random.key(1), config=SMALL)
     with pytest.raises(ValueError, match="block=2"):
         fit_dynamics_from_gmm(X, U, mask, gmm, SMALL, block=2)
+
+
+def test_components_from_gives_the_first_fit_one_gaussian():
+    """DynamicsConfig.components_from reaches the prior's mixture: at components_from points
+    one active component; 2 x min_samples_per_component points later, three."""
+    rng = np.random.default_rng(21)
+    M, T, dx, du = 6, 10, 3, 1
+    X, U = rng.normal(size=(M, T + 1, dx)), rng.normal(size=(M, T, du))
+    cfg = DynamicsConfig(num_components=4, em_iters=3, min_samples_per_component=10.0, components_from=40.0)
+    active = []
+    for m in (4, 6):  # 40 and 60 points (T = 10 each)
+        mask = (np.arange(M) < m).astype(float)
+        gmm, *_ = prior_gmm(X, U, mask, jax.random.key(2), config=cfg)
+        active.append(int(np.count_nonzero(np.asarray(gmm.weights))))
+    assert active == [1, 3]
