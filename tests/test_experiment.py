@@ -956,7 +956,7 @@ def test_upgrade_config_reads_absent_fields_as_before_them():
     old = {"rig": {}, "task": {"history": 2}, "gps": {"lam": 3.0, "dynamics": {"m": 2.0}}}
     new = ex.upgrade_config(old)
     assert new["gps"]["sample_held"] is False and new["gps"]["exact_history"] is False
-    assert new["gps"]["dynamics"] == {"m": 2.0, "mean": "posterior"}
+    assert new["gps"]["dynamics"] == {"m": 2.0, "mean": "posterior", "components_from": 0.0}
     assert new["gps"]["history"] == 2 and "history" not in new["task"]
     assert old["gps"]["dynamics"] == {"m": 2.0}  # the input is not changed
     kept = ex.upgrade_config({"task": {}, "gps": {"dynamics": {"mean": "empirical"}, "sample_held": True}})

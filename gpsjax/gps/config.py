@@ -14,7 +14,8 @@ STEP_RULES = ("kl", "legacy")
 # when the algorithm ran without them (read by scripts that rebuild a GPSConfig from JSON).
 ABSENT_FIELDS = {"sample_held": False, "exact_history": False, "dynamics.mean": "posterior",
                  "relative_labels": False, "reject_predicted_worse": False,
-                 "policy_fit.sample_dtype": "float64", "policy_fit.step_dtype": "float64"}
+                 "policy_fit.sample_dtype": "float64", "policy_fit.step_dtype": "float64",
+                 "dynamics.components_from": 0.0}
 
 
 @dataclasses.dataclass(frozen=True)
