@@ -59,15 +59,16 @@ def tune_gc(threshold0: int = 50_000) -> None:
 
     if threshold0 < 1:
         raise ValueError(f"threshold0={threshold0}: must be >= 1")
+    global _gc_tuned
     if _gc_tuned:
         return
-    _gc_tuned.append(threshold0)
+    _gc_tuned = True
     gc.collect()  # (so that no garbage of the imports is frozen for good)
     gc.freeze()
     gc.set_threshold(threshold0, 20, 20)
 
 
-_gc_tuned: list = []  # tune_gc's threshold, once it ran
+_gc_tuned = False  # whether tune_gc ran in this process
 
 
 def __getattr__(name):

@@ -120,8 +120,8 @@ def execute_notebook(path, cwd, *, env=None, timeout_s: float = 900.0, prepend=(
 
     path: the .ipynb; cwd: the kernel's working directory; env: variables added to this
     process's environment for the kernel (e.g. {SMALL_ENV: "1"}); prepend, append: source of
-    code cells run first, and last (in the same kernel: e.g. a cell again, after a change). The kernelspec's "python" is this interpreter (jupyter_client
-    substitutes sys.executable). Raises nbclient's CellExecutionError when a cell raises.
+    code cells run first, and last (in the same kernel: e.g. a cell again, after a change).
+    The kernelspec's "python" is this interpreter (jupyter_client substitutes sys.executable). Raises nbclient's CellExecutionError when a cell raises.
     Returns (the executed notebook, its wall time in seconds).
     """
     import time

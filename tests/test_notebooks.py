@@ -234,12 +234,12 @@ def test_03_results(tmp_path):
     nb = _execute("03_results.ipynb", tmp_path, GPSJAX_RESULTS=str(paths["main"]),
                   GPSJAX_ABLATION_N1=str(paths["n1"]), GPSJAX_ABLATION_N4=str(paths["n4"]),
                   append=[f"Path({str(paths['n1'])!r}).unlink()", ablation_cell])
-    *cells, again = [c for c in nb.cells if c.cell_type == "code"]
-    text = "".join(o.get("text", "") for c in cells for o in c.outputs)
+    again = nb.cells[-1]
+    text = nbu.notebook_text(nb)
     assert f"converged (all conditions within 10 g) at iteration: {main['converged_iteration']}" in text
     for r in main["iterations"]:
         assert f"{r['iteration']:5d} {r['mean_abs_error_g']:8.2f} {r['max_abs_error_g']:8.2f}" in text
-    assert "history ablation skipped" not in text
+    assert text.count("history ablation skipped") == 1  # the appended cell's alone (below)
     # Figure 3 (a) and (b), generalization, the ablation; the cell run again draws nothing
     assert nbu.notebook_images(nb) == 4
     assert [o.get("text", "") for o in again.outputs] == [

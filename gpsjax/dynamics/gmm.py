@@ -222,8 +222,8 @@ def fit_gmm(
     past an early stop holding the final value (loglik[-1] is that of the returned
     mixture); iterations: [] int32, the EM iterations run.
     """
-    _check_hyperparameters(num_components, num_iters, ridge, min_samples_per_component, kmeans_iters, tol)
-    _check_positive("components_from", components_from, allow_zero=True)
+    _check_hyperparameters(num_components, num_iters, ridge, min_samples_per_component, components_from,
+                           kmeans_iters, tol)
     x, w, valid, dtype = _weighted_data(data, weights)
     K = num_components
     num_active, active = _active_components(jnp.sum(w), K, min_samples_per_component, dtype, components_from)
@@ -246,12 +246,14 @@ def fit_gmm(
     return (gmm, ll, iters) if return_iterations else (gmm, ll)
 
 
-def _check_hyperparameters(num_components, num_iters, ridge, min_samples_per_component, kmeans_iters, tol):
+def _check_hyperparameters(num_components, num_iters, ridge, min_samples_per_component, components_from,
+                           kmeans_iters, tol):
     """fit_gmm's hyperparameters checked (ValueError naming the bad one)."""
     _check_positive("num_components", num_components, integer=True)
     _check_positive("num_iters", num_iters, integer=True)
     _check_positive("ridge", ridge)
     _check_positive("min_samples_per_component", min_samples_per_component, allow_zero=True)
+    _check_positive("components_from", components_from, allow_zero=True)
     _check_positive("kmeans_iters", kmeans_iters, integer=True, allow_zero=True)
     _check_positive("tol", tol, allow_zero=True)
 
