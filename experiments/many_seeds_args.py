@@ -1,6 +1,6 @@
 """Print `pour.py --many-seeds`'s settings as --set arguments, for the GPU scripts
-(device_ab_1024.sh, device_speed.sh), on the last line of stdout: importing MJX without
-mujoco-warp prints a line to stdout first ("Failed to import warp")."""
+(device_ab_1024.sh, device_speed.sh), on the last line of stdout (the scripts read that line:
+before gpsjax.rig dropped it, importing MJX without Warp printed "Failed to import warp" first)."""
 
 from gpsjax.experiment.configs import MANY_SEEDS
 

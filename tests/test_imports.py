@@ -137,14 +137,26 @@ def test_no_file_or_function_in_the_package_is_too_long():
 
 def test_importing_the_library_loads_no_cli_package():
     """Every library module imported in a fresh interpreter (one, for both packages: each
-    start imports JAX and MuJoCo) loads neither of the CLI's first two packages."""
+    start imports JAX and MuJoCo) loads neither of the CLI's first two packages, and prints
+    nothing: not MJX's notice that the optional Warp backend is absent (gpsjax.rig drops it)."""
     names = [n for n in MODULES if n not in CLI_MODULES]
     packages = CLI_PACKAGES[:2]
     code = ("import sys\n" + "".join(f"import {n}\n" for n in names)
             + f"print({{p: p in sys.modules for p in {packages!r}}})")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=PKG.parent, check=True)
-    assert out.stdout.strip().splitlines()[-1] == repr({p: False for p in packages})
+    assert out.stdout.splitlines() == [repr({p: False for p in packages})]
+
+
+def test_the_warp_notice_alone_is_dropped():
+    """gpsjax.rig drops exactly MJX's two Warp lines from its import's output, and keeps
+    every other line, in order, with its line ends."""
+    from gpsjax.rig import without_warp_notice
+
+    text = ("a\nFailed to import warp: No module named 'warp'\nb: Failed to import warp\n"
+            "Failed to import mujoco_warp: No module named 'warp'\nc")
+    assert without_warp_notice(text) == "a\nb: Failed to import warp\nc"
+    assert without_warp_notice("") == ""
 
 
 def test_the_gpu_flags_are_added_unless_the_user_chose():
