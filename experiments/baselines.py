@@ -24,6 +24,7 @@ from gpsjax.config import RigConfig, TaskConfig, check_compatible
 from gpsjax.evaluate import (baseline_controllers, error_table, flow_markdown, flow_rows, run_controller,
                              time_to_target)
 from gpsjax.rig.rig import make_rig
+from gpsjax.experiment.cli import script_start
 
 app = typer.Typer(add_completion=False, rich_markup_mode=None)
 LABELS = {"PID": "PID on the delayed reading", "OnsetPour": "Onset pour (hand-tuned)"}
@@ -58,6 +59,7 @@ def main(
 ) -> None:
     """Roll out the PID baseline (the paper's initial controller) and the hand-tuned
     onset-pour baseline and print their errors."""
+    script_start()  # the collector and the compilation cache, as pour.py's
     try:
         rig_cfg, task_cfg = configs(overrides or ())
     except ValueError as e:

@@ -82,6 +82,7 @@ from gpsjax.control.ilqg import rollout as ilqg_rollout
 from gpsjax.evaluate import draw_keys
 from gpsjax.gps import GPSConfig
 from gpsjax.rig.rig import make_rig, rollout
+from gpsjax.experiment.cli import script_start
 
 app = typer.Typer(add_completion=False, rich_markup_mode=None)
 
@@ -434,6 +435,7 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
     model's one-step error on the rollouts it fitted and on the new ones."""
     # a bad --refit or --probe fails before the checkpoint is restored (and the programs built):
     # its form before the run's config is read, its values against that config
+    script_start()  # the collector and the compilation cache, as pour.py's
     options = [(o, t) for o, t in (("--refit", refit), ("--probe", probe)) if t is not None]
     for option, text in options:
         field_values(text, option)

@@ -27,7 +27,7 @@ import gpsjax  # noqa: F401  (float64)
 from gpsjax.config import check_compatible
 from gpsjax.evaluate import baseline_controllers, compare_controllers, comparison_table
 from gpsjax.experiment import TOLERANCE_G, _diff, apply_overrides, config_to_json, versions, write_json
-from gpsjax.experiment.cli import _bad
+from gpsjax.experiment.cli import _bad, script_start
 
 app = typer.Typer(add_completion=False, rich_markup_mode=None,
                   help="Evaluate a trained GPS policy beside the PID and onset-pour baselines.")
@@ -160,6 +160,7 @@ def main(
 ) -> None:
     """Roll the saved policy of RUN_DIR and both baselines out on the same fills and delay
     draws; print the table and write evaluation.json (+ the figure, + the animation)."""
+    script_start()  # the collector and the compilation cache, as pour.py's
     from gpsjax.animation import RENDER_MODES
     from gpsjax.rig.rig import make_rig
     from gpsjax.trained import load_policy, run_config

@@ -23,6 +23,7 @@ import typer
 import gpsjax  # noqa: F401  (float64)
 from gpsjax.evaluate import baseline_controllers, compare_controllers
 from gpsjax.experiment import TOLERANCE_G, eval_fill_values, mean_interval, write_json
+from gpsjax.experiment.cli import script_start
 
 app = typer.Typer(add_completion=False, rich_markup_mode=None)
 
@@ -79,6 +80,7 @@ def main(
     out: Optional[Path] = typer.Option(None, help="Output directory (default: RUN_DIR/evaluation)."),
 ) -> None:
     """Evaluate every seed of RUN_DIR beside PID and the onset pour; print and write the table."""
+    script_start()  # the collector and the compilation cache, as pour.py's
     from gpsjax.rig.rig import make_rig
     from gpsjax.trained import load_policy, run_config
 

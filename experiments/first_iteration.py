@@ -34,6 +34,7 @@ import gpsjax  # noqa: F401  (float64)
 from gpsjax import experiment as ex
 from gpsjax.config import RigConfig, TaskConfig
 from gpsjax.gps import GPSConfig
+from gpsjax.experiment.cli import script_start
 
 app = typer.Typer(add_completion=False)
 COLUMNS = ("ilqg_cost_before", "ilqg_cost_after", "kl", "predicted_improvement", "policy_loss")
@@ -100,6 +101,7 @@ def main(seeds: int = typer.Option(10, min=1, help="Seeds, vmapped."),
                                             help="A row per condition, not the maximum over them."),
          model: bool = typer.Option(False, "--model", help="Per condition, the fitted model's and the new "
                                     "gains' stability (implies --per-condition).")) -> None:
+    script_start()  # the collector and the compilation cache, as pour.py's
     per_condition = per_condition or model
     rig_cfg, task_cfg, gps_cfg = ex.apply_overrides(RigConfig(), TaskConfig(), GPSConfig(), set_)
     progs = ex.build_programs(rig_cfg, task_cfg, gps_cfg, seeds)

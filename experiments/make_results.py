@@ -29,6 +29,7 @@ from gpsjax.tasks.pouring import baseline_controllers
 from gpsjax.evaluate import run_controller
 from gpsjax.experiment import summarize, upgrade_config
 from gpsjax.rig.rig import make_rig
+from gpsjax.experiment.cli import script_start
 
 PAPER = {"converged": "33 (from then on)", "std": "23", "final": "within 10 g (all 10)", "gen": "not measured"}
 
@@ -151,6 +152,7 @@ def update(path: Path, parts, baseline_seed: int) -> str:
 
 
 def main():
+    script_start()  # the collector and the compilation cache, as pour.py's
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--main", default="runs/pour")
     p.add_argument("--ablation", default="runs/ablation_n1")

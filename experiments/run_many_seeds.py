@@ -16,9 +16,11 @@ from gpsjax.config import RigConfig, TaskConfig  # noqa: E402
 from gpsjax.experiment import run_experiment  # noqa: E402
 from gpsjax.experiment.configs import MANY_SEEDS, apply_overrides  # noqa: E402
 from gpsjax.gps import GPSConfig  # noqa: E402
+from gpsjax.experiment.cli import script_start  # noqa: E402
 
 
 def main():
+    script_start()  # the collector and the compilation cache, as pour.py's
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("out")
     p.add_argument("--seeds", type=int, default=1024)

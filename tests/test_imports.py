@@ -210,3 +210,20 @@ def test_the_cli_tunes_the_collector_first(monkeypatch):
     monkeypatch.setattr(gpsjax, "tune_gc", lambda *a: calls.append(a))
     r = CliRunner().invoke(ex.app, ["--iterations", "0"])
     assert r.exit_code != 0 and "iterations" in r.output and calls == [()]
+
+
+# the experiment scripts that trace or run programs outside pour.py
+SCRIPTS = ("evaluate", "evaluate_seeds", "diagnose", "baselines", "first_iteration", "make_results",
+           "run_many_seeds")
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_the_scripts_start_as_the_cli_does(name):
+    """Each script's main begins (after its docstring) with gpsjax.experiment.cli.script_start():
+    the collector tuned and the compilation cache on, as pour.py's runs have them."""
+    path = PKG.parent / "experiments" / f"{name}.py"
+    main = next(n for n in ast.parse(path.read_text()).body if isinstance(n, ast.FunctionDef) and n.name == "main")
+    body = main.body[1:] if isinstance(main.body[0], ast.Expr) and isinstance(main.body[0].value, ast.Constant) else main.body
+    call = body[0].value if isinstance(body[0], ast.Expr) else None
+    assert isinstance(call, ast.Call) and getattr(call.func, "id", None) == "script_start", \
+        f"experiments/{name}.py: main's first statement is not script_start()"

@@ -163,6 +163,16 @@ def main(
         typer.echo("animation in {} ({})".format(*animation.animate_run(out, seed)))
 
 
+def script_start(cache_dir: Optional[Path] = None) -> Optional[str]:
+    """What the CLI does before its work, for the experiment scripts beside it (evaluate.py,
+    evaluate_seeds.py, diagnose.py, baselines.py, ...): Python's collector tuned
+    (gpsjax.tune_gc) and JAX's persistent compilation cache on in cache_dir (default the
+    CLI's, default_cache_dir()), so that a script's second run loads its programs instead of
+    compiling them. -> the cache folder."""
+    gpsjax.tune_gc()
+    return use_compilation_cache(cache_dir or default_cache_dir())
+
+
 def _configs(cup_radius, cup_height, scale_window_min, scale_window_max, scale_noise, horizon, rate_hz,
              conditions, fill_min, fill_max, target, history, inner_steps, overrides):
     """The options' configs, with the --set overrides applied."""
