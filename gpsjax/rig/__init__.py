@@ -25,9 +25,11 @@ def _import_mjx() -> None:
     if "mujoco.mjx" in sys.modules:  # imported already: it prints nothing again
         return
     out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        import mujoco.mjx  # noqa: F401
-    sys.stdout.write(without_warp_notice(out.getvalue()))
+    try:
+        with contextlib.redirect_stdout(out):
+            import mujoco.mjx  # noqa: F401
+    finally:  # a failed import's output too
+        sys.stdout.write(without_warp_notice(out.getvalue()))
 
 
 _import_mjx()
