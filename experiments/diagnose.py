@@ -54,6 +54,14 @@ delay across the fitted rollouts is what keeps the model from the rig's answer t
 `--per-t 0,1` adds those seeds' shared-window fits per timestep, beside the true flow and its
 spread over the rollouts.
 
+    python experiments/diagnose.py runs/pour --reach
+
+prints per seed how far the checkpoint's plans (the iLQG trajectories its controllers follow)
+lie from the rollouts the iteration fitted its dynamics on, in those rollouts' own spread at
+each t (z = |plan - their mean| / their sd), beside the same for the state's nominals (the
+newest noise-free rollouts, of the policy kept): whether a plan leaves the region where its
+local model was fitted.
+
     python experiments/diagnose.py runs/pour --initial
 
 rebuilds every seed's initial policy (init's clone of the initial controller) and prints its
@@ -156,6 +164,56 @@ def response_stats(rows) -> tuple[float, float]:
     rows = np.asarray(rows).reshape(-1, 4)
     act, pred = rows[:, 1] - rows[:, 0], rows[:, 3] - rows[:, 2]
     return float(np.corrcoef(pred, act)[0, 1]), float(np.polyfit(pred, act, 1)[0])
+
+
+def plan_reach(X, U, X_plan, U_plan, floor: float = 1e-3):
+    """How far a plan goes from the rollouts it was planned on, in their own spread. X: [R, T+1,
+    dx], U: [R, T, du] the fitted rollouts; X_plan: [T+1, dx], U_plan: [T, du] -> (z_u: [T],
+    z_a: [T+1], d_u: [T]): |plan - the rollouts' mean| over their sd across the rollouts, of
+    the command u[0] and of the newest angle x[0], at each t, and |u plan - mean| itself (rad/s).
+    The sd is floored at `floor` (rad/s, rad): where the rollouts agree (a saturated command,
+    the upright start) a plan off them by 1e-3 is one sd off, not infinitely many."""
+    def z(a, p):
+        return jnp.abs(p - a.mean(0)) / jnp.maximum(a.std(0), floor)
+    return z(U[..., 0], U_plan[:, 0]), z(X[..., 0], X_plan[:, 0]), jnp.abs(U_plan[:, 0] - U[..., 0].mean(0))
+
+
+def reach_row(zu_nom, zu, za, du) -> list[float]:
+    """One seed's --reach row from plan_reach's arrays over its conditions ([N, T] or [N, T+1]):
+    the median and largest z of the nominal's command and of the plan's, the median z of the
+    plan's angle, the median |u plan - mean| (rad/s) and the share of (condition, t) where the
+    plan's command lies beyond 3 sd of the rollouts'."""
+    return [float(np.median(zu_nom)), float(np.max(zu_nom)), float(np.median(zu)), float(np.max(zu)),
+            float(np.median(za)), float(np.median(du)), float(np.mean(zu > 3))]
+
+
+def print_reach(gps_cfg, state, step: int, new: int) -> None:
+    """--reach: per seed, how far the checkpoint's plans (the iteration's iLQG trajectories, the
+    controllers' means) and, for contrast, the state's nominals (the newest noise-free rollouts,
+    of the policy kept) lie from the rollouts the iteration's dynamics were fitted on."""
+    R = gps_cfg.fit_recent
+
+    @jax.jit
+    def per_seed(st):
+        newest = lambda A: gps.newest_rollouts(A, st.count, R + new)[:, new:]
+        X, U = newest(st.X), newest(st.U)
+        reach = jax.vmap(plan_reach)
+        zu_nom, _, _ = reach(X, U, st.nominal.X, st.nominal.U)
+        zu, za, du = reach(X, U, st.trajectory.X, st.trajectory.U)
+        return zu_nom, zu, za, du
+
+    typer.echo(f"checkpoint {step}: the plans and their nominals against the {R} rollouts fitted, per "
+               "(condition, t); z = |value - the rollouts' mean| / their sd across the rollouts (at "
+               "least 1e-3)\n")
+    typer.echo("| seed | nominal's command: median z | max z | plan's command: median z | max z | "
+               "plan's angle: median z | plan's command - mean: median (rad/s) | plan's command past 3 sd |\n"
+               "|---:|" + "---:|" * 7)
+    rows = []
+    for k in range(jax.tree.leaves(state)[0].shape[0]):
+        rows.append(reach_row(*(np.asarray(a) for a in per_seed(jax.tree.map(lambda a: a[k], state)))))
+        typer.echo(f"| {k} | " + " | ".join(f"{v:.2f}" for v in rows[-1][:-1]) + f" | {rows[-1][-1]:.0%} |")
+    m = np.mean(rows, axis=0)
+    typer.echo("| **mean** | " + " | ".join(f"**{v:.2f}**" for v in m[:-1]) + f" | **{m[-1]:.0%}** |")
 
 
 def refit_errors(state, gps_cfg, new: int, response, warm: bool = True):
@@ -430,12 +488,14 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
          fit_rollouts: Optional[int] = typer.Option(None, min=1, help="--same-delay: rollouts per "
                                                     "condition to fit (default the run's fit_recent)."),
          per_t: Optional[str] = typer.Option(None, metavar="SEEDS", help="--same-delay: also print "
-                                             "these seeds' (comma-separated) fits per timestep.")) -> None:
+                                             "these seeds' (comma-separated) fits per timestep."),
+         reach: bool = typer.Option(False, help="Print how far the plans and their nominals lie from "
+                                                "the rollouts fitted, in the rollouts' spread, instead.")) -> None:
     """Print, per seed: policy and controllers on the rig, the model's prediction, and the
     model's one-step error on the rollouts it fitted and on the new ones."""
+    script_start()  # the collector and the compilation cache, as pour.py's
     # a bad --refit or --probe fails before the checkpoint is restored (and the programs built):
     # its form before the run's config is read, its values against that config
-    script_start()  # the collector and the compilation cache, as pour.py's
     options = [(o, t) for o, t in (("--refit", refit), ("--probe", probe)) if t is not None]
     for option, text in options:
         field_values(text, option)
@@ -448,6 +508,8 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
     new = 1 + gps_cfg.samples_per_iteration + (0 if gps_cfg.sample_held else 1)
     if refit is not None:
         return print_refit(*parsed["--refit"], rig_cfg, task_cfg, gps_cfg, state, new, key_seed)
+    if reach:
+        return print_reach(gps_cfg, state, step, new)
     if initial:
         return print_initial(run_dir, rig_cfg, task_cfg, gps_cfg, state, step)
     if same_delay:

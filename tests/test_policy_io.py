@@ -526,6 +526,49 @@ def test_diagnose_per_t_rows_by_hand_and_bad_seeds():
             d.per_t_seeds(bad)
 
 
+def test_diagnose_reach_by_hand(run):
+    """--reach: plan_reach's z against NumPy on random rollouts and a plan (a column without
+    spread divides by the 1e-3 floor: 0 where the plan is on it, as every angle at t = 0),
+    reach_row's summary of hand-made z, and the table's row for the tiny run's checkpoint
+    against NumPy on the restored arrays."""
+    d = experiment_script("diagnose")
+    rng = np.random.default_rng(11)
+    R, T, dx = 5, 4, 3
+    X, U = rng.normal(size=(R, T + 1, dx)), rng.normal(size=(R, T, 1))
+    Xp, Up = rng.normal(size=(T + 1, dx)), rng.normal(size=(T, 1))
+    U[:, 0, 0] = 0.5  # no spread at t = 0
+    Up[1, 0] = U[:, 1, 0].mean()  # on the mean at t = 1
+    zu, za, du = (np.asarray(a) for a in d.plan_reach(*(jnp.asarray(a) for a in (X, U, Xp, Up))))
+    np.testing.assert_allclose(zu[2:], np.abs(Up[2:, 0] - U[:, 2:, 0].mean(0)) / U[:, 2:, 0].std(0), rtol=1e-12)
+    np.testing.assert_allclose(za, np.abs(Xp[:, 0] - X[..., 0].mean(0)) / X[..., 0].std(0), rtol=1e-12)
+    np.testing.assert_allclose(du, np.abs(Up[:, 0] - U[..., 0].mean(0)), rtol=1e-12, atol=1e-12)
+    assert zu[1] == pytest.approx(0.0, abs=1e-12) and zu[0] == pytest.approx(abs(Up[0, 0] - 0.5) / 1e-3)
+    z = np.array([[0.5, 4.0], [2.0, 3.5]])
+    assert d.reach_row(z, 2 * z, z, z) == pytest.approx([2.75, 4.0, 5.5, 8.0, 2.75, 2.75, 0.75])
+
+    out = run[0]
+    res = runner.invoke(d.app, [str(out), "--reach"])
+    assert res.exit_code == 0, res.output
+    row = next(line for line in res.output.splitlines() if line.startswith("| 0 |"))
+    _, _, gps_cfg, st, _ = d.load(out, None)
+    st = jax.tree.map(lambda a: np.asarray(a[0]), st)
+    new, R = 1 + gps_cfg.samples_per_iteration, gps_cfg.fit_recent
+    M = st.valid.shape[1]
+    want = []
+    for c in range(st.X.shape[0]):  # the R rollouts written before the newest `new`, by hand
+        slots = [(st.count[c] - 1 - new - j) % M for j in range(R)][::-1]
+        Xc, Uc = st.X[c, slots], st.U[c, slots]
+        want.append([np.abs(p - a.mean(0)) / np.maximum(a.std(0), 1e-3) for a, p in
+                     ((Uc[..., 0], st.nominal.U[c, :, 0]), (Uc[..., 0], st.trajectory.U[c, :, 0]),
+                      (Xc[..., 0], st.trajectory.X[c, :, 0]))]
+                    + [np.abs(st.trajectory.U[c, :, 0] - Uc[..., 0].mean(0))])
+    zn, zu, za, du = (np.stack([w[i] for w in want]) for i in range(4))
+    vals = d.reach_row(zn, zu, za, du)
+    cells = [c.strip() for c in row.strip("|").split("|")][1:]
+    assert [float(c) for c in cells[:-1]] == pytest.approx(vals[:-1], abs=0.006)
+    assert cells[-1] == f"{vals[-1]:.0%}"
+
+
 def test_diagnose_names_a_bad_refit_or_probe_before_restoring_the_run(tmp_path):
     """--refit and --probe check their values against the run's own configs (its config file)
     before the checkpoint is restored: a typo is what is reported, not a restore error."""
