@@ -62,6 +62,22 @@ each t (z = |plan - their mean| / their sd), beside the same for the state's nom
 newest noise-free rollouts, of the policy kept): whether a plan leaves the region where its
 local model was fitted.
 
+    python experiments/diagnose.py runs/pour --sensitivity 0.05
+
+prints per seed how the final error answers a command change at one step, u_t + delta alone,
+around each condition's nominal controls played open loop: on the rig by central differences,
+under the checkpoint's local model by its gradient; their correlation over (condition, t), the
+slope and norm ratio of the model's on the rig's, and how often their signs agree where the
+rig's answer matters: whether the model knows what the controls do.
+
+    python experiments/diagnose.py runs/pour --replan --fit-rollouts 40 [--open-loop]
+
+runs the next iteration's inner loop from the checkpoint twice, on the dynamics fit the run
+would make and on one refitted on that many new rollouts of the held policy (with --open-loop:
+of its nominal controls played with the run's noise, no feedback; --sensitivity takes the same
+two options), and plays each one's controllers and candidate policy on the rig beside the held
+policy: whether a better model makes a step that works.
+
     python experiments/diagnose.py runs/pour --initial
 
 rebuilds every seed's initial policy (init's clone of the initial controller) and prints its
@@ -149,13 +165,88 @@ def forecast_stats(dyn, X, U):
     return jnp.stack([rho, jnp.mean(jnp.abs(pred - X[:, -1, 1])), jnp.abs(jnp.mean(pred - X[:, -1, 1]))])
 
 
+def playback(rig, n: int, U, fill, key):
+    """The rig's Rollout of the controls U: [T, du] played open loop from `fill` (the history
+    policy that ignores its state): no delay draw moves its true error, only the readings."""
+    return rollout(rig, gps.history_policy(lambda x, t: U[t], n), jnp.zeros((n, 4)), fill, key)
+
+
+def playback_error(rig, n: int, U, fill, key):
+    """The rig's final true error (g) of the controls U: [T, du] played open loop from `fill`."""
+    return playback(rig, n, U, fill, key).error
+
+
+def forecast_error(dyn, x0, U):
+    """The model's forecast of the final error (-r_T) of U: [T, du] open loop from x0: [dx]."""
+    return -open_loop_forecast(dyn, x0, U)[-1, 1]
+
+
 def plan_response(rig, n: int, dyn, nominal, plan, fill, key):
     """One condition: [4] = (rig's final error of the nominal's controls, of the plan's, the
     model's open-loop forecast of each from the nominal's x_0). nominal, plan: Trajectory
     (X [T+1, dx], U [T, du]); dyn: its fitted dynamics."""
-    playback = lambda U: rollout(rig, gps.history_policy(lambda x, t: U[t], n), jnp.zeros((n, 4)), fill, key).error
-    forecast = lambda U: -open_loop_forecast(dyn, nominal.X[0], U)[-1, 1]
+    playback = lambda U: playback_error(rig, n, U, fill, key)
+    forecast = lambda U: forecast_error(dyn, nominal.X[0], U)
     return jnp.stack([playback(nominal.U), playback(plan.U), forecast(nominal.U), forecast(plan.U)])
+
+
+def control_sensitivity(rig, n: int, dyn, nominal, fill, key, delta: float):
+    """One condition: (rig [T], rig read [T], model [T]): the final error's change per unit
+    command u[0] at each t alone, around the nominal's controls (U [T, du]) played open loop;
+    the rig's by central differences of +-delta, of the true error and of the one the last
+    reading shows (-r_T, what the model forecasts: the scale's delay hides the last steps'
+    pour from it), and the model's (linear in U) by the gradient of its forecast of -r_T."""
+    T = nominal.U.shape[0]
+    bump = delta * jnp.eye(T, dtype=nominal.U.dtype)[:, :, None] * (jnp.arange(nominal.U.shape[1]) == 0)
+    both = lambda r: jnp.stack([r.error, -r.S[-1, 1]])
+    plus, minus = (jax.vmap(lambda d, s=s: both(playback(rig, n, nominal.U + s * d, fill, key)))(bump)
+                   for s in (1.0, -1.0))
+    g = (plus - minus) / (2 * delta)  # [T, 2]
+    model = jax.grad(lambda U: forecast_error(dyn, nominal.X[0], U))(nominal.U)[:, 0]
+    return g[:, 0], g[:, 1], model
+
+
+def sensitivity_row(g_rig, g_model) -> list[float]:
+    """One seed's --sensitivity row from control_sensitivity's [N, T] pair: the correlation of
+    the model's sensitivities with the rig's over (condition, t), the slope of the model's on the
+    rig's (least squares through 0), their norms' ratio (model / rig) and the share of the steps
+    that matter (|rig| at least a tenth of the condition's largest) where the signs agree."""
+    a, b = np.ravel(g_rig), np.ravel(g_model)
+    matter = np.abs(g_rig) >= 0.1 * np.abs(g_rig).max(axis=1, keepdims=True)
+    return [float(np.corrcoef(a, b)[0, 1]), float(a @ b / (a @ a)), float(np.linalg.norm(b) / np.linalg.norm(a)),
+            float(np.mean(np.sign(g_rig[matter]) == np.sign(g_model[matter])))]
+
+
+def print_sensitivity(rig_cfg, task_cfg, gps_cfg, state, step: int, key_seed: int, delta: float,
+                      fit: Optional[int] = None, open_loop: bool = False) -> None:
+    """--sensitivity: per seed, the checkpoint's local models' answer to a command change at one
+    step (the final error's derivative, around the nominal's controls, open loop) against the
+    rig's, by control_sensitivity: whether the models know what the controls do. With fit, the
+    models are refitted on that many new noisy rollouts of the held policy (fresh_fit) instead,
+    with open_loop on the nominal controls played with the same noise, without feedback."""
+    rig, n = make_rig(rig_cfg, task_cfg), gps_cfg.history
+    fills, key = jnp.asarray(task_cfg.fills), jax.random.PRNGKey(key_seed)
+
+    def per_seed(st):
+        dyn = st.dynamics if fit is None else fresh_fit(rig, gps_cfg, st, fills, jax.random.split(key, 3),
+                                                        False, fit, open_loop=open_loop)[0]
+        return jax.vmap(lambda d, nom, f: control_sensitivity(rig, n, d, nom, f, key, delta))(dyn, st.nominal, fills)
+
+    per_seed = jax.jit(per_seed)
+    model = ("the checkpoint's model" if fit is None else f"a model refitted on {fit} new rollouts of "
+             + ("the nominal controls, open loop, with the run's noise" if open_loop else "the held policy"))
+    typer.echo(f"checkpoint {step}: d(final error)/d(u_t) around the nominal's controls, open loop; the rig's "
+               f"by central differences of +-{delta:g} rad/s, {model}'s by its gradient\n")
+    head = "correlation | slope (model on rig) | norm ratio (model / rig) | signs agree where it matters"
+    typer.echo(f"| seed | true error: {head} | last reading's error: {head} |\n|---:|" + "---:|" * 8)
+    cell = lambda r: " | ".join(f"{v:.2f}" for v in r[:3]) + f" | {r[3]:.0%}"
+    rows = []
+    for k in range(jax.tree.leaves(state)[0].shape[0]):
+        g_true, g_read, g_model = [np.asarray(a) for a in per_seed(jax.tree.map(lambda a: a[k], state))]
+        rows.append(sensitivity_row(g_true, g_model) + sensitivity_row(g_read, g_model))
+        typer.echo(f"| {k} | {cell(rows[-1][:4])} | {cell(rows[-1][4:])} |")
+    m = np.mean(rows, axis=0)
+    typer.echo(f"| **mean** | {cell(m[:4])} | {cell(m[4:])} |")
 
 
 def response_stats(rows) -> tuple[float, float]:
@@ -185,6 +276,50 @@ def reach_row(zu_nom, zu, za, du) -> list[float]:
     plan's command lies beyond 3 sd of the rollouts'."""
     return [float(np.median(zu_nom)), float(np.max(zu_nom)), float(np.median(zu)), float(np.max(zu)),
             float(np.median(za)), float(np.median(du)), float(np.mean(zu > 3))]
+
+
+def print_replan(rig_cfg, task_cfg, gps_cfg, state, step: int, key_seed: int, draws: int, fit: int,
+                 open_loop: bool) -> None:
+    """--replan: per seed, the next iteration's inner loop (iLQG and the policy fits, from the
+    checkpoint's state and key) twice: on the dynamics fit the run would make, and on one refitted
+    on `fit` new rollouts of the held policy (fresh_fit; open_loop: of its nominal controls with
+    the run's noise, no feedback); each one's controllers and candidate policy on the rig under
+    `draws` delay draws, beside the held policy: whether a model that knows the controls' effect
+    makes a step that works."""
+    from gpsjax.tasks.pouring import make_pouring
+
+    problem = make_pouring(rig_cfg, task_cfg, gps_cfg).problem
+    rig, n = make_rig(rig_cfg, task_cfg), gps_cfg.history
+    fills, key = jnp.asarray(task_cfg.fills), jax.random.PRNGKey(key_seed)
+    dkeys = jnp.swapaxes(draw_keys(key_seed, draws, len(task_cfg.fills)), 0, 1)  # [N, D, 2]
+    errs = lambda pol, f, ks: jax.vmap(lambda k: rollout(rig, pol, jnp.zeros((n, 4)), f, k).error)(ks)
+    on_rig = lambda pol_of, *per_condition: jnp.mean(jnp.abs(jax.vmap(
+        lambda f, ks, *a: errs(pol_of(*a), f, ks))(fills, dkeys, *per_condition)))
+
+    @jax.jit
+    def per_seed(st):
+        k_dyn, k_fit = gps.iteration_keys(st)[:2]
+        run_dyn = gps.fit_dynamics(gps_cfg, st, k_dyn)[0]
+        refit = fresh_fit(rig, gps_cfg, st, fills, jax.random.split(key, 3), False, fit, open_loop=open_loop)[0]
+        out = [on_rig(lambda: gps.rig_policy(st.params, n))]
+        for dyn in (run_dyn, refit):
+            traj, ctrl, params, _, _, _ = gps.inner_loop(problem, gps_cfg, st, dyn, k_fit)
+            ctrl_pol = lambda c: gps.history_policy(lambda x, t: controller_mean(c, x, t), n)
+            out += [on_rig(ctrl_pol, ctrl), on_rig(lambda: gps.rig_policy(params, n)),
+                    jnp.mean(jnp.abs(traj.X[:, -1, 1]))]
+        return jnp.stack(out)
+
+    what = f"{fit} new rollouts of " + ("the nominal controls, open loop, with the run's noise" if open_loop
+                                        else "the held policy")
+    typer.echo(f"checkpoint {step}: the next iteration's inner loop on the run's fit and on a refit on {what}; "
+               f"mean |error| (g) on the rig over {draws} delay draws per condition, and the plans' forecast\n")
+    typer.echo("| seed | held policy | run's fit: controllers | candidate policy | plans' forecast | "
+               "refit: controllers | candidate policy | plans' forecast |\n|---:|" + "---:|" * 7)
+    rows = []
+    for k in range(jax.tree.leaves(state)[0].shape[0]):
+        rows.append(np.asarray(per_seed(jax.tree.map(lambda a: a[k], state))))
+        typer.echo(f"| {k} | " + " | ".join(f"{v:.2f}" for v in rows[-1]) + " |")
+    typer.echo("| **mean** | " + " | ".join(f"**{v:.2f}**" for v in np.mean(rows, axis=0)) + " |")
 
 
 def print_reach(gps_cfg, state, step: int, new: int) -> None:
@@ -365,6 +500,39 @@ def print_probe(path: str, values: list[str], rig_cfg, task_cfg, gps_cfg, state,
                    f"**{int(np.sum((cc < hc) & ev))} of {int(ev.sum())}** | **{int(kept.sum())} of {K}** |")
 
 
+def fresh_fit(rig, gps_cfg, st, fills, keys, shared: bool, fit: int, fresh: int = 0, open_loop: bool = False):
+    """One seed's state st: `fit` + `fresh` new noisy rollouts of the held policy per condition
+    (the run's exploration; delay windows drawn apart or, with shared, one per condition for all
+    of them) and the dynamics fitted on the first `fit` (the run's prior mixture, its buffer plus
+    them, fit_recent = fit) -> (dyn [N, ...], X [N, fit + fresh, T+1, dx], U [N, fit + fresh, T,
+    du], grams poured and wrist angles [N, fit + fresh, T+1]). keys: those of the rollouts, of
+    the shared windows and of the fit. open_loop: the rollouts play each condition's nominal
+    controls with the run's exploration noise instead of the held policy (no feedback: the
+    commands move apart from the states)."""
+    from gpsjax import history
+
+    n = gps_cfg.history
+    rho = gps_cfg.explore_corr  # the run's exploration, as collect draws it
+    carry0 = gps.policy_carry(n, 4, 1, rho)
+    N = fills.shape[0]
+    k_roll, k_reset, k_fit = keys
+    keys = jax.random.split(k_roll, (N, fit + fresh))
+    rkeys = jax.random.split(k_reset, N)
+
+    def one(f, U0, k, kr):
+        pol = (gps.history_policy(lambda x, t: U0[t], n, gps_cfg.explore_std, rho) if open_loop
+               else gps.rig_policy(st.params, n, gps_cfg.explore_std, noise_corr=rho))
+        r = rollout(rig, pol, carry0, f, k, kr if shared else None)
+        return history.augment(r.S, n), r.U, r.poured, r.angle
+
+    X, U, P, A = jax.vmap(lambda f, U0, ks, kr: jax.vmap(lambda k: one(f, U0, k, kr))(ks))(
+        fills, st.nominal.U, keys, rkeys)
+    cfg = dataclasses.replace(gps_cfg, fit_recent=fit, fit_held=0)
+    bX, bU, valid, count = gps.insert_rollouts(st.X, st.U, st.valid, st.count, X[:, :fit], U[:, :fit])
+    dyn, _, _ = gps.fit_local_dynamics(bX, bU, valid, count, k_fit, cfg, st.prior)
+    return dyn, X, U, P, A
+
+
 def delay_split_fit(rig, gps_cfg, st, fills, key, shared: bool, fit: int = 5, fresh: int = 5):
     """One seed's state st: fit the dynamics (the run's prior mixture, its buffer plus `fit`
     new rollouts, fit_recent = fit) on `fit` noisy rollouts of the held policy per condition,
@@ -373,25 +541,9 @@ def delay_split_fit(rig, gps_cfg, st, fills, key, shared: bool, fit: int = 5, fr
     plan_response rows [N, 4] of the checkpoint's plan under the new fit, and per timestep:
     the one-step errors on r [N, fit + fresh, T], the grams poured [N, fit + fresh, T+1], the
     wrist angles [N, fit + fresh, T+1] and the model's sd [N, T])."""
-    from gpsjax import history
-
+    *keys, k_resp = jax.random.split(key, 4)
+    dyn, X, U, P, A = fresh_fit(rig, gps_cfg, st, fills, keys, shared, fit, fresh)
     n = gps_cfg.history
-    rho = gps_cfg.explore_corr  # the run's exploration, as collect draws it
-    pol = gps.rig_policy(st.params, n, gps_cfg.explore_std, noise_corr=rho)
-    carry0 = gps.policy_carry(n, 4, 1, rho)
-    N = fills.shape[0]
-    k_roll, k_reset, k_fit, k_resp = jax.random.split(key, 4)
-    keys = jax.random.split(k_roll, (N, fit + fresh))
-    rkeys = jax.random.split(k_reset, N)
-
-    def one(f, k, kr):
-        r = rollout(rig, pol, carry0, f, k, kr if shared else None)
-        return history.augment(r.S, n), r.U, r.poured, r.angle
-
-    X, U, P, A = jax.vmap(lambda f, ks, kr: jax.vmap(lambda k: one(f, k, kr))(ks))(fills, keys, rkeys)
-    cfg = dataclasses.replace(gps_cfg, fit_recent=fit, fit_held=0)
-    bX, bU, valid, count = gps.insert_rollouts(st.X, st.U, st.valid, st.count, X[:, :fit], U[:, :fit])
-    dyn, _, _ = gps.fit_local_dynamics(bX, bU, valid, count, k_fit, cfg, st.prior)
     err_t = jax.vmap(one_step_r_residuals)(dyn, X, U)  # [N, fit + fresh, T]
     rms = lambda e: jnp.sqrt(jnp.mean(e**2, axis=(1, 2)))
     sd_t = jnp.sqrt(dyn.Sigma[:, :, 1, 1])  # [N, T]
@@ -486,11 +638,21 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
                                                      "delay windows are drawn apart and shared instead, "
                                                      "and compare the fits."),
          fit_rollouts: Optional[int] = typer.Option(None, min=1, help="--same-delay: rollouts per "
-                                                    "condition to fit (default the run's fit_recent)."),
+                                                    "condition to fit (default the run's fit_recent); "
+                                                    "--sensitivity: refit on this many new ones."),
          per_t: Optional[str] = typer.Option(None, metavar="SEEDS", help="--same-delay: also print "
                                              "these seeds' (comma-separated) fits per timestep."),
          reach: bool = typer.Option(False, help="Print how far the plans and their nominals lie from "
-                                                "the rollouts fitted, in the rollouts' spread, instead.")) -> None:
+                                                "the rollouts fitted, in the rollouts' spread, instead."),
+         sensitivity: Optional[float] = typer.Option(None, min=1e-6, metavar="DELTA", help="Print the "
+                                                     "models' d(final error)/d(u_t) against the rig's "
+                                                     "(central differences of +-DELTA rad/s) instead."),
+         open_loop: bool = typer.Option(False, help="--sensitivity or --replan, with --fit-rollouts: refit "
+                                                    "on the nominal controls played open loop with the "
+                                                    "run's noise."),
+         replan: bool = typer.Option(False, help="With --fit-rollouts: run the next iteration's inner loop "
+                                                 "on the run's fit and on the refit, and play both on the rig, "
+                                                 "instead.")) -> None:
     """Print, per seed: policy and controllers on the rig, the model's prediction, and the
     model's one-step error on the rollouts it fitted and on the new ones."""
     script_start()  # the collector and the compilation cache, as pour.py's
@@ -500,8 +662,14 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
     for option, text in options:
         field_values(text, option)
     seeds = per_t_seeds(per_t)
-    if (seeds or fit_rollouts) and not same_delay:
-        raise typer.BadParameter("--per-t and --fit-rollouts go with --same-delay", param_hint="'--same-delay'")
+    refits = same_delay or replan or sensitivity is not None  # the options that refit on new rollouts
+    if open_loop and not (fit_rollouts and (replan or sensitivity is not None)):
+        raise typer.BadParameter("--open-loop goes with --fit-rollouts and --sensitivity or --replan",
+                                 param_hint="'--open-loop'")
+    if (seeds and not same_delay) or (fit_rollouts and not refits) or (replan and not fit_rollouts):
+        raise typer.BadParameter("--per-t goes with --same-delay, --fit-rollouts with --same-delay, "
+                                 "--sensitivity or --replan, and --replan needs --fit-rollouts",
+                                 param_hint="'--fit-rollouts'")
     configs = load_configs(run_dir)
     parsed = {option: field_values(text, option, configs[:3]) for option, text in options}
     rig_cfg, task_cfg, gps_cfg, state, step = load(run_dir, step, configs)
@@ -510,6 +678,11 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
         return print_refit(*parsed["--refit"], rig_cfg, task_cfg, gps_cfg, state, new, key_seed)
     if reach:
         return print_reach(gps_cfg, state, step, new)
+    if replan:
+        return print_replan(rig_cfg, task_cfg, gps_cfg, state, step, key_seed, draws, fit_rollouts, open_loop)
+    if sensitivity is not None:
+        return print_sensitivity(rig_cfg, task_cfg, gps_cfg, state, step, key_seed, sensitivity, fit_rollouts,
+                                 open_loop)
     if initial:
         return print_initial(run_dir, rig_cfg, task_cfg, gps_cfg, state, step)
     if same_delay:

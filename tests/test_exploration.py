@@ -104,3 +104,56 @@ def test_collect_runs_the_correlated_noise_on_the_noisy_lanes():
     assert abs(lag1 - 0.8) < 0.03, lag1
     e0 = (np.asarray(r0["U"][:, 1:, :, 0]) - base) / cfg.explore_std
     assert abs(np.mean(e0[..., 1:] * e0[..., :-1]) / np.mean(e0**2)) < 0.03  # independent
+
+
+def test_open_loop_samples_replay_the_noise_free_commands_with_the_noise():
+    """GPSConfig.open_loop_samples on a toy rollout whose observations integrate the (clipped)
+    commands (so a closed-loop policy's commands follow its state): each noisy lane's commands are its
+    policy's noise-free lane's plus explore_std times the draws of its own key (computed by
+    hand from collect_lanes' keys), the candidate's and, with sample_held, the held policy's;
+    every noise-free lane and the eval rollouts are those of the option off, whose noisy lanes
+    do not have that form."""
+    _, task, cfg0 = tiny_configs()
+    S, D = 3, 2
+    cfg = dataclasses.replace(cfg0, samples_per_iteration=S, explore_std=0.1, eval_draws=D, sample_held=True,
+                              open_loop_samples=True)
+
+    def rollout(policy, carry0, fill, key):
+        def step(c, tk):
+            carry, s = c
+            carry, u = policy(carry, s, tk[0], tk[1])
+            v = jnp.clip(u, -1.0, 1.0)  # the state moves by the clipped command (bounded); U records u
+            return (carry, s + jnp.concatenate([v, 0.1 * v, jnp.zeros(OBS - 2)])), (s, u)
+        s0 = jnp.zeros(OBS).at[3].set(fill)
+        (_, sT), (Ss, U) = jax.lax.scan(step, (carry0, s0), (jnp.arange(T), jax.random.split(key, T)))
+        return ToyRollout(S=jnp.concatenate([Ss, sT[None]]), U=U, error=sT[0])
+
+    net = PolicyNetwork()
+    rng = np.random.default_rng(1)
+    init = lambda k: net.init(jax.random.PRNGKey(k), jnp.asarray(rng.normal(size=(32, OBS * cfg.history))),
+                              jnp.asarray(rng.normal(size=(32, 1))))
+    params, old = init(0), init(1)
+    problem = Problem(cost=lambda x, u, t: jnp.sum(x**2), conditions=jnp.asarray([1.0, 2.0]), T=T, du=1,
+                      obs_dim=OBS, max_command=1.0, initial_controller=None, policy=net, rollout=rollout)
+    key, ekey = jax.random.PRNGKey(4), jax.random.PRNGKey(5)
+    r = jax.jit(lambda: collect(problem, cfg, params, key, old, ekey))()
+    r0 = jax.jit(lambda: collect(problem, dataclasses.replace(cfg, open_loop_samples=False), params, key, old, ekey))()
+    from gpsjax.gps.collect import collect_lanes
+    _, keys = collect_lanes(problem, cfg, params, key, old, ekey)  # [N, L]
+    xi = np.stack([_xi(keys[c]) for c in range(2)])  # [N, L, T]: each lane's draws
+    for U, U0, lanes in ((r["U"], r0["U"], range(1, 1 + S)), (r["old"][1], r0["old"][1], range(2 + S, 2 + 2 * S))):
+        U, U0 = np.asarray(U[..., 0]), np.asarray(U0[..., 0])
+        np.testing.assert_array_equal(U[:, 0], U0[:, 0])  # the noise-free lane
+        np.testing.assert_allclose(U[:, 1:], U[:, :1] + cfg.explore_std * xi[:, list(lanes)], rtol=0, atol=1e-12)
+        assert np.max(np.abs(U0[:, 1:] - U0[:, :1] - cfg.explore_std * xi[:, list(lanes)])) > 1e-3
+    np.testing.assert_array_equal(np.asarray(r["X"][:, 0]), np.asarray(r0["X"][:, 0]))
+    np.testing.assert_array_equal(np.asarray(r["eval_errors"]), np.asarray(r0["eval_errors"]))
+    np.testing.assert_array_equal(np.asarray(r["old"][2]), np.asarray(r0["old"][2]))
+
+
+def test_open_loop_samples_is_refused_on_the_host():
+    from gpsjax.gps.host import HostGPS
+
+    _, _, cfg = tiny_configs()
+    with pytest.raises(ValueError, match="open_loop_samples=True"):
+        HostGPS(None, dataclasses.replace(cfg, open_loop_samples=True), None)

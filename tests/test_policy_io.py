@@ -569,6 +569,53 @@ def test_diagnose_reach_by_hand(run):
     assert cells[-1] == f"{vals[-1]:.0%}"
 
 
+def test_diagnose_sensitivity_by_hand(monkeypatch):
+    """--sensitivity: control_sensitivity's rig side is the central difference of the playback
+    (here a known quadratic in U: exact), of the true error and of the last reading's, and its
+    model side the gradient of the linear forecast (against the product of F's by hand);
+    sensitivity_row's numbers against NumPy."""
+    from gpsjax.control.controller import Trajectory
+    from gpsjax.dynamics import LinearGaussianDynamics
+
+    d = experiment_script("diagnose")
+    rng = np.random.default_rng(13)
+    T, dx, du = 6, 3, 1
+    F = rng.normal(scale=0.5, size=(T, dx, dx + du))
+    dyn = LinearGaussianDynamics(F=jnp.asarray(F), f=jnp.asarray(rng.normal(size=(T, dx))),
+                                 Sigma=jnp.zeros((T, dx, dx)), x0_mean=jnp.zeros(dx), x0_cov=jnp.eye(dx))
+    nominal = Trajectory(X=jnp.asarray(rng.normal(size=(T + 1, dx))), U=jnp.asarray(rng.normal(size=(T, du))))
+    w, c = rng.normal(size=T), rng.normal(size=T)
+    fake = lambda U: type("R", (), {"error": jnp.sum(w * U[:, 0] ** 2), "S": jnp.zeros((T + 1, 4)).at[-1, 1].set(
+        -jnp.sum(c * U[:, 0]))})()
+    monkeypatch.setattr(d, "playback", lambda rig, n, U, fill, key: fake(U))
+    g_true, g_read, g_model = (np.asarray(a) for a in d.control_sensitivity(None, 1, dyn, nominal, 0.0, None, 0.1))
+    np.testing.assert_allclose(g_true, 2 * w * np.asarray(nominal.U[:, 0]), rtol=1e-9)
+    np.testing.assert_allclose(g_read, c, rtol=1e-9)
+    want = []
+    for t in range(T):  # d(-r_T)/d(u_t) = -[A_{T-1} ... A_{t+1} B_t]_r, A = F_x, B = F_u
+        v = F[t][:, dx:]
+        for s in range(t + 1, T):
+            v = F[s][:, :dx] @ v
+        want.append(-v[1, 0])
+    np.testing.assert_allclose(g_model, want, rtol=1e-9)
+    a = np.array([[1.0, -2.0, 0.05], [0.5, 0.0, 3.0]])
+    b = np.array([[2.0, 1.0, -1.0], [1.0, 0.3, 2.0]])
+    row = d.sensitivity_row(a, b)
+    want = [np.corrcoef(a.ravel(), b.ravel())[0, 1], (a * b).sum() / (a * a).sum(), np.linalg.norm(b) / np.linalg.norm(a),
+            3 / 4]  # the steps that matter: all but 0.05 and 0.0; the sign of -2 against 1 disagrees
+    assert row == pytest.approx(want, rel=1e-12)
+
+
+def test_diagnose_refit_options_go_together(tmp_path):
+    """--open-loop, --replan and --fit-rollouts are refused, by name, without the options they
+    go with, before anything is restored."""
+    d = experiment_script("diagnose")
+    for args, named in ((["--open-loop"], "--open-loop"), (["--fit-rollouts", "5"], "--fit-rollouts"),
+                        (["--replan"], "--fit-rollouts"), (["--sensitivity", "0.05", "--open-loop"], "--open-loop")):
+        res = runner.invoke(d.app, [str(tmp_path / "none"), *args])
+        assert res.exit_code == 2 and named in res.output, (args, res.output)
+
+
 def test_diagnose_names_a_bad_refit_or_probe_before_restoring_the_run(tmp_path):
     """--refit and --probe check their values against the run's own configs (its config file)
     before the checkpoint is restored: a typo is what is reported, not a restore error."""

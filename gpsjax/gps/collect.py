@@ -11,24 +11,24 @@ import jax.numpy as jnp
 
 from gpsjax import history
 from gpsjax.gps.config import GPSConfig
-from gpsjax.gps.problem import Problem, policy_carry, rig_policy, rollout_cost
+from gpsjax.gps.problem import Problem, history_policy, policy_carry, rig_policy, rollout_cost
 
 
-def roll(problem: Problem, n: int, policy_of, lanes, carry0, conditions, keys):
+def roll(problem: Problem, n: int, policy_of, lanes, carry0, conditions, keys, per_condition: bool = False):
     """One rollout per (condition, lane), all in one vmapped program.
 
-    conditions: [N]; lanes: a pytree with leading axis [L], lane l running the policy
-    policy_of(lanes[l]) from carry0; keys: [N, L] -> X: [N, L, T+1, dx] (augmented with
-    history n), U: [N, L, T, du], errors: [N, L]. One trace of the rig for every lane: the
-    rig's step is most of the compiled program, so rollouts of several policies share one
-    batch.
+    conditions: [N]; lanes: a pytree with leading axis [L] (per_condition: [N, L]), lane l
+    running the policy policy_of(lanes[l]) from carry0; keys: [N, L] -> X: [N, L, T+1, dx]
+    (augmented with history n), U: [N, L, T, du], errors: [N, L]. One trace of the rig for
+    every lane: the rig's step is most of the compiled program, so rollouts of several
+    policies share one batch.
     """
     N, L = keys.shape[:2]
     # one vmap over the N * L (condition, lane) pairs, not a vmap of a vmap: under vmap every
     # lax.scan of the rig batches its body once per vmap level (and its nested loops inside
     # each), so each level of vmap is a whole re-trace of the rig's loops
     flat = lambda a: a.reshape((N * L,) + a.shape[2:])
-    lanes = jax.tree.map(lambda a: flat(jnp.broadcast_to(a, (N,) + a.shape)), lanes)
+    lanes = jax.tree.map(lambda a: flat(a if per_condition else jnp.broadcast_to(a, (N,) + a.shape)), lanes)
     fills = flat(jnp.broadcast_to(jnp.asarray(conditions)[:, None], (N, L)))
     r = jax.vmap(lambda lane, f, k: problem.rollout(policy_of(lane), carry0, f, k))(lanes, fills, flat(keys))
     unflat = lambda a: a.reshape((N, L) + a.shape[1:])
@@ -62,6 +62,33 @@ def collect_lanes(problem: Problem, config: GPSConfig, params, key, old_params=N
     return lanes, jnp.concatenate(keys, axis=1)
 
 
+def noisy_lanes(config: GPSConfig, old: bool) -> tuple[list, list]:
+    """collect_lanes' noisy lanes and the noise-free lane of the same policy each follows under
+    open_loop_samples: ([the noisy lanes' indices], [their sources'])."""
+    S = config.samples_per_iteration
+    noisy, source = list(range(1, 1 + S)), [0] * S
+    if old and config.sample_held:
+        noisy, source = noisy + list(range(2 + S, 2 + 2 * S)), source + [1 + S] * S
+    return noisy, source
+
+
+def roll_open_loop_samples(problem: Problem, config: GPSConfig, policy_of, lanes, carry0, keys, old: bool):
+    """roll of collect_lanes' lanes under open_loop_samples: first every lane but the noisy
+    ones, then each noisy lane playing its policy's noise-free commands (noisy_lanes) open loop
+    with its noise and key -> X, U, errors as roll's, in the lanes' order."""
+    n, rho, L = config.history, config.explore_corr, keys.shape[1]
+    noisy, source = noisy_lanes(config, old)
+    first = [i for i in range(L) if i not in noisy]
+    take = lambda tree, idx: jax.tree.map(lambda a: a[jnp.asarray(idx)], tree)
+    X1, U1, e1 = roll(problem, n, policy_of, take(lanes, first), carry0, problem.conditions, keys[:, first])
+    U_src = U1[:, jnp.asarray([first.index(j) for j in source])]  # [N, Ln, T, du]
+    replay = lambda lane: history_policy(lambda x, t: lane[0][t], n, lane[1], rho)
+    X2, U2, e2 = roll(problem, n, replay, (U_src, jnp.broadcast_to(lanes[1][jnp.asarray(noisy)], U_src.shape[:2])),
+                      carry0, problem.conditions, keys[:, noisy], per_condition=True)
+    order = jnp.argsort(jnp.asarray(first + noisy))
+    return tuple(jnp.concatenate([a, b], axis=1)[:, order] for a, b in ((X1, X2), (U1, U2), (e1, e2)))
+
+
 def split_lanes(problem: Problem, config: GPSConfig, X, U, err, old: bool, evaluated: bool) -> dict:
     """The rollouts of collect_lanes' lanes (X: [N, L, T+1, dx], U, err: [N, L]) as collect's dict."""
     S = config.samples_per_iteration
@@ -89,8 +116,11 @@ def collect(problem: Problem, config: GPSConfig, params, key, old_params=None, e
     lanes, keys = collect_lanes(problem, config, params, key, old_params, eval_key)
     s0 = policy_carry(n, problem.obs_dim, problem.du, rho)
     apply = problem.policy.apply
-    X, U, err = roll(problem, n, lambda lane: rig_policy(lane[0], n, lane[1], apply, rho), lanes, s0,
-                     problem.conditions, keys)
+    policy_of = lambda lane: rig_policy(lane[0], n, lane[1], apply, rho)
+    if config.open_loop_samples and config.samples_per_iteration:
+        X, U, err = roll_open_loop_samples(problem, config, policy_of, lanes, s0, keys, old_params is not None)
+    else:
+        X, U, err = roll(problem, n, policy_of, lanes, s0, problem.conditions, keys)
     return split_lanes(problem, config, X, U, err, old_params is not None, eval_key is not None)
 
 

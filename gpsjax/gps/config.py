@@ -15,7 +15,7 @@ STEP_RULES = ("kl", "legacy")
 ABSENT_FIELDS = {"sample_held": False, "exact_history": False, "dynamics.mean": "posterior",
                  "relative_labels": False, "reject_predicted_worse": False,
                  "policy_fit.sample_dtype": "float64", "policy_fit.step_dtype": "float64",
-                 "dynamics.components_from": 0.0}
+                 "dynamics.components_from": 0.0, "open_loop_samples": False}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,6 +169,15 @@ class GPSConfig:
         (gpsjax.dynamics.niw.expand_history), with no noise. Fitted freely (False, the
         paper's), those 3/4 of the rows are only near the shift after 5 rollouts and their
         errors compound in iLQG's forecasts; the mixture is over 21 dimensions, not 33.
+    open_loop_samples: each policy's samples_per_iteration noisy rollouts play its noise-free
+        rollout's commands (same condition and iteration) open loop with the exploration
+        noise, instead of running the policy closed loop with it: the noise then moves the
+        commands apart from the states, so the dynamics fit can tell the commands' effect
+        from the states'. In closed-loop data the command follows the state, and a fit on 40
+        such rollouts still had the final error's answer to a command change half right (a
+        correlation of 0.46 with the rig's), against 0.90 for 40 open-loop ones (RESULTS.md,
+        "iteration 2 against the rig"). A second batch of rollouts an iteration (the noisy
+        ones wait for the noise-free ones); the simulator only. Off by default.
     """
 
     history: int = 4
@@ -197,6 +206,7 @@ class GPSConfig:
     fit_held: int = 0
     state_trust: float = 0.0
     sample_held: bool = True
+    open_loop_samples: bool = False
     exact_history: bool = True
     relative_labels: bool = False
     sample_step_after: int = 0
@@ -235,7 +245,7 @@ class GPSConfig:
             raise ValueError(f"explore_corr={self.explore_corr!r}: must lie in [0, 1)")
         check_numbers(self, ("eta_factor",))
         check_bools(self, ("reject_worse", "reject_predicted_worse", "warm_start_prior", "compare_on_eval",
-                           "sample_held", "exact_history", "relative_labels"))
+                           "sample_held", "exact_history", "relative_labels", "open_loop_samples"))
         check_instances(self, dynamics=DynamicsConfig, ilqg=ILQGConfig,
                         policy_fit=PolicyFitConfig)
         if not self.eta_factor >= 1.0:

@@ -51,6 +51,9 @@ class HostGPS:
     """init and iteration of GPS with host-side collection on `rig` (one rollout at a time)."""
 
     def __init__(self, problem: Problem, config: GPSConfig, rig):
+        if config.open_loop_samples:
+            raise ValueError("open_loop_samples=True: the host collects closed loop only (the option's "
+                             "noisy rollouts wait for the noise-free ones; gpsjax.gps.collect has it)")
         self.problem, self.config, self.rig = problem, config, rig
         n, apply = config.history, problem.policy.apply
         rho = config.explore_corr
