@@ -112,11 +112,11 @@ def test_open_loop_samples_replay_the_noise_free_commands_with_the_noise():
     policy's noise-free lane's plus explore_std times the draws of its own key (computed by
     hand from collect_lanes' keys), the candidate's and, with sample_held, the held policy's;
     every noise-free lane and the eval rollouts are those of the option off, whose noisy lanes
-    do not have that form."""
+    do not have that form; with 1 of S only the first noisy lane of each policy is open loop."""
     _, task, cfg0 = tiny_configs()
     S, D = 3, 2
     cfg = dataclasses.replace(cfg0, samples_per_iteration=S, explore_std=0.1, eval_draws=D, sample_held=True,
-                              open_loop_samples=True)
+                              open_loop_samples=S)
 
     def rollout(policy, carry0, fill, key):
         def step(c, tk):
@@ -137,7 +137,7 @@ def test_open_loop_samples_replay_the_noise_free_commands_with_the_noise():
                       obs_dim=OBS, max_command=1.0, initial_controller=None, policy=net, rollout=rollout)
     key, ekey = jax.random.PRNGKey(4), jax.random.PRNGKey(5)
     r = jax.jit(lambda: collect(problem, cfg, params, key, old, ekey))()
-    r0 = jax.jit(lambda: collect(problem, dataclasses.replace(cfg, open_loop_samples=False), params, key, old, ekey))()
+    r0 = jax.jit(lambda: collect(problem, dataclasses.replace(cfg, open_loop_samples=0), params, key, old, ekey))()
     from gpsjax.gps.collect import collect_lanes
     _, keys = collect_lanes(problem, cfg, params, key, old, ekey)  # [N, L]
     xi = np.stack([_xi(keys[c]) for c in range(2)])  # [N, L, T]: each lane's draws
@@ -146,6 +146,11 @@ def test_open_loop_samples_replay_the_noise_free_commands_with_the_noise():
         np.testing.assert_array_equal(U[:, 0], U0[:, 0])  # the noise-free lane
         np.testing.assert_allclose(U[:, 1:], U[:, :1] + cfg.explore_std * xi[:, list(lanes)], rtol=0, atol=1e-12)
         assert np.max(np.abs(U0[:, 1:] - U0[:, :1] - cfg.explore_std * xi[:, list(lanes)])) > 1e-3
+    # one of S: that lane open loop, the other noisy lanes those of the option off
+    r1 = jax.jit(lambda: collect(problem, dataclasses.replace(cfg, open_loop_samples=1), params, key, old, ekey))()
+    for U1, U, U0 in ((r1["U"], r["U"], r0["U"]), (r1["old"][1], r["old"][1], r0["old"][1])):
+        np.testing.assert_array_equal(np.asarray(U1[:, :2]), np.asarray(U[:, :2]))
+        np.testing.assert_array_equal(np.asarray(U1[:, 2:]), np.asarray(U0[:, 2:]))
     np.testing.assert_array_equal(np.asarray(r["X"][:, 0]), np.asarray(r0["X"][:, 0]))
     np.testing.assert_array_equal(np.asarray(r["eval_errors"]), np.asarray(r0["eval_errors"]))
     np.testing.assert_array_equal(np.asarray(r["old"][2]), np.asarray(r0["old"][2]))
@@ -155,5 +160,8 @@ def test_open_loop_samples_is_refused_on_the_host():
     from gpsjax.gps.host import HostGPS
 
     _, _, cfg = tiny_configs()
-    with pytest.raises(ValueError, match="open_loop_samples=True"):
-        HostGPS(None, dataclasses.replace(cfg, open_loop_samples=True), None)
+    with pytest.raises(ValueError, match="open_loop_samples=1"):
+        HostGPS(None, dataclasses.replace(cfg, open_loop_samples=1), None)
+    for bad in (-1, cfg.samples_per_iteration + 1, True, 1.5):
+        with pytest.raises(ValueError, match="open_loop_samples"):
+            dataclasses.replace(cfg, open_loop_samples=bad)

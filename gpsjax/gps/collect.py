@@ -63,19 +63,20 @@ def collect_lanes(problem: Problem, config: GPSConfig, params, key, old_params=N
 
 
 def noisy_lanes(config: GPSConfig, old: bool) -> tuple[list, list]:
-    """collect_lanes' noisy lanes and the noise-free lane of the same policy each follows under
-    open_loop_samples: ([the noisy lanes' indices], [their sources'])."""
-    S = config.samples_per_iteration
-    noisy, source = list(range(1, 1 + S)), [0] * S
+    """collect_lanes' noisy lanes that play open loop (the first open_loop_samples of each
+    policy's) and the noise-free lane of the same policy each follows: ([their indices],
+    [their sources'])."""
+    S, k = config.samples_per_iteration, config.open_loop_samples
+    noisy, source = list(range(1, 1 + k)), [0] * k
     if old and config.sample_held:
-        noisy, source = noisy + list(range(2 + S, 2 + 2 * S)), source + [1 + S] * S
+        noisy, source = noisy + list(range(2 + S, 2 + S + k)), source + [1 + S] * k
     return noisy, source
 
 
 def roll_open_loop_samples(problem: Problem, config: GPSConfig, policy_of, lanes, carry0, keys, old: bool):
-    """roll of collect_lanes' lanes under open_loop_samples: first every lane but the noisy
-    ones, then each noisy lane playing its policy's noise-free commands (noisy_lanes) open loop
-    with its noise and key -> X, U, errors as roll's, in the lanes' order."""
+    """roll of collect_lanes' lanes under open_loop_samples: first every lane but the open-loop
+    ones, then each of those playing its policy's noise-free commands (noisy_lanes) with its
+    noise and key -> X, U, errors as roll's, in the lanes' order."""
     n, rho, L = config.history, config.explore_corr, keys.shape[1]
     noisy, source = noisy_lanes(config, old)
     first = [i for i in range(L) if i not in noisy]
@@ -117,7 +118,7 @@ def collect(problem: Problem, config: GPSConfig, params, key, old_params=None, e
     s0 = policy_carry(n, problem.obs_dim, problem.du, rho)
     apply = problem.policy.apply
     policy_of = lambda lane: rig_policy(lane[0], n, lane[1], apply, rho)
-    if config.open_loop_samples and config.samples_per_iteration:
+    if config.open_loop_samples:
         X, U, err = roll_open_loop_samples(problem, config, policy_of, lanes, s0, keys, old_params is not None)
     else:
         X, U, err = roll(problem, n, policy_of, lanes, s0, problem.conditions, keys)

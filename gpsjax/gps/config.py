@@ -15,7 +15,7 @@ STEP_RULES = ("kl", "legacy")
 ABSENT_FIELDS = {"sample_held": False, "exact_history": False, "dynamics.mean": "posterior",
                  "relative_labels": False, "reject_predicted_worse": False,
                  "policy_fit.sample_dtype": "float64", "policy_fit.step_dtype": "float64",
-                 "dynamics.components_from": 0.0, "open_loop_samples": False}
+                 "dynamics.components_from": 0.0, "open_loop_samples": 0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,17 +169,19 @@ class GPSConfig:
         (gpsjax.dynamics.niw.expand_history), with no noise. Fitted freely (False, the
         paper's), those 3/4 of the rows are only near the shift after 5 rollouts and their
         errors compound in iLQG's forecasts; the mixture is over 21 dimensions, not 33.
-    open_loop_samples: each policy's samples_per_iteration noisy rollouts play its noise-free
-        rollout's commands (same condition and iteration) open loop with the exploration
-        noise, instead of running the policy closed loop with it: the noise then moves the
+    open_loop_samples: k > 0: k of each policy's samples_per_iteration noisy rollouts (the
+        first k) play its noise-free rollout's commands (same condition and iteration) open
+        loop with the exploration noise, instead of running the policy closed loop with it;
+        0 (the default): none. The noise then moves the
         commands apart from the states, so the dynamics fit can tell the commands' effect
         from the states'. In closed-loop data the command follows the state, and a fit on 40
         such rollouts still had the final error's answer to a command change half right (a
         correlation of 0.46 with the rig's), against 0.90 for 40 open-loop ones (RESULTS.md,
         "iteration 2 against the rig"). A second batch of rollouts an iteration (the noisy
-        ones wait for the noise-free ones); the simulator only. Off by default: negative on
-        both rigs tried (2 and 0 of 10 seeds at the bar against 10 and 8; the model knows the
-        commands better, the policies stall near 3 g: RESULTS.md, "Open-loop exploration").
+        ones wait for the noise-free ones); the simulator only. Off by default: all 4 of 4
+        were negative on both rigs tried (2 and 0 of 10 seeds at the bar against 10 and 8;
+        the model knows the commands better, the policies stall near 3 g: RESULTS.md,
+        "Open-loop exploration").
     """
 
     history: int = 4
@@ -208,7 +210,7 @@ class GPSConfig:
     fit_held: int = 0
     state_trust: float = 0.0
     sample_held: bool = True
-    open_loop_samples: bool = False
+    open_loop_samples: int = 0
     exact_history: bool = True
     relative_labels: bool = False
     sample_step_after: int = 0
@@ -228,7 +230,11 @@ class GPSConfig:
         if not self.step_mult_min <= 1.0 <= self.step_mult_max:
             raise ValueError(f"step_mult_min={self.step_mult_min!r}, step_mult_max={self.step_mult_max!r}: "
                              f"must bracket 1 (the first step is kl_step)")
-        check_ints(self, ("samples_per_iteration", "policy_rollouts", "fit_held", "sample_step_after"), lo=0)
+        check_ints(self, ("samples_per_iteration", "policy_rollouts", "fit_held", "sample_step_after",
+                          "open_loop_samples"), lo=0)
+        if self.open_loop_samples > self.samples_per_iteration:
+            raise ValueError(f"open_loop_samples={self.open_loop_samples!r}: must be at most "
+                             f"samples_per_iteration={self.samples_per_iteration} (of each policy's noisy rollouts)")
         check_numbers(self, ("sample_step_h",))
         if self.sample_step_after > 0 and not (self.step_rule == "legacy" and self.sample_held):
             raise ValueError(f"sample_step_after={self.sample_step_after!r}: needs step_rule='legacy' "
@@ -247,7 +253,7 @@ class GPSConfig:
             raise ValueError(f"explore_corr={self.explore_corr!r}: must lie in [0, 1)")
         check_numbers(self, ("eta_factor",))
         check_bools(self, ("reject_worse", "reject_predicted_worse", "warm_start_prior", "compare_on_eval",
-                           "sample_held", "exact_history", "relative_labels", "open_loop_samples"))
+                           "sample_held", "exact_history", "relative_labels"))
         check_instances(self, dynamics=DynamicsConfig, ilqg=ILQGConfig,
                         policy_fit=PolicyFitConfig)
         if not self.eta_factor >= 1.0:

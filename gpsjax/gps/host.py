@@ -52,8 +52,9 @@ class HostGPS:
 
     def __init__(self, problem: Problem, config: GPSConfig, rig):
         if config.open_loop_samples:
-            raise ValueError("open_loop_samples=True: the host collects closed loop only (the option's "
-                             "noisy rollouts wait for the noise-free ones; gpsjax.gps.collect has it)")
+            raise ValueError(f"open_loop_samples={config.open_loop_samples}: the host collects closed loop "
+                             "only (the option's noisy rollouts wait for the noise-free ones; "
+                             "gpsjax.gps.collect has it)")
         self.problem, self.config, self.rig = problem, config, rig
         n, apply = config.history, problem.policy.apply
         rho = config.explore_corr
