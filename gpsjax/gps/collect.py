@@ -62,7 +62,7 @@ def collect_lanes(problem: Problem, config: GPSConfig, params, key, old_params=N
     return lanes, jnp.concatenate(keys, axis=1)
 
 
-def noisy_lanes(config: GPSConfig, old: bool) -> tuple[list, list]:
+def open_loop_lanes(config: GPSConfig, old: bool) -> tuple[list, list]:
     """collect_lanes' noisy lanes that play open loop (the first open_loop_samples of each
     policy's) and the noise-free lane of the same policy each follows: ([their indices],
     [their sources'])."""
@@ -75,10 +75,10 @@ def noisy_lanes(config: GPSConfig, old: bool) -> tuple[list, list]:
 
 def roll_open_loop_samples(problem: Problem, config: GPSConfig, policy_of, lanes, carry0, keys, old: bool):
     """roll of collect_lanes' lanes under open_loop_samples: first every lane but the open-loop
-    ones, then each of those playing its policy's noise-free commands (noisy_lanes) with its
+    ones, then each of those playing its policy's noise-free commands (open_loop_lanes) with its
     noise and key -> X, U, errors as roll's, in the lanes' order."""
     n, rho, L = config.history, config.explore_corr, keys.shape[1]
-    noisy, source = noisy_lanes(config, old)
+    noisy, source = open_loop_lanes(config, old)
     first = [i for i in range(L) if i not in noisy]
     take = lambda tree, idx: jax.tree.map(lambda a: a[jnp.asarray(idx)], tree)
     X1, U1, e1 = roll(problem, n, policy_of, take(lanes, first), carry0, problem.conditions, keys[:, first])
