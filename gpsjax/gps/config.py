@@ -178,10 +178,10 @@ class GPSConfig:
         such rollouts still had the final error's answer to a command change half right (a
         correlation of 0.46 with the rig's), against 0.90 for 40 open-loop ones (RESULTS.md,
         "iteration 2 against the rig"). A second batch of rollouts an iteration (the noisy
-        ones wait for the noise-free ones); the simulator only. Off by default: all 4 of 4
-        were negative on both rigs tried (2 and 0 of 10 seeds at the bar against 10 and 8;
-        the model knows the commands better, the policies stall near 3 g: RESULTS.md,
-        "Open-loop exploration").
+        ones wait for the noise-free ones); the simulator only. Off by default: negative on
+        both rigs tried, all 4 of 4 (2 and 0 of 10 seeds at the bar against 10 and 8; the
+        model knows the commands better, the policies stall near 3 g) and 1 of 4 (9 and 7 of
+        10, worse on the default rig seed by seed): RESULTS.md, "Open-loop exploration".
     """
 
     history: int = 4
