@@ -100,7 +100,7 @@ import gpsjax  # noqa: F401  (float64)
 from gpsjax import experiment as ex
 from gpsjax import gps
 from gpsjax.config import RigConfig, TaskConfig, from_json
-from gpsjax.control.controller import Trajectory, controller_mean
+from gpsjax.control.controller import Trajectory, controller_as_policy
 from gpsjax.control.ilqg import model_step
 from gpsjax.control.ilqg import rollout as ilqg_rollout
 from gpsjax.evaluate import draw_keys
@@ -165,10 +165,32 @@ def forecast_stats(dyn, X, U):
     return jnp.stack([rho, jnp.mean(jnp.abs(pred - X[:, -1, 1])), jnp.abs(jnp.mean(pred - X[:, -1, 1]))])
 
 
+def seed_states(state):
+    """(k, seed k's state) for every seed of a [K, ...] state."""
+    for k in range(jax.tree.leaves(state)[0].shape[0]):
+        yield k, jax.tree.map(lambda a: a[k], state)
+
+
+def rollouts_before(st, R: int, skip: int):
+    """One seed's R newest rollouts before its `skip` newest (skip = the iteration's new ones:
+    those its dynamics fit used; 0: the newest) -> (X [N, R, T+1, dx], U [N, R, T, du])."""
+    return tuple(gps.newest_rollouts(A, st.count, R + skip)[:, skip:] for A in (st.X, st.U))
+
+
+def draw_errors(rig, n: int, policy, fill, keys):
+    """The rig's final errors of `policy` from `fill` under each rig key: keys [D, 2] -> [D]."""
+    return jax.vmap(lambda k: rollout(rig, policy, jnp.zeros((n, 4)), fill, k).error)(keys)
+
+
+def controller_policy(ctrl, n: int):
+    """A linear-Gaussian controller's mean as a rig policy on the history state."""
+    return gps.history_policy(controller_as_policy(ctrl), n)
+
+
 def playback(rig, n: int, U, fill, key):
     """The rig's Rollout of the controls U: [T, du] played open loop from `fill` (the history
     policy that ignores its state): no delay draw moves its true error, only the readings."""
-    return rollout(rig, gps.history_policy(lambda x, t: U[t], n), jnp.zeros((n, 4)), fill, key)
+    return rollout(rig, gps.open_loop_policy(U, n), jnp.zeros((n, 4)), fill, key)
 
 
 def playback_error(rig, n: int, U, fill, key):
@@ -241,8 +263,8 @@ def print_sensitivity(rig_cfg, task_cfg, gps_cfg, state, step: int, key_seed: in
     typer.echo(f"| seed | true error: {head} | last reading's error: {head} |\n|---:|" + "---:|" * 8)
     cell = lambda r: " | ".join(f"{v:.2f}" for v in r[:3]) + f" | {r[3]:.0%}"
     rows = []
-    for k in range(jax.tree.leaves(state)[0].shape[0]):
-        g_true, g_read, g_model = [np.asarray(a) for a in per_seed(jax.tree.map(lambda a: a[k], state))]
+    for k, st in seed_states(state):
+        g_true, g_read, g_model = [np.asarray(a) for a in per_seed(st)]
         rows.append(sensitivity_row(g_true, g_model) + sensitivity_row(g_read, g_model))
         typer.echo(f"| {k} | {cell(rows[-1][:4])} | {cell(rows[-1][4:])} |")
     m = np.mean(rows, axis=0)
@@ -292,9 +314,8 @@ def print_replan(rig_cfg, task_cfg, gps_cfg, state, step: int, key_seed: int, dr
     rig, n = make_rig(rig_cfg, task_cfg), gps_cfg.history
     fills, key = jnp.asarray(task_cfg.fills), jax.random.PRNGKey(key_seed)
     dkeys = jnp.swapaxes(draw_keys(key_seed, draws, len(task_cfg.fills)), 0, 1)  # [N, D, 2]
-    errs = lambda pol, f, ks: jax.vmap(lambda k: rollout(rig, pol, jnp.zeros((n, 4)), f, k).error)(ks)
     on_rig = lambda pol_of, *per_condition: jnp.mean(jnp.abs(jax.vmap(
-        lambda f, ks, *a: errs(pol_of(*a), f, ks))(fills, dkeys, *per_condition)))
+        lambda f, ks, *a: draw_errors(rig, n, pol_of(*a), f, ks))(fills, dkeys, *per_condition)))
 
     @jax.jit
     def per_seed(st):
@@ -304,8 +325,7 @@ def print_replan(rig_cfg, task_cfg, gps_cfg, state, step: int, key_seed: int, dr
         out = [on_rig(lambda: gps.rig_policy(st.params, n))]
         for dyn in (run_dyn, refit):
             traj, ctrl, params, _, _, _ = gps.inner_loop(problem, gps_cfg, st, dyn, k_fit)
-            ctrl_pol = lambda c: gps.history_policy(lambda x, t: controller_mean(c, x, t), n)
-            out += [on_rig(ctrl_pol, ctrl), on_rig(lambda: gps.rig_policy(params, n)),
+            out += [on_rig(lambda c: controller_policy(c, n), ctrl), on_rig(lambda: gps.rig_policy(params, n)),
                     jnp.mean(jnp.abs(traj.X[:, -1, 1]))]
         return jnp.stack(out)
 
@@ -316,8 +336,8 @@ def print_replan(rig_cfg, task_cfg, gps_cfg, state, step: int, key_seed: int, dr
     typer.echo("| seed | held policy | run's fit: controllers | candidate policy | plans' forecast | "
                "refit: controllers | candidate policy | plans' forecast |\n|---:|" + "---:|" * 7)
     rows = []
-    for k in range(jax.tree.leaves(state)[0].shape[0]):
-        rows.append(np.asarray(per_seed(jax.tree.map(lambda a: a[k], state))))
+    for k, st in seed_states(state):
+        rows.append(np.asarray(per_seed(st)))
         typer.echo(f"| {k} | " + " | ".join(f"{v:.2f}" for v in rows[-1]) + " |")
     typer.echo("| **mean** | " + " | ".join(f"**{v:.2f}**" for v in np.mean(rows, axis=0)) + " |")
 
@@ -330,8 +350,7 @@ def print_reach(gps_cfg, state, step: int, new: int) -> None:
 
     @jax.jit
     def per_seed(st):
-        newest = lambda A: gps.newest_rollouts(A, st.count, R + new)[:, new:]
-        X, U = newest(st.X), newest(st.U)
+        X, U = rollouts_before(st, R, new)
         reach = jax.vmap(plan_reach)
         zu_nom, _, _ = reach(X, U, st.nominal.X, st.nominal.U)
         zu, za, du = reach(X, U, st.trajectory.X, st.trajectory.U)
@@ -344,8 +363,8 @@ def print_reach(gps_cfg, state, step: int, new: int) -> None:
                "plan's angle: median z | plan's command - mean: median (rad/s) | plan's command past 3 sd |\n"
                "|---:|" + "---:|" * 7)
     rows = []
-    for k in range(jax.tree.leaves(state)[0].shape[0]):
-        rows.append(reach_row(*(np.asarray(a) for a in per_seed(jax.tree.map(lambda a: a[k], state)))))
+    for k, st in seed_states(state):
+        rows.append(reach_row(*(np.asarray(a) for a in per_seed(st))))
         typer.echo(f"| {k} | " + " | ".join(f"{v:.2f}" for v in rows[-1][:-1]) + f" | {rows[-1][-1]:.0%} |")
     m = np.mean(rows, axis=0)
     typer.echo("| **mean** | " + " | ".join(f"**{v:.2f}**" for v in m[:-1]) + f" | **{m[-1]:.0%}** |")
@@ -365,16 +384,14 @@ def refit_errors(state, gps_cfg, new: int, response, warm: bool = True):
         age = (st.count[:, None] - 1 - jnp.arange(M)[None]) % M
         dyn, _, _ = gps.fit_local_dynamics(st.X, st.U, st.valid & (age >= new), st.count - new,
                                            jax.random.PRNGKey(0), gps_cfg, st.prior if warm else None)
-        nx = lambda A, R, off: gps.newest_rollouts(A, st.count, R + off)[:, off:]
-        R = gps_cfg.fit_recent
-        e_fit = jax.vmap(one_step_r_error)(dyn, nx(st.X, R, new), nx(st.U, R, new))
-        e_new = jax.vmap(one_step_r_error)(dyn, nx(st.X, new, 0), nx(st.U, new, 0))
-        fc = jax.vmap(forecast_stats)(dyn, nx(st.X, R, new), nx(st.U, R, new))  # [N, 3]
+        fitted, fresh = rollouts_before(st, gps_cfg.fit_recent, new), rollouts_before(st, new, 0)
+        e_fit = jax.vmap(one_step_r_error)(dyn, *fitted)
+        e_new = jax.vmap(one_step_r_error)(dyn, *fresh)
+        fc = jax.vmap(forecast_stats)(dyn, *fitted)  # [N, 3]
         e = jnp.concatenate([jnp.stack([jnp.sqrt(jnp.mean(e_fit**2)), jnp.sqrt(jnp.mean(e_new**2)),
                                         jnp.median(fc[:, 0])]), jnp.mean(fc[:, 1:], 0)])
         return e, response(st, dyn)
-    K = jax.tree.leaves(state)[0].shape[0]
-    out = [one(jax.tree.map(lambda a: a[s], state)) for s in range(K)]
+    out = [one(st) for _, st in seed_states(state)]
     return np.stack([np.asarray(e) for e, _ in out]), np.stack([np.asarray(r) for _, r in out])
 
 
@@ -520,7 +537,7 @@ def fresh_fit(rig, gps_cfg, st, fills, keys, shared: bool, fit: int, fresh: int 
     rkeys = jax.random.split(k_reset, N)
 
     def one(f, U0, k, kr):
-        pol = (gps.history_policy(lambda x, t: U0[t], n, gps_cfg.explore_std, rho) if open_loop
+        pol = (gps.open_loop_policy(U0, n, gps_cfg.explore_std, rho) if open_loop
                else gps.rig_policy(st.params, n, gps_cfg.explore_std, noise_corr=rho))
         r = rollout(rig, pol, carry0, f, k, kr if shared else None)
         return history.augment(r.S, n), r.U, r.poured, r.angle
@@ -695,25 +712,16 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
     keys = jnp.swapaxes(draw_keys(key_seed, draws, len(task_cfg.fills)), 0, 1)  # [N, D, 2]
     new_count = new
 
-    def errs(policy, f, ks):
-        return jax.vmap(lambda k: rollout(rig, policy, jnp.zeros((n, 4)), f, k).error)(ks)
+    errs = lambda policy, f, ks: draw_errors(rig, n, policy, f, ks)
 
     @jax.jit
     def per_seed(st):
         pol = jax.vmap(lambda f, ks: errs(gps.rig_policy(st.params, n), f, ks))(fills, keys)
-
-        def ctrl_c(ctrl, f, ks):
-            return errs(gps.history_policy(lambda x, t: controller_mean(ctrl, x, t), n), f, ks)
-
-        def open_c(U, f, ks):  # the plan's controls, no feedback: what the model forecast
-            return errs(gps.history_policy(lambda x, t: U[t], n), f, ks)
-
-        ctl = jax.vmap(ctrl_c)(st.controller, fills, keys)
-        ol = jax.vmap(open_c)(st.trajectory.U, fills, keys)
-        newest = lambda A, R: gps.newest_rollouts(A, st.count, R)
-        R = gps_cfg.fit_recent
-        fitted_X, fitted_U = newest(st.X, R + new_count)[:, new_count:], newest(st.U, R + new_count)[:, new_count:]
-        fresh_X, fresh_U = newest(st.X, new_count), newest(st.U, new_count)
+        ctl = jax.vmap(lambda c, f, ks: errs(controller_policy(c, n), f, ks))(st.controller, fills, keys)
+        # the plan's controls, no feedback: what the model forecast
+        ol = jax.vmap(lambda U, f, ks: errs(gps.open_loop_policy(U, n), f, ks))(st.trajectory.U, fills, keys)
+        fitted_X, fitted_U = rollouts_before(st, gps_cfg.fit_recent, new_count)
+        fresh_X, fresh_U = rollouts_before(st, new_count, 0)
         e_fit = jax.vmap(one_step_r_error)(st.dynamics, fitted_X, fitted_U)
         e_new = jax.vmap(one_step_r_error)(st.dynamics, fresh_X, fresh_U)
         sd = jnp.sqrt(jnp.mean(st.dynamics.Sigma[:, :, 1, 1], axis=1))
@@ -725,8 +733,8 @@ def main(run_dir: Path = typer.Argument(..., metavar="RUN_DIR"),
                "model's 1-step error on r: fitted rollouts | new rollouts | model's own sd |")
     typer.echo("|---:|" + "---:|" * 11)
     rows = []
-    for s in range(jax.tree.leaves(state)[0].shape[0]):
-        out = [np.asarray(a) for a in per_seed(jax.tree.map(lambda a: a[s], state))]
+    for s, st in seed_states(state):
+        out = [np.asarray(a) for a in per_seed(st)]
         pol, ctl, ol, pred, e_fit, e_new, sd = out
         row = [np.abs(pol).mean(), *bias_spread(pol), np.abs(ctl).mean(), *bias_spread(ctl), np.abs(ol).mean(),
                np.abs(pred).mean(), np.sqrt(np.mean(e_fit**2)), np.sqrt(np.mean(e_new**2)),

@@ -28,7 +28,8 @@ from gpsjax.gps.config import ABSENT_FIELDS, STEP_RULES, GPSConfig
 from gpsjax.gps.core import GPSFunctions, init, iteration, iteration_keys, make_gps
 from gpsjax.gps.improve import (Improvement, controller_training_points, fit_dynamics,
                                 fit_local_dynamics, fit_policy_step, improve, inner_loop)
-from gpsjax.gps.problem import PolicyNetwork, Problem, history_policy, policy_carry, rig_policy, rollout_cost
+from gpsjax.gps.problem import (PolicyNetwork, Problem, history_policy, open_loop_policy, policy_carry, rig_policy,
+                                rollout_cost)
 from gpsjax.gps.sample_step import cost_to_go, held_rollouts, pi2_change, pi2_weights, sample_step, uses_sample_step
 from gpsjax.gps.state import GPSState, fit_window, insert_rollouts, newest_rollouts, recent_mask
 from gpsjax.gps.step_rule import accepts, adjust_step, rolls_out_held, step_rule
@@ -37,7 +38,7 @@ __all__ = [
     "ABSENT_FIELDS", "GPSConfig", "GPSFunctions", "GPSState", "Improvement", "PolicyNetwork", "Problem",
     "STEP_RULES",
     "accepts", "adjust_step", "collect", "controller_training_points", "evaluate", "fit_dynamics",
-    "fit_local_dynamics", "fit_policy_step", "history_policy", "improve", "init", "insert_rollouts",
+    "fit_local_dynamics", "fit_policy_step", "history_policy", "improve", "init", "insert_rollouts", "open_loop_policy",
     "fit_window", "inner_loop", "iteration", "iteration_keys", "make_gps", "newest_rollouts", "policy_carry",
     "recent_mask", "cost_to_go", "held_rollouts", "pi2_change", "pi2_weights", "sample_step", "uses_sample_step",
     "rig_policy", "rolls_out_held", "rollout_cost", "step_rule",

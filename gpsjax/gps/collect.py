@@ -11,7 +11,7 @@ import jax.numpy as jnp
 
 from gpsjax import history
 from gpsjax.gps.config import GPSConfig
-from gpsjax.gps.problem import Problem, history_policy, policy_carry, rig_policy, rollout_cost
+from gpsjax.gps.problem import Problem, open_loop_policy, policy_carry, rig_policy, rollout_cost
 
 
 def roll(problem: Problem, n: int, policy_of, lanes, carry0, conditions, keys, per_condition: bool = False):
@@ -83,7 +83,7 @@ def roll_open_loop_samples(problem: Problem, config: GPSConfig, policy_of, lanes
     take = lambda tree, idx: jax.tree.map(lambda a: a[jnp.asarray(idx)], tree)
     X1, U1, e1 = roll(problem, n, policy_of, take(lanes, first), carry0, problem.conditions, keys[:, first])
     U_src = U1[:, jnp.asarray([first.index(j) for j in source])]  # [N, Ln, T, du]
-    replay = lambda lane: history_policy(lambda x, t: lane[0][t], n, lane[1], rho)
+    replay = lambda lane: open_loop_policy(lane[0], n, lane[1], rho)
     X2, U2, e2 = roll(problem, n, replay, (U_src, jnp.broadcast_to(lanes[1][jnp.asarray(noisy)], U_src.shape[:2])),
                       carry0, problem.conditions, keys[:, noisy], per_condition=True)
     order = jnp.argsort(jnp.asarray(first + noisy))

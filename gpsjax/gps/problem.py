@@ -108,6 +108,12 @@ def rig_policy(params: Any, n: int, noise_std=0.0, apply: Callable = policy_appl
     return history_policy(lambda x, t: apply(params, x), n, noise_std, noise_corr)
 
 
+def open_loop_policy(U, n: int, noise_std=0.0, noise_corr: float = 0.0):
+    """The commands U: [T, du] played whatever the state (no feedback), as a rig policy with
+    history_policy's carry and exploration noise."""
+    return history_policy(lambda x, t: U[t], n, noise_std, noise_corr)
+
+
 def rollout_cost(problem: Problem, X, U):
     """The summed cost of rollouts X: [N, L, T+1, dx], U: [N, L, T, du] -> [N, L]."""
     return jax.vmap(jax.vmap(lambda X, U: total_cost(problem.cost, X, U)))(X, U)
